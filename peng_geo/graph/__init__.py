@@ -1,0 +1,6 @@
+"""The PEnG city graph: primary nodes N, secondary nodes Q and edges E, its builders and its file format."""
+from peng_geo.graph.model import PRIMARY, SECONDARY, CityGraph, Edge, EdgeHit, Node
+from peng_geo.graph.grid import build_grid_graph
+from peng_geo.graph.panos import build_from_panos
+
+__all__ = ["CityGraph", "Edge", "EdgeHit", "Node", "PRIMARY", "SECONDARY", "build_from_panos", "build_grid_graph"]

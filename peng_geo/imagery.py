@@ -1,0 +1,130 @@
+"""Images: loading with validation, and equirectangular panorama -> perspective crops.
+
+Panorama convention (StreetLearn): an equirectangular image W x H (W = 2H) whose centre column faces the panorama's
+heading ``pano_yaw_deg`` (degrees clockwise from north); columns increase clockwise (to the right), so the pixel
+centre of column u faces ``pano_yaw + ((u + 0.5) / W - 0.5) * 360``; row v looks at elevation
+``90 - (v + 0.5) / H * 180`` degrees (top row up, horizon at H/2).
+
+World frame: the local east-north-up frame (x east, y north, z up). Camera frame: x right, y down, z forward.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from peng_geo.errors import ImageError
+from solvers import Camera, Pose
+
+
+def load_image(path: str | Path) -> np.ndarray:
+    """Read an image file as RGB uint8 (H, W, 3). Grey, RGBA and 16-bit files are normalised; a missing, empty or
+    corrupt file raises ``ImageError`` naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(f"{path}: image file not found")
+    data = np.fromfile(path, dtype=np.uint8)
+    if data.size == 0:
+        raise ImageError(f"{path}: image file is empty")
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ImageError(f"{path}: not a readable image (corrupt or unsupported format)")
+    return to_rgb_uint8(img, str(path), bgr=True)
+
+
+def to_rgb_uint8(img: np.ndarray, name: str = "image", bgr: bool = False) -> np.ndarray:
+    """Normalise an array image to RGB uint8 (H, W, 3): grey -> 3 channels, alpha dropped, 16-bit and float
+    rescaled. ``bgr`` says the channels come in OpenCV's BGR order."""
+    img = np.asarray(img)
+    if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (1, 3, 4)):
+        raise ImageError(f"{name}: expected an HxW, HxWx1, HxWx3 or HxWx4 image, got shape {img.shape}")
+    if img.shape[0] == 0 or img.shape[1] == 0:
+        raise ImageError(f"{name}: image has zero size {img.shape}")
+    if img.dtype == np.uint16:
+        img = (img.astype(np.float64) / 257.0 + 0.5).astype(np.uint8)
+    elif np.issubdtype(img.dtype, np.floating):
+        if not np.all(np.isfinite(img)):
+            raise ImageError(f"{name}: float image contains NaN or infinite values")
+        img = (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise ImageError(f"{name}: unsupported pixel type {img.dtype}; use uint8, uint16 or float in [0, 1]")
+    if img.ndim == 2 or img.shape[2] == 1:
+        return np.repeat(img.reshape(img.shape[0], img.shape[1], 1), 3, axis=2)
+    img = img[:, :, :3]
+    return np.ascontiguousarray(img[:, :, ::-1] if bgr else img)
+
+
+def save_image(path: str | Path, rgb: np.ndarray, jpeg_quality: int = 92) -> None:
+    """Write an RGB uint8 image atomically (a temp file then rename), JPEG or PNG by extension."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ext = path.suffix.lower()
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if ext in (".jpg", ".jpeg") else []
+    ok, buf = cv2.imencode(ext, np.ascontiguousarray(rgb[:, :, ::-1]), params)
+    if not ok:
+        raise ImageError(f"{path}: could not encode image as {ext}")
+    tmp = path.with_name(f".{path.name}.tmp")
+    buf.tofile(tmp)
+    tmp.replace(path)
+
+
+def camera_rotation(yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> np.ndarray:
+    """World (east-north-up) -> camera (x right, y down, z forward) rotation for a camera looking along bearing
+    ``yaw_deg`` (clockwise from north), tilted up by ``pitch_deg`` and rolled clockwise by ``roll_deg``. (3, 3)."""
+    y, p, r = np.radians([yaw_deg, pitch_deg, roll_deg])
+    forward = np.array([np.sin(y) * np.cos(p), np.cos(y) * np.cos(p), np.sin(p)])
+    right = np.array([np.cos(y), -np.sin(y), 0.0])
+    up = np.cross(right, forward)
+    # Roll turns right/up about the viewing axis.
+    right_r = np.cos(r) * right - np.sin(r) * up
+    up_r = np.sin(r) * right + np.cos(r) * up
+    return np.stack([right_r, -up_r, forward])
+
+
+def pano_pixel_from_direction(directions_world: np.ndarray, pano_yaw_deg: float, width: int,
+                              height: int) -> np.ndarray:
+    """World directions (N, 3) -> equirectangular pixel coordinates (N, 2) (u in [-0.5, W-0.5), OpenCV convention)."""
+    d = np.asarray(directions_world, dtype=float).reshape(-1, 3)
+    bearing = np.degrees(np.arctan2(d[:, 0], d[:, 1]))
+    elevation = np.degrees(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])))
+    rel = (bearing - pano_yaw_deg + 180.0) % 360.0 - 180.0        # [-180, 180) about the centre column
+    u = (rel / 360.0 + 0.5) * width - 0.5
+    v = (90.0 - elevation) / 180.0 * height - 0.5
+    return np.stack([u, v], axis=1)
+
+
+@dataclass(frozen=True)
+class Crop:
+    """A perspective view cut from a panorama: the RGB image (h, w, 3), its intrinsics, and its rotation as a
+    world-to-camera pose about the panorama centre (``pose.t`` is zero: place it with ``Pose.from_center``)."""
+
+    image: np.ndarray
+    camera: Camera
+    pose: Pose
+
+
+def perspective_crop(pano: np.ndarray, pano_yaw_deg: float, hfov_deg: float, yaw_deg: float,
+                     pitch_deg: float = 0.0, size: tuple[int, int] = (640, 480),
+                     interpolation: int = cv2.INTER_LINEAR) -> Crop:
+    """Cut a pinhole view from an equirectangular panorama (H, W, 3) with ``W == 2 H``.
+
+    ``yaw_deg`` is the bearing (clockwise from north) the crop looks along, ``pitch_deg`` its tilt up, ``size`` is
+    (width, height). The horizontal seam wraps around; the vertical direction never leaves the panorama because
+    elevations stay in [-90, 90].
+    """
+    pano = np.asarray(pano)
+    if pano.ndim not in (2, 3) or pano.shape[1] != 2 * pano.shape[0]:
+        raise ImageError(f"panorama must be equirectangular with width == 2 * height, got shape {pano.shape}")
+    width, height = size
+    camera = Camera.from_fov(hfov_deg, width, height)
+    R = camera_rotation(yaw_deg, pitch_deg)
+    u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
+    rays_cam = camera.unproject(np.stack([u.ravel(), v.ravel()], axis=1))
+    rays_world = rays_cam @ R                     # R^T @ ray for each row
+    pix = pano_pixel_from_direction(rays_world, pano_yaw_deg, pano.shape[1], pano.shape[0])
+    map_x = pix[:, 0].reshape(height, width).astype(np.float32)
+    map_y = pix[:, 1].reshape(height, width).astype(np.float32)
+    image = cv2.remap(pano, map_x, map_y, interpolation, borderMode=cv2.BORDER_WRAP)
+    return Crop(image=image, camera=camera, pose=Pose(R, np.zeros(3)))
