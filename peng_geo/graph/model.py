@@ -135,7 +135,8 @@ class CityGraph:
 
         Ends of chains are the primary nodes, interior indices secondary; every node must appear in a chain (an
         isolated node is a primary without edges and is allowed only as a one-node chain ``[u]``). ``shapes_xy``
-        optionally gives each edge's road polyline (local frame, from u to v); by default the chain's own nodes.
+        optionally gives each edge's road polyline (local frame, from u to v); an entry of None, or no list, means
+        the chain's own nodes.
         ``yaw_deg`` defaults to the road direction at each node (towards the next node along its chain).
         """
         n = len(node_ids)
@@ -162,7 +163,8 @@ class CityGraph:
             for q in chain[1:-1]:
                 on_chain[q] += 1
         for k, chain in enumerate(c for c in chains if len(c) > 1):
-            shape = np.asarray(shapes_xy[k], dtype=float) if shapes_xy is not None else xy[chain]
+            given = shapes_xy[k] if shapes_xy is not None and k < len(shapes_xy) else None
+            shape = xy[chain] if given is None else np.asarray(given, dtype=float)
             edges.append(cls._make_edge(len(edges), chain, shape, xy))
             interior = np.asarray(chain[1:-1], dtype=int)
             if interior.size:

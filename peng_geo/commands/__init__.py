@@ -1,0 +1,1 @@
+"""Sub-commands of the ``peng-geo`` CLI, one module each with ``register(subparsers)``."""
