@@ -1,0 +1,49 @@
+"""The ``peng-geo graph`` command line, run as a user runs it (a subprocess)."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+from test_graph_panos import write_panos
+
+
+def run_cli(*args, check=True):
+    proc = subprocess.run([sys.executable, "-m", "peng_geo", *map(str, args)], capture_output=True, text=True)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"peng-geo {' '.join(map(str, args))} failed ({proc.returncode}):\n{proc.stderr}")
+    return proc
+
+
+def test_graph_build_and_stats_json(tmp_path):
+    folder = write_panos(tmp_path / "panos")
+    out = tmp_path / "graph.json"
+    build = run_cli("graph", "build", "--from", "panos", folder, "--out", out, "--min-component-size", "3")
+    assert "5 primary, 9 secondary" in build.stdout
+    stats = json.loads(run_cli("graph", "stats", out, "--json").stdout)
+    assert stats["n_primary"] == 5 and stats["n_secondary"] == 9
+    assert all(not isinstance(v, (dict, list)) for v in stats.values())     # a flat object
+    table = run_cli("graph", "stats", out).stdout
+    assert "n_primary" in table and "median_secondary_spacing_m" in table
+
+
+def test_graph_cli_errors_are_clear(tmp_path):
+    missing = run_cli("graph", "stats", tmp_path / "nope.json", check=False)
+    assert missing.returncode == 2 and "nope.json: graph file not found" in missing.stderr
+    assert "Traceback" not in missing.stderr
+    folder = write_panos(tmp_path / "dangling", extra_links=[("J", "ghost")])
+    bad = run_cli("graph", "build", "--from", "panos", folder, "--out", tmp_path / "g.json", check=False)
+    assert bad.returncode == 2 and "ghost" in bad.stderr and "--drop-dangling" in bad.stderr
+    kind = run_cli("graph", "build", "--from", "shapefile", folder, "--out", tmp_path / "g.json", check=False)
+    assert kind.returncode != 0 and "unknown source kind" in kind.stderr
+
+
+@pytest.mark.realdata
+def test_graph_build_osm_cli(tmp_path, data_root):
+    osm = data_root / "osm" / "berlin-siegessaeule.osm.gz"
+    if not osm.is_file():
+        pytest.skip(f"{osm} is absent")
+    out = tmp_path / "berlin.json"
+    run_cli("graph", "build", "--from", "osm", osm, "--out", out)
+    stats = json.loads(run_cli("graph", "stats", out, "--json").stdout)
+    assert stats["n_primary"] > 0 and 8.5 < stats["median_secondary_spacing_m"] < 11.5
