@@ -130,13 +130,16 @@ class CityGraph:
     def from_chains(cls, *, node_ids: list[str], lat: np.ndarray, lon: np.ndarray, chains: list[list[int]],
                     yaw_deg: np.ndarray | None = None, street_images: list[str | None] | None = None,
                     satellite_images: list[str | None] | None = None, shapes_xy: list[np.ndarray] | None = None,
-                    frame: LocalFrame | None = None, metadata: dict | None = None) -> "CityGraph":
+                    offsets_m: list[np.ndarray | None] | None = None, frame: LocalFrame | None = None,
+                    metadata: dict | None = None) -> "CityGraph":
         """Assemble a graph from node columns and chains ``[u, q1, ..., qk, v]`` of node indices.
 
         Ends of chains are the primary nodes, interior indices secondary; every node must appear in a chain (an
         isolated node is a primary without edges and is allowed only as a one-node chain ``[u]``). ``shapes_xy``
         optionally gives each edge's road polyline (local frame, from u to v); an entry of None, or no list, means
-        the chain's own nodes.
+        the chain's own nodes. ``offsets_m`` optionally gives, per edge, the known distances of its secondaries
+        along the shape (builders that placed them there know them exactly); otherwise they are found by projecting
+        each secondary onto the shape.
         ``yaw_deg`` defaults to the road direction at each node (towards the next node along its chain).
         """
         n = len(node_ids)
@@ -165,13 +168,15 @@ class CityGraph:
         for k, chain in enumerate(c for c in chains if len(c) > 1):
             given = shapes_xy[k] if shapes_xy is not None and k < len(shapes_xy) else None
             shape = xy[chain] if given is None else np.asarray(given, dtype=float)
-            edges.append(cls._make_edge(len(edges), chain, shape, xy))
+            known = offsets_m[k] if offsets_m is not None and k < len(offsets_m) else None
+            edges.append(cls._make_edge(len(edges), chain, shape, xy, known))
             interior = np.asarray(chain[1:-1], dtype=int)
             if interior.size:
                 nxt = np.asarray(chain[2:], dtype=int)
                 road_yaw[interior] = fast_initial_bearing_deg(lat[interior], lon[interior], lat[nxt], lon[nxt])
-        if shapes_xy is not None and len(shapes_xy) != len(edges):
-            raise GraphError(f"shapes_xy has {len(shapes_xy)} entries for {len(edges)} edges")
+        for name, per_edge in (("shapes_xy", shapes_xy), ("offsets_m", offsets_m)):
+            if per_edge is not None and len(per_edge) != len(edges):
+                raise GraphError(f"{name} has {len(per_edge)} entries for {len(edges)} edges")
         secondary_count = on_chain[~is_primary]
         if np.any(secondary_count != 1):
             bad = int(np.flatnonzero(~is_primary)[np.flatnonzero(secondary_count != 1)[0]])
@@ -188,11 +193,16 @@ class CityGraph:
                    satellite_images=satellite_images or [None] * n, edges=edges, frame=frame, metadata=metadata)
 
     @staticmethod
-    def _make_edge(index: int, chain: list[int], shape: np.ndarray, xy: np.ndarray) -> Edge:
+    def _make_edge(index: int, chain: list[int], shape: np.ndarray, xy: np.ndarray,
+                   known_offsets: np.ndarray | None = None) -> Edge:
         if shape.ndim != 2 or shape.shape[1] != 2 or len(shape) < 2:
             raise GraphError(f"edge {index}: shape must be a polyline (M>=2, 2), got {shape.shape}")
         cum = polyline_lengths(shape)
-        if shape.shape == (len(chain), 2) and np.array_equal(shape, xy[chain]):
+        if known_offsets is not None:
+            offsets = tuple(float(o) for o in known_offsets)
+            if len(offsets) != len(chain) - 2:
+                raise GraphError(f"edge {index}: {len(offsets)} offsets for {len(chain) - 2} secondary nodes")
+        elif shape.shape == (len(chain), 2) and np.array_equal(shape, xy[chain]):
             offsets = tuple(float(c) for c in cum[1:-1])  # the chain is the polyline: offsets are exact
         else:
             offsets = tuple(float(_project_onto_polyline(shape, cum, xy[q])[1]) for q in chain[1:-1])
