@@ -21,10 +21,3 @@ def data_root() -> Path:
     if not root.is_dir():
         pytest.skip(f"real data root {root} is absent (set PENG_GEO_DATA to the folder holding shared/data)")
     return root
-
-
-def require(path: Path) -> Path:
-    """Skip the calling test when ``path`` is absent, naming it."""
-    if not path.exists():
-        pytest.skip(f"data file {path} is absent")
-    return path
