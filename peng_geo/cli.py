@@ -7,7 +7,7 @@ import importlib
 import sys
 
 from peng_geo import __version__
-from peng_geo.errors import PengGeoError, SolverInputError
+from peng_geo.errors import MatcherError, MatcherUnavailable, PengGeoError, SolverInputError
 
 # Sub-command modules, in the order ``peng-geo --help`` lists them.
 COMMANDS = ("graph", "synth")
@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (PengGeoError, SolverInputError) as exc:
+    except (PengGeoError, SolverInputError, MatcherError, MatcherUnavailable) as exc:
         print(f"peng-geo: error: {exc}", file=sys.stderr)
         return 2
 

@@ -1,8 +1,10 @@
 """The exception family of :mod:`peng_geo`. Every message says what is wrong and, where it can, how to fix it.
 
 ``solvers`` and ``matchers`` sit below ``peng_geo`` and cannot import it; their own errors
-(``solvers.SolverInputError``) are re-exported here so that a user has one place to look.
+(``solvers.SolverInputError``, ``matchers.MatcherError``, ``matchers.MatcherUnavailable``) are re-exported here so that
+a user has one place to look.
 """
+from matchers.errors import MatcherError, MatcherUnavailable
 from solvers.errors import SolverInputError
 
 
@@ -26,4 +28,9 @@ class ImageError(PengGeoError, ValueError):
     """An image is missing, corrupt, or has an unsupported layout. The message names the file."""
 
 
-__all__ = ["PengGeoError", "GeoError", "GraphError", "GraphFormatError", "ImageError", "SolverInputError"]
+class SynthError(PengGeoError, ValueError):
+    """The synthetic city cannot be generated or loaded: bad preset or options, an output folder holding another city."""
+
+
+__all__ = ["SynthError", "PengGeoError", "GeoError", "GraphError", "GraphFormatError", "ImageError", "SolverInputError",
+           "MatcherError", "MatcherUnavailable"]
