@@ -1,8 +1,15 @@
 """Correspondences -> geometry. Knows nothing of images or cities; imports no other project package."""
+from solvers.absolute import ABSOLUTE_METHODS, estimate_absolute_pose
 from solvers.camera import Camera
 from solvers.errors import SolverInputError
 from solvers.pose import (PENG_ROTATION_WEIGHTS, Pose, rotation_error_deg, rotation_to_pitch_roll_yaw_deg,
                           translation_direction_error_deg, weighted_rotation_error_deg)
+from solvers.relative import RELATIVE_METHODS, estimate_relative_pose
+from solvers.results import AbsolutePoseResult, RelativePoseResult
+from solvers.triangulation import reprojection_errors_px, triangulate, triangulation_angles_deg
 
 __all__ = ["Camera", "Pose", "SolverInputError", "PENG_ROTATION_WEIGHTS", "rotation_error_deg",
-           "rotation_to_pitch_roll_yaw_deg", "translation_direction_error_deg", "weighted_rotation_error_deg"]
+           "rotation_to_pitch_roll_yaw_deg", "translation_direction_error_deg", "weighted_rotation_error_deg",
+           "estimate_relative_pose", "RELATIVE_METHODS", "RelativePoseResult",
+           "estimate_absolute_pose", "ABSOLUTE_METHODS", "AbsolutePoseResult",
+           "triangulate", "reprojection_errors_px", "triangulation_angles_deg"]

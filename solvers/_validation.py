@@ -93,3 +93,7 @@ def check_options(options: dict, defaults: dict, what: str) -> dict:
     if merged.get("seed") is not None and int(merged["seed"]) != merged["seed"]:
         raise SolverInputError(f"option seed must be an integer or None, got {merged['seed']!r}")
     return merged
+
+
+class BackendFailure(Exception):
+    """Raised inside an adapter when a back end finds no usable model; the caller turns it into a failed result."""

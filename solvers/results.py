@@ -28,6 +28,7 @@ class _PoseResult:
     reason: '' on success, otherwise a sentence saying why no pose was returned.
     runtime_s: wall-clock seconds of the whole call (validation, back end, post-checks).
     method: the back end's registry name, e.g. 'opencv-magsac'.
+    diagnostics: extra numbers about the estimate (e.g. 'median_parallax_deg' for relative pose).
     """
 
     success: bool
@@ -36,7 +37,7 @@ class _PoseResult:
     reason: str
     runtime_s: float
     method: str
-    extras: dict = field(default_factory=dict, compare=False)
+    diagnostics: dict = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
         mask = np.asarray(self.inliers, dtype=bool).reshape(-1)
