@@ -315,6 +315,23 @@ def apply_resize(image: np.ndarray, plan: Resize) -> np.ndarray:
     return cv2.resize(image, plan.new_size, interpolation=interpolation)
 
 
+def check_positive_int(config: dict[str, Any], key: str, allow_none: bool = False) -> None:
+    """Config validator: ``config[key]`` is a positive integer (or None when allowed); normalised to ``int``."""
+    value = config[key]
+    if value is None and allow_none:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
+        raise MatcherError(f"{key} must be a positive integer{' or None' if allow_none else ''}, got {value!r}")
+    config[key] = int(value)
+
+
+def check_path(config: dict[str, Any], key: str) -> None:
+    """Config validator: ``config[key]`` is a path (str or PathLike) or None."""
+    value = config[key]
+    if value is not None and not isinstance(value, (str, os.PathLike)):
+        raise MatcherError(f"{key} must be a path (str or Path) or None, got {type(value).__name__}")
+
+
 def _check_resize_max(value: Any) -> int | None:
     if value is None:
         return None

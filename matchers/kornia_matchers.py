@@ -17,7 +17,6 @@ image; LightGlue 1024 x 1024 keypoints ~6 s without early stopping (trained weig
 """
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 from typing import Any, ClassVar
@@ -25,8 +24,8 @@ from typing import Any, ClassVar
 import numpy as np
 
 from matchers._weights import WeightsSpec, find_weights, missing_modules
-from matchers.base import (FeatureMatcher, Features, ImageLike, Matcher, Matches, apply_resize, load_image,
-                           plan_resize, rgb_to_grey)
+from matchers.base import (FeatureMatcher, Features, ImageLike, Matcher, Matches, apply_resize, check_path,
+                           check_positive_int, load_image, plan_resize, rgb_to_grey)
 from matchers.errors import MatcherError, MatcherUnavailable
 from matchers.registry import register
 
@@ -60,12 +59,6 @@ def _missing_packages_reason() -> str | None:
     return None
 
 
-def _check_path(config: dict[str, Any], key: str) -> None:
-    value = config[key]
-    if value is not None and not isinstance(value, (str, os.PathLike)):
-        raise MatcherError(f"{key} must be a path (str or Path) or None, got {type(value).__name__}")
-
-
 def _check_choice(config: dict[str, Any], key: str, choices: Any) -> None:
     if config[key] not in choices:
         raise MatcherError(f"{key} must be one of {sorted(choices)}, got {config[key]!r}")
@@ -76,12 +69,6 @@ def _check_float(config: dict[str, Any], key: str, low: float, high: float) -> N
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
         raise MatcherError(f"{key} must be a number in [{low}, {high}], got {value!r}")
     config[key] = float(value)
-
-
-def _check_optional_int(config: dict[str, Any], key: str) -> None:
-    value = config[key]
-    if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0):
-        raise MatcherError(f"{key} must be a positive integer or None, got {value!r}")
 
 
 def _resolve_device(device: str | None) -> Any:
@@ -178,9 +165,9 @@ class LoFTRMatcher(Matcher):
 
     def validate_config(self, config: dict[str, Any]) -> dict[str, Any]:
         _check_choice(config, "pretrained", LOFTR_WEIGHTS)
-        _check_path(config, "weights")
+        check_path(config, "weights")
         _check_float(config, "match_threshold", 0.0, 1.0)
-        _check_optional_int(config, "max_matches")
+        check_positive_int(config, "max_matches", allow_none=True)
         return config
 
     def __init__(self, **config: Any) -> None:
@@ -268,9 +255,9 @@ class DISKLightGlueMatcher(FeatureMatcher):
 
     def validate_config(self, config: dict[str, Any]) -> dict[str, Any]:
         _check_choice(config, "disk_checkpoint", DISK_WEIGHTS)
-        _check_path(config, "disk_weights")
-        _check_path(config, "lightglue_weights")
-        _check_optional_int(config, "max_keypoints")
+        check_path(config, "disk_weights")
+        check_path(config, "lightglue_weights")
+        check_positive_int(config, "max_keypoints", allow_none=True)
         _check_float(config, "match_threshold", 0.0, 1.0)
         for key in ("depth_confidence", "width_confidence"):
             if config[key] != -1:
@@ -307,6 +294,10 @@ class DISKLightGlueMatcher(FeatureMatcher):
     def _detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         import torch
 
+        if max(image.shape[:2]) <= 16:
+            # DISK's U-Net pads to multiples of 16 and instance-normalises its 1/16 bottleneck, which raises on a
+            # single cell: an image this small has no features.
+            return np.empty((0, 2)), np.empty((0, 128), np.float32), np.empty(0)
         with torch.inference_mode():
             features = self._disk(_rgb_tensor(image, self._device), n=self.config["max_keypoints"],
                                   window_size=5, score_threshold=0.0, pad_if_not_divisible=True)[0]

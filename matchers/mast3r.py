@@ -32,7 +32,8 @@ from typing import Any, ClassVar
 import numpy as np
 
 from matchers._weights import missing_modules
-from matchers.base import ImageLike, Matcher, Matches, Resize, apply_resize, load_image
+from matchers.base import (ImageLike, Matcher, Matches, Resize, apply_resize, check_path, check_positive_int,
+                           load_image)
 from matchers.errors import MatcherError, MatcherUnavailable
 from matchers.registry import register
 
@@ -150,7 +151,7 @@ class MASt3RMatcher(Matcher):
     """Dense matches + image 0's 3D points from a user's MASt3R checkout (see the module docstring)."""
 
     default_config: ClassVar[dict[str, Any]] = {
-        "resize_max": None,       # unused (MASt3R has its own input size, ``image_size``); kept for a uniform API
+        "resize_max": None,       # must stay None: MASt3R's input size is ``image_size`` (kept for a uniform API)
         "repo_path": None,        # the clone; else PENG_GEO_MAST3R_REPO
         "checkpoint": None,       # the .pth; else PENG_GEO_MAST3R_CHECKPOINT
         "image_size": 512,        # long side fed to the network (512 for the released checkpoint)
@@ -169,18 +170,18 @@ class MASt3RMatcher(Matcher):
         return "; ".join(reasons) if reasons else True
 
     def validate_config(self, config: dict[str, Any]) -> dict[str, Any]:
-        for key in ("repo_path", "checkpoint"):
-            if config[key] is not None and not isinstance(config[key], (str, os.PathLike)):
-                raise MatcherError(f"{key} must be a path (str or Path) or None, got {type(config[key]).__name__}")
+        if config["resize_max"] is not None:  # silently ignoring it would run at another size than asked for
+            raise MatcherError(f"mast3r has no resize_max (got {config['resize_max']!r}): set image_size, the long "
+                               "side fed to the network (a multiple of 16, 512 for the released checkpoint)")
+        check_path(config, "repo_path")
+        check_path(config, "checkpoint")
         for key, low in (("image_size", 64), ("subsample", 1)):
             value = config[key]
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise MatcherError(f"{key} must be an integer >= {low}, got {value!r}")
         if config["image_size"] % 16:
             raise MatcherError(f"image_size must be a multiple of 16 (the ViT patch size), got {config['image_size']}")
-        value = config["max_matches"]
-        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value <= 0):
-            raise MatcherError(f"max_matches must be a positive integer or None, got {value!r}")
+        check_positive_int(config, "max_matches", allow_none=True)
         return config
 
     def __init__(self, **config: Any) -> None:

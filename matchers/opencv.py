@@ -16,20 +16,11 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from matchers.base import FeatureMatcher, Features, rgb_to_grey
+from matchers.base import FeatureMatcher, Features, check_positive_int, rgb_to_grey
 from matchers.errors import MatcherError
 from matchers.registry import register
 
 _MATCHER_KINDS = ("bf", "flann")
-
-
-def _check_positive_int(config: dict[str, Any], key: str, allow_none: bool = False) -> None:
-    value = config[key]
-    if value is None and allow_none:
-        return
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
-        raise MatcherError(f"{key} must be a positive integer{' or None' if allow_none else ''}, got {value!r}")
-    config[key] = int(value)
 
 
 def _check_number(config: dict[str, Any], key: str, low: float, high: float, allow_none: bool = False) -> None:
@@ -46,6 +37,10 @@ class OpenCVFeatureMatcher(FeatureMatcher):
     """Shared matching for OpenCV detectors. Subclasses set ``binary`` and implement :meth:`_create_detector`."""
 
     binary: ClassVar[bool] = False
+    #: Images (after resizing) with a side shorter than this get no features, without calling the detector: OpenCV's
+    #: ORB asserts on 1-pixel-high images and AKAZE corrupts the heap on them (the process aborts), and neither can
+    #: place a keypoint in so small an image anyway (their descriptor patches need a border).
+    min_image_side: ClassVar[int] = 1
     default_config: ClassVar[dict[str, Any]] = {
         "resize_max": None,        # longest side in pixels, or None for full resolution (best for pose accuracy)
         "max_keypoints": 8000,     # keep the strongest N
@@ -57,8 +52,8 @@ class OpenCVFeatureMatcher(FeatureMatcher):
     }
 
     def validate_config(self, config: dict[str, Any]) -> dict[str, Any]:
-        _check_positive_int(config, "max_keypoints")
-        _check_positive_int(config, "flann_checks")
+        check_positive_int(config, "max_keypoints")
+        check_positive_int(config, "flann_checks")
         if isinstance(config["flann_seed"], bool) or not isinstance(config["flann_seed"], (int, np.integer)):
             raise MatcherError(f"flann_seed must be an integer, got {config['flann_seed']!r}")
         _check_number(config, "ratio", 0.0, 1.0, allow_none=True)
@@ -82,7 +77,9 @@ class OpenCVFeatureMatcher(FeatureMatcher):
 
     def _detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         grey = rgb_to_grey(image)
-        keypoints, descriptors = self._detector.detectAndCompute(grey, None)
+        keypoints, descriptors = (), None
+        if min(grey.shape) >= self.min_image_side:
+            keypoints, descriptors = self._detector.detectAndCompute(grey, None)
         if descriptors is None or not keypoints:
             width = 32 if self.binary else 128
             return np.empty((0, 2)), np.empty((0, width), np.uint8 if self.binary else np.float32), np.empty(0)
@@ -192,7 +189,7 @@ class SIFTMatcher(OpenCVFeatureMatcher):
     def _validate_detector_config(self, config: dict[str, Any]) -> dict[str, Any]:
         _check_number(config, "contrast_threshold", 0.0, 1.0)
         _check_number(config, "edge_threshold", 0.0, 1e6)
-        _check_positive_int(config, "n_octave_layers")
+        check_positive_int(config, "n_octave_layers")
         return config
 
     def _create_detector(self) -> Any:
@@ -220,6 +217,7 @@ class ORBMatcher(OpenCVFeatureMatcher):
     features it takes ~80 ms and finds every neighbour, where LSH is approximate)."""
 
     binary: ClassVar[bool] = True
+    min_image_side: ClassVar[int] = 16
     default_config: ClassVar[dict[str, Any]] = {
         **OpenCVFeatureMatcher.default_config,
         "max_keypoints": 5000,
@@ -230,11 +228,9 @@ class ORBMatcher(OpenCVFeatureMatcher):
     }
 
     def _validate_detector_config(self, config: dict[str, Any]) -> dict[str, Any]:
-        _check_number(config, "scale_factor", 1.0, 4.0)
-        if config["scale_factor"] <= 1.0:
-            raise MatcherError(f"scale_factor must be > 1, got {config['scale_factor']}")
-        _check_positive_int(config, "n_levels")
-        _check_positive_int(config, "fast_threshold")
+        _check_number(config, "scale_factor", 1.0, 4.0)  # (1, 4]: a factor of 1 would repeat one level
+        check_positive_int(config, "n_levels")
+        check_positive_int(config, "fast_threshold")
         return config
 
     def _create_detector(self) -> Any:
@@ -261,6 +257,7 @@ class AKAZEMatcher(OpenCVFeatureMatcher):
     """
 
     binary: ClassVar[bool] = True
+    min_image_side: ClassVar[int] = 16
     default_config: ClassVar[dict[str, Any]] = {
         **OpenCVFeatureMatcher.default_config,
         "max_keypoints": 8000,

@@ -76,22 +76,41 @@ def is_collinear(points: np.ndarray, rel_tol: float = 1e-6) -> bool:
     return bool(s[0] == 0.0 or s[1] <= rel_tol * s[0])
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_integer(value: Any) -> bool:
+    return _is_number(value) and float(value).is_integer()
+
+
+def check_number(value: Any, name: str, *, low: float = 0.0, low_inclusive: bool = False,
+                 high: float = np.inf) -> float:
+    """``value`` as a finite float in ``(low, high)`` (``[low, high)`` if ``low_inclusive``), else SolverInputError."""
+    above = _is_number(value) and (value >= low if low_inclusive else value > low)
+    if not (above and np.isfinite(value) and value < high):
+        bounds = f"{'[' if low_inclusive else '('}{low:g}, {high:g})"
+        raise SolverInputError(f"{name} must be a finite number in {bounds}, got {value!r}")
+    return float(value)
+
+
 def check_options(options: dict, defaults: dict, what: str) -> dict:
-    """Merge user ``options`` over ``defaults``; unknown names raise, listing the valid ones."""
+    """Merge user ``options`` over ``defaults``; unknown names raise, listing the valid ones; bad values raise."""
     unknown = sorted(set(options) - set(defaults))
     if unknown:
         raise SolverInputError(f"unknown option(s) {unknown} for {what}; valid options: {sorted(defaults)}")
     merged = {**defaults, **options}
-    for key in ("max_error_px", "confidence"):
-        if key in merged and not (np.isfinite(merged[key]) and merged[key] > 0):
-            raise SolverInputError(f"option {key} must be a positive number, got {merged[key]!r}")
-    if "confidence" in merged and not merged["confidence"] < 1.0:
-        raise SolverInputError(f"option confidence must lie in (0, 1), got {merged['confidence']!r}")
-    if "max_iterations" in merged and (int(merged["max_iterations"]) != merged["max_iterations"]
-                                       or merged["max_iterations"] < 1):
-        raise SolverInputError(f"option max_iterations must be a positive integer, got {merged['max_iterations']!r}")
-    if merged.get("seed") is not None and int(merged["seed"]) != merged["seed"]:
+    check_number(merged["max_error_px"], "option max_error_px")
+    check_number(merged["confidence"], "option confidence", high=1.0)
+    if "min_parallax_deg" in merged:
+        check_number(merged["min_parallax_deg"], "option min_parallax_deg", low_inclusive=True, high=180.0)
+    for key, low in (("max_iterations", 1), ("min_inliers", 0)):
+        if not (_is_integer(merged[key]) and merged[key] >= low):
+            raise SolverInputError(f"option {key} must be an integer >= {low}, got {merged[key]!r}")
+    if merged["seed"] is not None and not _is_integer(merged["seed"]):
         raise SolverInputError(f"option seed must be an integer or None, got {merged['seed']!r}")
+    if not isinstance(merged["refine"], (bool, np.bool_)):
+        raise SolverInputError(f"option refine must be True or False, got {merged['refine']!r}")
     return merged
 
 

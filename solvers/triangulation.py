@@ -1,14 +1,15 @@
 """Two-view triangulation with known cameras and poses, vectorised over points.
 
-Linear (DLT) triangulation in normalised coordinates, then a few Gauss-Newton steps on the pixel reprojection error
-of both views (DLT minimises an algebraic error that weights points by depth; the refinement makes the estimate the
-two-view least-squares one), then three filters: cheirality, reprojection error, triangulation angle.
+Linear (DLT) triangulation in normalised coordinates, optionally followed by Gauss-Newton steps on the pixel
+reprojection error of both views (``refine_iterations``, off by default: DLT's algebraic error weights views by depth,
+which suits SIFT tracks better, see docs/solvers.md), then three filters: cheirality, reprojection error,
+triangulation angle.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from solvers._validation import as_camera, as_points, as_pose, same_length
+from solvers._validation import as_camera, as_points, as_pose, check_number, same_length
 from solvers.camera import Camera
 from solvers.errors import SolverInputError
 from solvers.pose import Pose
@@ -165,11 +166,8 @@ def _filters(X: np.ndarray, a: np.ndarray, b: np.ndarray, cam0: Camera, p0: Pose
 
 
 def _check_filters(max_err: float, min_angle: float, min_depth: float, iterations: int) -> None:
-    if not (np.isfinite(max_err) and max_err > 0):
-        raise SolverInputError(f"max_reprojection_error_px must be a positive number, got {max_err!r}")
-    if not (np.isfinite(min_angle) and 0 <= min_angle < 180):
-        raise SolverInputError(f"min_triangulation_angle_deg must lie in [0, 180), got {min_angle!r}")
-    if not np.isfinite(min_depth):
-        raise SolverInputError(f"min_depth must be finite, got {min_depth!r}")
-    if int(iterations) != iterations or iterations < 0:
+    check_number(max_err, "max_reprojection_error_px")
+    check_number(min_angle, "min_triangulation_angle_deg", low_inclusive=True, high=180.0)
+    check_number(min_depth, "min_depth", low=-np.inf)
+    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
         raise SolverInputError(f"refine_iterations must be a non-negative integer, got {iterations!r}")

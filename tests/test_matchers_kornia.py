@@ -131,8 +131,21 @@ def test_disk_lightglue_runs_from_local_checkpoints(checkpoints: dict[str, Path]
     if len(result):
         assert np.all((result.keypoints1 >= -0.5) & (result.keypoints1 <= [W1 - 0.5, H1 - 0.5]))
     with pytest.raises(MatcherError, match="128-D DISK descriptors"):
-        sift_features = matchers.get_matcher("orb").extract(image0)
-        matcher.match_features(sift_features, sift_features)
+        orb_features = matchers.get_matcher("orb").extract(image0)
+        matcher.match_features(orb_features, orb_features)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (7, 9), (16, 16, 3)])
+def test_tiny_images_give_zero_matches_not_crashes(checkpoints: dict[str, Path], shape: tuple[int, ...]) -> None:
+    # DISK's instance norm raised "Expected more than 1 spatial element" on images of at most 16 x 16 pixels.
+    tiny = np.random.default_rng(1).integers(0, 256, shape, dtype=np.uint8)
+    disk = matchers.get_matcher("disk_lightglue", disk_weights=checkpoints["disk"],
+                                lightglue_weights=checkpoints["lightglue"], device="cpu")
+    assert len(disk.extract(tiny)) == 0 and len(disk.match(tiny, _images()[1])) == 0
+    loftr = matchers.get_matcher("loftr", weights=checkpoints["loftr"], device="cpu")
+    result = loftr.match(tiny, tiny)  # upscaled to LoFTR's 8-pixel stride: runs, in-frame coordinates
+    height, width = shape[:2]
+    assert np.all((result.keypoints0 >= -0.5) & (result.keypoints0 <= [width - 0.5, height - 0.5]))
 
 
 def test_disk_lightglue_reports_each_missing_file(checkpoints: dict[str, Path], tmp_path: Path,

@@ -53,7 +53,7 @@ def test_reasons_name_the_broken_part_of_a_checkout(clean_env: pytest.MonkeyPatc
 def test_config_validation(clean_env: pytest.MonkeyPatch) -> None:
     for bad, message in ((dict(image_size=500), "multiple of 16"), (dict(subsample=0), "subsample"),
                          (dict(repo_path=3), "repo_path must be a path"), (dict(max_matches=-1), "max_matches"),
-                         (dict(weights="x"), "unknown config key")):
+                         (dict(weights="x"), "unknown config key"), (dict(resize_max=640), "set image_size")):
         with pytest.raises(MatcherError, match=message):
             MASt3RMatcher(**bad)
 

@@ -124,6 +124,17 @@ def test_textureless_images_give_zero_matches_not_errors() -> None:
         assert len(result) == 0 and result.keypoints0.shape == (0, 2)
 
 
+@pytest.mark.parametrize("shape", [(1, 1), (1, 100), (100, 1), (3, 3, 3)])
+def test_tiny_images_give_zero_matches_not_crashes(shape: tuple[int, ...]) -> None:
+    # ORB raised cv2.error on 1-pixel-high images and AKAZE corrupted the heap (the interpreter aborted) on 1 x N.
+    image = np.random.default_rng(0).integers(0, 256, shape, dtype=np.uint8)
+    big = texture(120, 160)
+    for name in ("sift", "rootsift", "orb", "akaze"):
+        matcher = matchers.get_matcher(name)
+        assert len(matcher.match(image, image)) == 0
+        assert len(matcher.match(image, big)) == 0 and len(matcher.match(big, image)) == 0
+
+
 def test_match_features_rejects_mismatched_inputs(warped_pair: tuple[np.ndarray, np.ndarray]) -> None:
     sift, orb = matchers.get_matcher("sift"), matchers.get_matcher("orb")
     f_sift, f_orb = sift.extract(warped_pair[0]), orb.extract(warped_pair[0])

@@ -348,6 +348,30 @@ def test_shape_and_type_errors_raise() -> None:
         triangulate(k, k, CAM0, Pose.identity(), CAM0, Pose.identity(), max_reprojection_error_px=0.0)
 
 
+@pytest.mark.parametrize("option, value", [
+    ("max_error_px", "2"), ("max_error_px", None), ("confidence", None), ("confidence", 1.0), ("seed", "a"),
+    ("seed", 1.5), ("max_iterations", "x"), ("max_iterations", 0), ("min_inliers", "x"), ("min_inliers", -3),
+    ("refine", "no"), ("min_parallax_deg", -1.0),
+])
+def test_bad_option_values_raise_naming_the_option(option: str, value: object) -> None:
+    # Wrong types used to escape as bare TypeError/ValueError from numpy (or, for min_inliers=-3 and refine="no",
+    # to pass silently into the solver).
+    k = make_scene(0).kpts0
+    with pytest.raises(SolverInputError, match=f"option {option} must"):
+        estimate_relative_pose(k, k, CAM0, CAM0, **{option: value})
+    if option != "min_parallax_deg":
+        with pytest.raises(SolverInputError, match=f"option {option} must"):
+            estimate_absolute_pose(k, np.ones((len(k), 3)), CAM0, **{option: value})
+
+
+@pytest.mark.parametrize("kwargs", [dict(max_reprojection_error_px="4"), dict(min_triangulation_angle_deg=None),
+                                    dict(min_depth="0"), dict(refine_iterations=1.5)])
+def test_bad_triangulation_filters_raise_naming_the_filter(kwargs: dict) -> None:
+    k = np.zeros((10, 2))
+    with pytest.raises(SolverInputError, match=next(iter(kwargs))):
+        triangulate(k, k, CAM0, Pose.identity(), CAM0, Pose.from_center(np.eye(3), [1.0, 0, 0]), **kwargs)
+
+
 def test_results_are_values_with_one_shape() -> None:
     s = make_scene(9)
     rel = estimate_relative_pose(s.kpts0, s.kpts1, CAM0, CAM1)
