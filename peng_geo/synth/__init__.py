@@ -1,0 +1,13 @@
+"""The synthetic city: layout on any city graph, procedural textures, a CPU renderer with exact occlusion,
+query images with realistic appearance change, noisy reference metadata, and a resumable on-disk data set.
+
+    from peng_geo.synth import generate_city, load_synth_city
+    generate_city("runs/tiny", preset="tiny", seed=0)
+    city = load_synth_city("runs/tiny")
+"""
+from peng_geo.synth.dataset import (PRESETS, NodeTruth, QueryTruth, SynthCity, generate_city, load_synth_city,
+                                    make_plan)
+from peng_geo.synth.queries import DIFFICULTIES, Difficulty
+
+__all__ = ["DIFFICULTIES", "Difficulty", "NodeTruth", "PRESETS", "QueryTruth", "SynthCity", "generate_city",
+           "load_synth_city", "make_plan"]

@@ -1,0 +1,421 @@
+"""The synthetic city on disk: generation (resumable, parallel) and loading.
+
+Folder layout::
+
+    OUT/synth.json          the generation config (preset, seed, difficulty, FOV, sizes); a rerun must match it
+    OUT/graph.json          the city graph as a user receives it: node positions and yaws carry the reference
+                            metadata errors of the difficulty (exact for easy); street/satellite image paths
+    OUT/manifest.json       exact ground truth of every image (see below); written last: its presence means done
+    OUT/panoramas/<id>.jpg  equirectangular street panoramas at every node (StreetLearn yaw convention)
+    OUT/satellite/<id>.jpg  north-up orthographic tiles, 0.2 m/px, 250 px = 50 m, centred on the *stored* position
+    OUT/queries/<qid>.jpg   perspective query images
+
+Manifest: for every node its true lat/lon, yaw, camera pose in the local frame (``R``, ``t`` world-to-camera with
+``camera_rotation(yaw)``; ``xyz`` the centre, z = camera height), the stored (noisy) metadata and the satellite tile's
+centre; for every query its lat/lon, yaw, pose, intrinsics, edge index, metres along the edge from its u end and the
+lateral offset, plus the appearance change drawn for it.
+
+Every file is written atomically (temp file + rename), so a crash never leaves a corrupt image and a rerun skips the
+images that exist. Images are deterministic functions of (config, image id): any worker count gives identical bytes.
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from peng_geo.errors import SynthError
+from peng_geo.graph.model import CityGraph
+from peng_geo.imagery import camera_rotation, load_image, save_image
+from peng_geo.synth.city import CityModel, TextureOptions, build_city
+from peng_geo.synth.layout import CAMERA_HEIGHT_M, build_layout
+from peng_geo.synth.noise import metadata_errors
+from peng_geo.synth.queries import (Difficulty, QueryPlacement, appearance_params, degrade, difficulty,
+                                    place_queries, query_vehicles)
+from peng_geo.synth.render import render_panorama, render_perspective, render_satellite
+from solvers import Camera, Pose
+
+FORMAT = "peng-geo-synth/1"
+SAT_SIZE_PX, SAT_M_PER_PX = 250, 0.2
+PANO_JPEG_QUALITY, SAT_JPEG_QUALITY = 90, 92
+EXCLUDE_VEHICLES_M = 3.5       # no car may stand where a query camera is
+
+
+# ---------------------------------------------------------------------------------------------------- presets
+@dataclass(frozen=True)
+class Preset:
+    """A named city: how to build its graph, how many queries, image sizes, texture options."""
+
+    name: str
+    graph: Callable[[Path | None], CityGraph]
+    n_queries: int
+    pano_size: tuple[int, int] = (1664, 832)
+    query_size: tuple[int, int] = (640, 480)
+    textures: TextureOptions = field(default_factory=TextureOptions)
+    description: str = ""
+
+
+def _grid(bx: int, by: int, size: tuple[float, float]):
+    def build(_root: Path | None) -> CityGraph:
+        from peng_geo.graph import build_grid_graph
+        return build_grid_graph(bx, by, size, rotation_deg=29.0, secondary_spacing_m=10.0)
+    return build
+
+
+# Midtown Manhattan around Times Square: a 1.2 km x 1.2 km box of the Touchdown graph.
+MANHATTAN_BBOX = (40.7525, -73.9935, 40.7633, -73.9793)   # lat_min, lon_min, lat_max, lon_max
+
+
+def _manhattan(root: Path | None) -> CityGraph:
+    from peng_geo.graph import build_from_panos
+    folder = (root or _default_data_root()) / "manhattan-touchdown"
+    if not (folder / "nodes.txt").is_file():
+        raise SynthError(f"the manhattan preset needs the Touchdown graph at {folder} (nodes.txt, links.txt); pass "
+                         "--data-root pointing at the folder that holds manhattan-touchdown/")
+    return crop_graph(build_from_panos(folder), MANHATTAN_BBOX)
+
+
+def _default_data_root() -> Path:
+    env = os.environ.get("PENG_GEO_DATA")
+    return Path(env) if env else Path(__file__).resolve().parents[2].parent / "shared" / "data"
+
+
+def crop_graph(graph: CityGraph, bbox: tuple[float, float, float, float]) -> CityGraph:
+    """The edges of ``graph`` lying wholly inside ``bbox`` (lat_min, lon_min, lat_max, lon_max) as a new graph."""
+    inside = (graph.lat >= bbox[0]) & (graph.lat <= bbox[2]) & (graph.lon >= bbox[1]) & (graph.lon <= bbox[3])
+    chains = [[e.u, *e.secondary, e.v] for e in graph.edges
+              if e.u != e.v and inside[[e.u, *e.secondary, e.v]].all()]
+    if not chains:
+        raise SynthError(f"no edge of the graph lies inside the box {bbox}")
+    used = sorted({i for c in chains for i in c})
+    new = {old: k for k, old in enumerate(used)}
+    return CityGraph.from_chains(node_ids=[graph.node_ids[i] for i in used], lat=graph.lat[used],
+                                 lon=graph.lon[used], chains=[[new[i] for i in c] for c in chains],
+                                 yaw_deg=graph.yaw_deg[used],
+                                 metadata={**graph.metadata, "crop_bbox": list(bbox)})
+
+
+PRESETS = {
+    "tiny": Preset("tiny", _grid(2, 2, (70.0, 50.0)), 12, pano_size=(1024, 512),
+                   description="2 x 2 blocks (70 m x 50 m), 69 nodes, 12 queries, 1024x512 panoramas: for tests"),
+    "demo": Preset("demo", _grid(5, 4, (120.0, 80.0)), 200,
+                   description="5 x 4 blocks (120 m x 80 m), 4.9 km of streets, 473 nodes, 200 queries"),
+    "manhattan": Preset("manhattan", _manhattan, 500, textures=TextureOptions(ground_density=5.0),
+                        description="a 1.2 km box of the real Touchdown graph around Times Square"),
+}
+
+
+# ---------------------------------------------------------------------------------------------------- plan
+@dataclass
+class Plan:
+    """Everything needed to write the data set, computed without rendering (cheap, deterministic)."""
+
+    config: dict
+    graph: CityGraph                 # ground truth
+    stored: CityGraph                # what graph.json holds
+    spec: Difficulty
+    preset: Preset
+    queries: list[QueryPlacement]
+    appearance: list[dict]
+    query_camera: Camera
+    errors_xy: np.ndarray
+    errors_yaw: np.ndarray
+
+    def tasks(self) -> list[tuple[str, int]]:
+        n = self.graph.num_nodes
+        return [("pano", i) for i in range(n)] + [("sat", i) for i in range(n)] + \
+            [("query", k) for k in range(len(self.queries))]
+
+    def path(self, out: Path, kind: str, i: int) -> Path:
+        if kind == "pano":
+            return out / self.stored.street_images[i]
+        if kind == "sat":
+            return out / self.stored.satellite_images[i]
+        return out / "queries" / f"{self.queries[i].id}.jpg"
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+
+
+def make_plan(preset_name: str, seed: int, difficulty_name: str = "realistic", fov_deg: float = 90.0,
+              data_root: Path | None = None, n_queries: int | None = None) -> Plan:
+    """Graph, noisy metadata, query placements and appearance for a preset; no rendering."""
+    if preset_name not in PRESETS:
+        raise SynthError(f"unknown preset {preset_name!r}; choose one of {sorted(PRESETS)}")
+    if not 10.0 <= float(fov_deg) <= 150.0:
+        raise SynthError(f"query FOV must lie in [10, 150] degrees, got {fov_deg}")
+    preset, spec = PRESETS[preset_name], difficulty(difficulty_name)
+    graph = preset.graph(data_root)
+    layout = build_layout(graph, seed)
+    n_q = preset.n_queries if n_queries is None else int(n_queries)
+    queries = place_queries(graph, layout, n_q, spec, seed)
+    appearance = [appearance_params(spec, np.random.default_rng(np.random.SeedSequence([int(seed), 41, k])))
+                  for k in range(n_q)]
+    dxy, dyaw = metadata_errors(graph, spec.gnss_sigma_m, spec.gnss_corr_m, spec.yaw_sigma_deg, seed)
+    lat_s, lon_s = graph.frame.to_latlon(graph.xy + dxy)
+    ids = [_safe(i) for i in graph.node_ids]
+    stored = graph.replace_nodes(lat=lat_s, lon=lon_s, yaw_deg=(graph.yaw_deg + dyaw) % 360,
+                                 street_images=[f"panoramas/{i}.jpg" for i in ids],
+                                 satellite_images=[f"satellite/{i}.jpg" for i in ids])
+    stored.metadata.update({"synthetic": {"preset": preset_name, "seed": int(seed), "difficulty": difficulty_name}})
+    config = {"format": FORMAT, "preset": preset_name, "seed": int(seed), "difficulty": difficulty_name,
+              "fov_deg": float(fov_deg), "n_queries": n_q, "pano_size": list(preset.pano_size),
+              "query_size": list(preset.query_size), "camera_height_m": CAMERA_HEIGHT_M,
+              "satellite": {"size_px": SAT_SIZE_PX, "m_per_px": SAT_M_PER_PX}}
+    return Plan(config=config, graph=graph, stored=stored, spec=spec, preset=preset, queries=queries,
+                appearance=appearance, query_camera=Camera.from_fov(fov_deg, *preset.query_size),
+                errors_xy=dxy, errors_yaw=dyaw)
+
+
+def build_city_for(plan: Plan) -> CityModel:
+    """The renderable city of a plan (vehicles moved for query time, a new sky when the difficulty says so)."""
+    return build_city(plan.graph, plan.config["seed"], query_vehicles_fn=query_vehicles(plan.spec),
+                      texture_options=plan.preset.textures,
+                      query_sky_seed=1 if plan.spec.sky_change else None,
+                      query_sun_shift_deg=plan.spec.sun_shift_deg)
+
+
+# ---------------------------------------------------------------------------------------------------- rendering
+def render_task(plan: Plan, city: CityModel, kind: str, i: int) -> tuple[np.ndarray, int]:
+    """Render one image of the plan -> (RGB uint8, JPEG quality)."""
+    if kind == "pano":
+        w, h = plan.preset.pano_size
+        return render_panorama(city.scene_ref, plan.graph.xy[i], float(plan.graph.yaw_deg[i]), w, h).image, \
+            PANO_JPEG_QUALITY
+    if kind == "sat":
+        return render_satellite(city.ortho, plan.stored.xy[i], SAT_SIZE_PX, SAT_M_PER_PX), SAT_JPEG_QUALITY
+    q = plan.queries[i]
+    img = render_perspective(city.scene_query, plan.query_camera, q.xy, q.yaw_deg,
+                             exclude_vehicles_within_m=EXCLUDE_VEHICLES_M).image
+    rng = np.random.default_rng(np.random.SeedSequence([plan.config["seed"], 42, i]))
+    return degrade(img, plan.appearance[i], rng), plan.appearance[i]["jpeg_quality"]
+
+
+_WORKER: dict = {}
+
+
+def _init_worker() -> None:
+    cv2.setNumThreads(1)       # one process per core; OpenCV's own threads would oversubscribe
+
+
+def _run_task(task: tuple[str, int]) -> tuple[str, float]:
+    plan, city, out = _WORKER["plan"], _WORKER["city"], _WORKER["out"]
+    kind, i = task
+    t0 = time.perf_counter()
+    img, quality = render_task(plan, city, kind, i)
+    save_image(plan.path(out, kind, i), img, jpeg_quality=quality)
+    return kind, time.perf_counter() - t0
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(obj, fh, indent=1)
+    os.replace(tmp, path)
+
+
+def generate_city(out: str | Path, preset: str = "tiny", seed: int = 0, difficulty_name: str = "realistic",
+                  fov_deg: float = 90.0, workers: int = 1, data_root: Path | None = None, progress: bool = True,
+                  n_queries: int | None = None) -> dict:
+    """Write (or finish writing) a synthetic city into ``out``; returns a summary with timings.
+
+    A rerun with the same arguments skips images already written; different arguments on a folder holding another
+    city raise ``SynthError``.
+    """
+    out = Path(out)
+    plan = make_plan(preset, seed, difficulty_name, fov_deg, data_root, n_queries)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "synth.json"
+    if cfg_path.exists():
+        old = json.loads(cfg_path.read_text(encoding="utf-8"))
+        if old != plan.config:
+            diff = sorted(k for k in set(old) | set(plan.config) if old.get(k) != plan.config.get(k))
+            raise SynthError(f"{out} already holds a synthetic city generated with other settings ({', '.join(diff)} "
+                             "differ); use another --out folder or delete this one")
+    else:
+        _write_json(cfg_path, plan.config)
+    pending = [t for t in plan.tasks() if not plan.path(out, *t).exists()]
+    summary = {"out": str(out), "images": len(plan.tasks()), "skipped": len(plan.tasks()) - len(pending)}
+    t0 = time.perf_counter()
+    seconds: dict[str, list[float]] = {"pano": [], "sat": [], "query": []}
+    if pending:
+        city = build_city_for(plan)
+        summary["build_s"] = time.perf_counter() - t0
+        summary["build"] = city.timings
+        _WORKER.update(plan=plan, city=city, out=out)
+        try:
+            for kind, s in _iterate(pending, workers, progress):
+                seconds[kind].append(s)
+        finally:
+            _WORKER.clear()
+    summary["render_s"] = time.perf_counter() - t0 - summary.get("build_s", 0.0)
+    summary["mean_s"] = {k: float(np.mean(v)) for k, v in seconds.items() if v}
+    save_graph_atomic(plan.stored, out / "graph.json")
+    _write_json(out / "manifest.json", manifest(plan))
+    summary["total_s"] = time.perf_counter() - t0
+    return summary
+
+
+def _iterate(tasks: list[tuple[str, int]], workers: int, progress: bool):
+    from tqdm import tqdm
+    bar = tqdm(total=len(tasks), desc="synth", unit="img", disable=not progress)
+    try:
+        if workers <= 1:
+            for t in tasks:
+                yield _run_task(t)
+                bar.update()
+        else:
+            ctx = mp.get_context("fork")     # children share the city (hundreds of MB of textures) copy-on-write
+            # OpenCV's thread pool does not survive fork (children wait forever on the parent's workers): run
+            # OpenCV single-threaded while children exist.
+            threads = cv2.getNumThreads()
+            cv2.setNumThreads(1)
+            try:
+                with ctx.Pool(workers, initializer=_init_worker) as pool:
+                    for r in pool.imap_unordered(_run_task, tasks, chunksize=2):
+                        yield r
+                        bar.update()
+            finally:
+                cv2.setNumThreads(threads)
+    finally:
+        bar.close()
+
+
+def save_graph_atomic(graph: CityGraph, path: Path) -> None:
+    from peng_geo.graph.io import save_graph
+    save_graph(graph, path)
+
+
+# ---------------------------------------------------------------------------------------------------- manifest
+def _pose_dict(yaw_deg: float, xy: np.ndarray) -> dict:
+    C = np.array([xy[0], xy[1], CAMERA_HEIGHT_M])
+    pose = Pose.from_center(camera_rotation(yaw_deg), C)
+    return {"xyz": C.tolist(), "R": pose.R.tolist(), "t": pose.t.tolist()}
+
+
+def manifest(plan: Plan) -> dict:
+    """The ground truth of every image (JSON-ready)."""
+    g, s = plan.graph, plan.stored
+    nodes = []
+    for i in range(g.num_nodes):
+        nodes.append({"id": g.node_ids[i], "index": i, "kind": "primary" if g.is_primary[i] else "secondary",
+                      "panorama": s.street_images[i], "satellite": s.satellite_images[i],
+                      "lat": float(g.lat[i]), "lon": float(g.lon[i]), "yaw_deg": float(g.yaw_deg[i]),
+                      **_pose_dict(float(g.yaw_deg[i]), g.xy[i]),
+                      "stored": {"lat": float(s.lat[i]), "lon": float(s.lon[i]), "yaw_deg": float(s.yaw_deg[i])},
+                      "error": {"east_m": float(plan.errors_xy[i, 0]), "north_m": float(plan.errors_xy[i, 1]),
+                                "yaw_deg": float(plan.errors_yaw[i])},
+                      "satellite_centre_xy": s.xy[i].tolist()})
+    queries = []
+    for q, app in zip(plan.queries, plan.appearance):
+        lat, lon = g.frame.to_latlon(q.xy)
+        queries.append({"id": q.id, "image": f"queries/{q.id}.jpg", "lat": float(lat), "lon": float(lon),
+                        "yaw_deg": q.yaw_deg, **_pose_dict(q.yaw_deg, q.xy), "camera": plan.query_camera.to_dict(),
+                        "edge": q.edge, "along_m": q.along_m, "lateral_m": q.lateral_m, "forward": q.forward,
+                        "appearance": app})
+    return {**plan.config, "frame": g.frame.to_dict(), "difficulty_spec": plan.spec.to_dict(),
+            "panorama": {"width": plan.preset.pano_size[0], "height": plan.preset.pano_size[1],
+                         "convention": "StreetLearn: centre column faces yaw_deg, columns clockwise"},
+            "nodes": nodes, "queries": queries}
+
+
+# ---------------------------------------------------------------------------------------------------- loading
+@dataclass(frozen=True)
+class NodeTruth:
+    """A reference node's exact ground truth. ``pose`` world-to-camera in the local frame (centre at the camera
+    height), ``stored_*`` the metadata graph.json gives, ``satellite_centre_xy`` (2,) where its tile is centred."""
+
+    id: str
+    index: int
+    kind: str
+    lat: float
+    lon: float
+    yaw_deg: float
+    pose: Pose
+    panorama: Path
+    satellite: Path
+    stored_lat: float
+    stored_lon: float
+    stored_yaw_deg: float
+    satellite_centre_xy: np.ndarray
+
+
+@dataclass(frozen=True)
+class QueryTruth:
+    """A query image and its exact ground truth: pose (local frame), intrinsics, the edge and metres along it."""
+
+    id: str
+    image: Path
+    lat: float
+    lon: float
+    yaw_deg: float
+    pose: Pose
+    camera: Camera
+    edge: int
+    along_m: float
+    lateral_m: float
+    forward: bool
+    appearance: dict
+
+
+@dataclass
+class SynthCity:
+    """A loaded synthetic city: the graph as a user receives it, ground truth for every node and query."""
+
+    root: Path
+    config: dict
+    graph: CityGraph
+    nodes: list[NodeTruth]
+    queries: list[QueryTruth]
+
+    def true_graph(self) -> CityGraph:
+        """The graph with exact node positions and yaws."""
+        return self.graph.replace_nodes(lat=np.array([n.lat for n in self.nodes]),
+                                        lon=np.array([n.lon for n in self.nodes]),
+                                        yaw_deg=np.array([n.yaw_deg for n in self.nodes]))
+
+    def panorama(self, index: int) -> np.ndarray:
+        return load_image(self.nodes[index].panorama)
+
+    def satellite(self, index: int) -> np.ndarray:
+        return load_image(self.nodes[index].satellite)
+
+    def query_image(self, k: int) -> np.ndarray:
+        return load_image(self.queries[k].image)
+
+
+def load_synth_city(root: str | Path) -> SynthCity:
+    """Load a generated city folder; raises ``SynthError`` when it is incomplete or not a synthetic city."""
+    from peng_geo.graph.io import load_graph
+    root = Path(root)
+    man_path = root / "manifest.json"
+    if not man_path.is_file():
+        raise SynthError(f"{root}: no manifest.json; the folder is not a synthetic city or its generation did not "
+                         "finish (rerun the same `peng-geo synth` command to complete it)")
+    man = json.loads(man_path.read_text(encoding="utf-8"))
+    if man.get("format") != FORMAT:
+        raise SynthError(f"{man_path}: format {man.get('format')!r}, expected {FORMAT!r}")
+    graph = load_graph(root / "graph.json")
+    nodes = [NodeTruth(id=n["id"], index=n["index"], kind=n["kind"], lat=n["lat"], lon=n["lon"],
+                       yaw_deg=n["yaw_deg"], pose=Pose(np.array(n["R"]), np.array(n["t"])),
+                       panorama=root / n["panorama"], satellite=root / n["satellite"],
+                       stored_lat=n["stored"]["lat"], stored_lon=n["stored"]["lon"],
+                       stored_yaw_deg=n["stored"]["yaw_deg"],
+                       satellite_centre_xy=np.array(n["satellite_centre_xy"])) for n in man["nodes"]]
+    queries = [QueryTruth(id=q["id"], image=root / q["image"], lat=q["lat"], lon=q["lon"], yaw_deg=q["yaw_deg"],
+                          pose=Pose(np.array(q["R"]), np.array(q["t"])), camera=Camera.from_dict(q["camera"]),
+                          edge=q["edge"], along_m=q["along_m"], lateral_m=q["lateral_m"], forward=q["forward"],
+                          appearance=q["appearance"]) for q in man["queries"]]
+    if len(nodes) != graph.num_nodes:
+        raise SynthError(f"{root}: manifest has {len(nodes)} nodes but graph.json {graph.num_nodes}")
+    return SynthCity(root=root, config={k: man[k] for k in man if k not in ("nodes", "queries")}, graph=graph,
+                     nodes=nodes, queries=queries)
