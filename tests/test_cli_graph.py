@@ -47,3 +47,22 @@ def test_graph_build_osm_cli(tmp_path, data_root):
     run_cli("graph", "build", "--from", "osm", osm, "--out", out)
     stats = json.loads(run_cli("graph", "stats", out, "--json").stdout)
     assert stats["n_primary"] > 0 and 8.5 < stats["median_secondary_spacing_m"] < 11.5
+
+
+def test_graph_build_images_cli_missing_gps(tmp_path):
+    from datetime import datetime, timedelta
+
+    from test_graph_builders import ORIGIN, direct, write_geotagged
+
+    t0 = datetime(2026, 5, 1, 12, 0, 0)
+    for k in range(6):
+        write_geotagged(tmp_path / "drive" / f"{k:02d}.jpg", direct(ORIGIN, 0.0, 10.0 * k), t0 + timedelta(seconds=k),
+                        heading=0.0)
+    write_geotagged(tmp_path / "drive" / "nogps.jpg", None, t0 + timedelta(seconds=10))
+    out = tmp_path / "drive.json"
+    failed = run_cli("graph", "build", "--from", "images", tmp_path / "drive", "--out", out, check=False)
+    assert failed.returncode == 2 and "nogps.jpg" in failed.stderr and not out.exists()
+    run_cli("graph", "build", "--from", "images", tmp_path / "drive", "--out", out, "--skip-missing-gps")
+    stats = json.loads(run_cli("graph", "stats", out, "--json").stdout)
+    assert stats["n_primary"] == 2 and stats["n_secondary"] == 4            # one straight drive: two dead ends
+    assert stats["median_secondary_spacing_m"] == pytest.approx(10.0, abs=0.01)

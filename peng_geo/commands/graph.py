@@ -25,6 +25,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     build.add_argument("--drop-dangling", action="store_true",
                        help="panos: drop links naming unknown panos instead of failing")
     build.add_argument("--include-service", action="store_true", help="osm: also keep highway=service roads")
+    build.add_argument("--bbox", type=float, nargs=4, metavar=("MIN_LAT", "MIN_LON", "MAX_LAT", "MAX_LON"),
+                       help="osm: keep only road segments inside this box")
+    build.add_argument("--skip-missing-gps", action="store_true",
+                       help="images: skip (and count) images without EXIF GPS instead of failing")
+    build.add_argument("--max-gap-s", type=float, default=60.0,
+                       help="images: a longer pause between captures starts a new sequence")
+    build.add_argument("--junction-radius", type=float, default=12.0,
+                       help="images: link images of different sequences closer than this (metres)")
+    build.add_argument("--declination", type=float, default=0.0,
+                       help="images: magnetic declination (degrees east) added to magnetic compass headings")
     build.set_defaults(func=_build)
 
     stats = sub.add_parser("stats", help="print a graph's counts, spacings and area")
@@ -64,12 +74,14 @@ def _build_osm(path: Path, args: argparse.Namespace):
     from peng_geo.graph.osm import DRIVABLE, build_from_osm
     types = DRIVABLE | {"service"} if args.include_service else DRIVABLE
     return build_from_osm(path, secondary_spacing_m=args.spacing, highway_types=types,
-                          min_component_size=_min_size(args, 2))
+                          min_component_size=_min_size(args, 2), bbox=tuple(args.bbox) if args.bbox else None)
 
 
 def _build_images(path: Path, args: argparse.Namespace):
     from peng_geo.graph.images import build_from_images
-    return build_from_images(path, min_component_size=_min_size(args, 1))
+    return build_from_images(path, min_component_size=_min_size(args, 1), max_gap_s=args.max_gap_s,
+                             junction_radius_m=args.junction_radius, magnetic_declination_deg=args.declination,
+                             on_missing_gps="skip" if args.skip_missing_gps else "error")
 
 
 def _stats(args: argparse.Namespace) -> int:
