@@ -66,3 +66,20 @@ def test_graph_build_images_cli_missing_gps(tmp_path):
     stats = json.loads(run_cli("graph", "stats", out, "--json").stdout)
     assert stats["n_primary"] == 2 and stats["n_secondary"] == 4            # one straight drive: two dead ends
     assert stats["median_secondary_spacing_m"] == pytest.approx(10.0, abs=0.01)
+
+
+def test_graph_plot_draws_primary_and_secondary_nodes(tmp_path):
+    import cv2
+    import numpy as np
+
+    folder = write_panos(tmp_path / "panos")
+    graph = tmp_path / "graph.json"
+    run_cli("graph", "build", "--from", "panos", folder, "--out", graph, "--min-component-size", "3")
+    png = tmp_path / "graph.png"
+    run_cli("graph", "plot", graph, "--out", png)
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[0] > 300 and img.shape[1] > 300
+    b, g, r = (img[..., k].astype(int) for k in range(3))
+    orange = (r > 200) & (g > 90) & (g < 160) & (b < 60)          # matplotlib tab:orange (255, 127, 14)
+    blue = (b > 150) & (r < 60) & (g > 90) & (g < 140)            # tab:blue (31, 119, 180)
+    assert orange.sum() > 20 and blue.sum() > 20

@@ -42,6 +42,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     stats.add_argument("--json", action="store_true", help="print one flat JSON object")
     stats.set_defaults(func=_stats)
 
+    plot = sub.add_parser("plot", help="draw a graph: roads, primary (orange) and secondary (blue) nodes")
+    plot.add_argument("graph", type=Path)
+    plot.add_argument("--out", type=Path, required=True, help="image to write (.png, .jpg, .pdf, .svg)")
+    plot.add_argument("--bbox", type=float, nargs=4, metavar=("MIN_X", "MIN_Y", "MAX_X", "MAX_Y"),
+                      help="zoom to this box of the graph's local frame (metres east, north)")
+    plot.set_defaults(func=_plot)
+
 
 def _build(args: argparse.Namespace) -> int:
     kind, path = args.source
@@ -93,4 +100,12 @@ def _stats(args: argparse.Namespace) -> int:
     for key, value in stats.items():
         shown = "-" if value is None else (f"{value:.2f}" if isinstance(value, float) else str(value))
         print(f"{key:<{width}}  {shown}")
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from peng_geo.plots import plot_graph
+
+    out = plot_graph(load_graph(args.graph), args.out, bbox=tuple(args.bbox) if args.bbox else None)
+    print(f"wrote {out}")
     return 0
