@@ -37,6 +37,7 @@ def test_tiny_city_on_disk_is_complete_and_loads(tiny_dir):
 def test_queries_lie_between_reference_nodes_with_consistent_ground_truth(tiny_dir):
     city = load_synth_city(tiny_dir)
     true_graph = city.true_graph()
+    spec = city.config["difficulty_spec"]
     for q in city.queries:
         xy = true_graph.frame.to_xy(q.lat, q.lon)
         assert np.allclose(q.pose.center[:2], xy, atol=1e-6) and np.isclose(q.pose.center[2], 2.5)
@@ -49,6 +50,10 @@ def test_queries_lie_between_reference_nodes_with_consistent_ground_truth(tiny_d
         centre = true_graph.frame.to_xy(lat, lon)
         assert np.isclose(np.linalg.norm(xy - centre), abs(q.lateral_m), atol=1e-3)
         assert np.allclose(q.pose.R, camera_rotation(q.yaw_deg), atol=1e-9)
+        # Not at any reference node of any edge either, and facing along the road (u -> v when forward).
+        assert np.min(np.linalg.norm(true_graph.xy - xy, axis=1)) >= 1.5 - 1e-9
+        road = true_graph.edge_direction_deg(q.edge, q.along_m) + (0.0 if q.forward else 180.0)
+        assert abs((q.yaw_deg - road + 180) % 360 - 180) <= spec["yaw_jitter_deg"] + 1e-9
 
 
 def test_realistic_metadata_is_noisy_and_truth_is_exact(tiny_dir):
@@ -59,8 +64,23 @@ def test_realistic_metadata_is_noisy_and_truth_is_exact(tiny_dir):
     assert np.allclose(truth, np.stack([exact.lat, exact.lon], 1), atol=1e-12)
     err = city.graph.xy - exact.xy
     assert 0.5 < np.std(err) < 3.0, "realistic references carry ~1.5 m GNSS-like error"
+    recorded = np.array([[n.stored_lat, n.stored_lon] for n in city.nodes])
+    assert np.allclose(recorded, np.stack([city.graph.lat, city.graph.lon], 1), atol=1e-12)
     yaw_err = (city.graph.yaw_deg - exact.yaw_deg + 180) % 360 - 180
     assert 0.5 < np.std(yaw_err) < 5.0
+
+
+def test_gnss_errors_are_correlated_along_a_drive():
+    """Consecutive references of one edge (10 m apart, 60 m correlation length) share most of their error: the
+    step between neighbours is far smaller than independent errors would give (sqrt(2) sigma)."""
+    from peng_geo.synth.dataset import PRESETS
+    from peng_geo.synth.noise import metadata_errors
+    graph = PRESETS["demo"].graph(None)
+    dxy, dyaw = metadata_errors(graph, 1.5, 60.0, 2.0, seed=0)
+    steps = np.concatenate([np.diff(dxy[list(e.secondary)], axis=0) for e in graph.edges])
+    sec = np.concatenate([list(e.secondary) for e in graph.edges])
+    assert 1.2 < np.std(dxy[sec]) < 1.8 and 1.6 < np.std(dyaw) < 2.4
+    assert np.std(steps) < 0.75 * np.std(dxy[sec]), "neighbouring GNSS fixes must share most of their error"
 
 
 def test_easy_metadata_is_exact():
@@ -79,8 +99,9 @@ def test_rerun_resumes_and_same_seed_gives_identical_bytes(tiny_dir, tmp_path):
     shutil.copytree(tiny_dir, work)
     victims = [work / "panoramas" / "E3S2.jpg", work / "satellite" / "J1_1.jpg", work / "queries" / "q00003.jpg"]
     originals = [v.read_bytes() for v in victims]
-    for v in victims:
-        v.unlink()
+    victims[0].unlink()
+    victims[1].write_bytes(originals[1][: len(originals[1]) // 2])          # cut short: must not be trusted
+    victims[2].write_bytes(b"")
     (work / "manifest.json").unlink()
     (work / "panoramas" / ".E3S2.jpg.tmp").write_bytes(b"half a file")     # a crash mid-write
     summary = generate_city(work, preset="tiny", seed=0, difficulty_name="realistic", workers=1, progress=False)
@@ -96,6 +117,91 @@ def test_rerun_with_other_settings_is_refused(tiny_dir, tmp_path):
     shutil.copytree(tiny_dir, work)
     with pytest.raises(SynthError, match="other settings"):
         generate_city(work, preset="tiny", seed=1, workers=1, progress=False)
+
+
+def test_an_interrupted_rerun_leaves_no_manifest_claiming_a_complete_city(tiny_dir, tmp_path, monkeypatch):
+    """A finished city loses an image; the rerun that would restore it crashes: the old manifest must be gone, so
+    the loader says the folder is incomplete instead of handing out a missing image."""
+    import shutil
+    from peng_geo.synth import dataset
+    work = tmp_path / "tiny"
+    shutil.copytree(tiny_dir, work)
+    (work / "queries" / "q00001.jpg").unlink()
+
+    def crash(plan):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(dataset, "build_city_for", crash)
+    with pytest.raises(KeyboardInterrupt):
+        generate_city(work, preset="tiny", seed=0, difficulty_name="realistic", workers=1, progress=False)
+    with pytest.raises(SynthError, match="did not finish"):
+        load_synth_city(work)
+
+
+def test_folders_not_made_for_this_city_are_refused(tiny_dir, tmp_path):
+    import shutil
+    bad_cfg = tmp_path / "bad_cfg"
+    bad_cfg.mkdir()
+    (bad_cfg / "synth.json").write_text("{\"format\": \"peng")
+    with pytest.raises(SynthError, match="not valid JSON"):
+        generate_city(bad_cfg, preset="tiny", seed=0, workers=1, progress=False)
+    foreign = tmp_path / "foreign"
+    (foreign / "panoramas").mkdir(parents=True)
+    with pytest.raises(SynthError, match="no synth.json"):
+        generate_city(foreign, preset="tiny", seed=0, workers=1, progress=False)
+    with pytest.raises(SynthError, match=">= 0"):
+        generate_city(tmp_path / "neg", preset="tiny", seed=0, n_queries=-1, progress=False)
+    assert not (tmp_path / "neg").exists()
+
+
+def test_a_corrupt_manifest_is_reported_not_trusted(tiny_dir, tmp_path):
+    import shutil
+    work = tmp_path / "tiny"
+    shutil.copytree(tiny_dir, work)
+    man = work / "manifest.json"
+    text = man.read_text()
+    man.write_text(text[: len(text) // 2])
+    with pytest.raises(SynthError, match="not valid JSON"):
+        load_synth_city(work)
+    doc = json.loads(text)
+    del doc["queries"][0]["along_m"]
+    man.write_text(json.dumps(doc))
+    with pytest.raises(SynthError, match="malformed entry"):
+        load_synth_city(work)
+
+
+def test_panoramas_on_disk_are_taken_at_the_true_pose_with_the_streetlearn_yaw(tiny_dir, tiny_model):
+    """A perspective crop of a panorama file (cut by ``peng_geo.imagery`` at the manifest's true yaw) matches a
+    direct render from the manifest's true pose, and clearly less one from the noisy stored pose of graph.json."""
+    from peng_geo.imagery import perspective_crop
+    city = load_synth_city(tiny_dir)
+    cam = Camera.from_fov(90.0, 320, 240)
+    worst = max(city.nodes, key=lambda n: np.hypot(*city.graph.xy[n.index] - n.pose.center[:2]))
+    assert np.hypot(*city.graph.xy[worst.index] - worst.pose.center[:2]) > 1.0
+    for look in (-90.0, 0.0, 90.0):
+        yaw = worst.yaw_deg + look
+        crop = perspective_crop(city.panorama(worst.index), worst.yaw_deg, 90.0, yaw, size=(320, 240)).image
+        diffs = []
+        for xy in (worst.pose.center[:2], city.graph.xy[worst.index]):
+            view = render_perspective(tiny_model.scene_ref, cam, xy, yaw).image
+            diffs.append(np.mean(np.abs(crop.astype(float) - view)))
+        assert diffs[0] < 6.0 and diffs[0] < 0.7 * diffs[1], (look, diffs)
+
+
+def test_sky_has_no_seam_where_the_azimuth_wraps():
+    from peng_geo.synth.textures import sky_texture
+    sky = sky_texture(np.random.default_rng(3), 150.0, 52.0, 0.6).astype(float)
+    step = np.abs(np.diff(sky, axis=1)).mean(axis=(0, 2))
+    wrap = np.abs(sky[:, 0] - sky[:, -1]).mean()
+    assert wrap < 3 * np.median(step) + 0.5, (wrap, np.median(step))
+
+
+def test_query_placement_on_a_too_dense_graph_fails_clearly():
+    from peng_geo.graph import build_grid_graph
+    from peng_geo.synth.layout import build_layout
+    from peng_geo.synth.queries import DIFFICULTIES, place_queries
+    graph = build_grid_graph(1, 1, (40.0, 40.0), secondary_spacing_m=2.5)
+    with pytest.raises(SynthError, match="placed only"):
+        place_queries(graph, build_layout(graph, 0), 5, DIFFICULTIES["easy"], 0)
 
 
 def test_different_seed_gives_a_different_city(tiny_plan, tiny_model):

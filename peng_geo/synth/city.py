@@ -71,8 +71,9 @@ def _building_walls(layout: CityLayout, atlas: TextureAtlas, opt: TextureOptions
     return walls_from_footprints(fps, heights, texs, _sun_shade(opt.sun_azimuth_deg, opt.sun_elevation_deg))
 
 
-def _vehicle_walls(layout: CityLayout, vehicles: list[Vehicle], atlas: TextureAtlas, opt: TextureOptions,
-                   first_id: int) -> tuple[Walls, np.ndarray]:
+def _vehicle_walls(layout: CityLayout, vehicles: list[Vehicle], atlas: TextureAtlas,
+                   opt: TextureOptions) -> tuple[Walls, np.ndarray]:
+    """Walls of ``vehicles`` (owner ids 0.. in list order, indexing the centres returned beside them)."""
     if not vehicles:
         empty = np.zeros((0, 2))
         return Walls(empty, empty, empty, np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.float32),
@@ -88,9 +89,8 @@ def _vehicle_walls(layout: CityLayout, vehicles: list[Vehicle], atlas: TextureAt
         heights.append(v.height_m)
         texs.append(ids)
         roofs.append(tuple(np.clip(np.asarray(v.colour) * 1.08 + 0.03, 0, 1)))
-    ids = list(range(first_id, first_id + len(vehicles)))
     walls = walls_from_footprints(fps, heights, texs, _sun_shade(opt.sun_azimuth_deg, opt.sun_elevation_deg),
-                                  ids, roofs)
+                                  list(range(len(vehicles))), roofs)
     return walls, np.array([fp.mean(axis=0) for fp in fps])
 
 
@@ -160,8 +160,8 @@ def build_city(graph: CityGraph, seed: int, query_vehicles_fn=None, layout_optio
     bwalls = _building_walls(layout, atlas, opt)
     timings["facades_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    ref_walls, ref_centres = _vehicle_walls(layout, layout.vehicles, atlas, opt, 0)
-    q_walls, q_centres = _vehicle_walls(layout, q_vehicles, atlas, opt, 0)
+    ref_walls, ref_centres = _vehicle_walls(layout, layout.vehicles, atlas, opt)
+    q_walls, q_centres = _vehicle_walls(layout, q_vehicles, atlas, opt)
     ground = ground_raster(layout, opt.ground_density, opt.sun_azimuth_deg, opt.sun_elevation_deg)
     ground_id = atlas.add(ground.image, ground.density)
     sky_ref = atlas.add(sky_texture(np.random.default_rng(np.random.SeedSequence([int(seed), 8])),

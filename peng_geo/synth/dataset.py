@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from peng_geo.errors import SynthError
+from peng_geo.graph.io import load_graph, save_graph
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import camera_rotation, load_image, save_image
 from peng_geo.synth.city import CityModel, TextureOptions, build_city
@@ -153,6 +154,8 @@ def make_plan(preset_name: str, seed: int, difficulty_name: str = "realistic", f
         raise SynthError(f"unknown preset {preset_name!r}; choose one of {sorted(PRESETS)}")
     if not 10.0 <= float(fov_deg) <= 150.0:
         raise SynthError(f"query FOV must lie in [10, 150] degrees, got {fov_deg}")
+    if n_queries is not None and int(n_queries) < 0:
+        raise SynthError(f"the number of queries must be >= 0, got {n_queries}")
     preset, spec = PRESETS[preset_name], difficulty(difficulty_name)
     graph = preset.graph(data_root)
     layout = build_layout(graph, seed)
@@ -223,31 +226,64 @@ def _write_json(path: Path, obj: dict) -> None:
     os.replace(tmp, path)
 
 
+def _claim_folder(out: Path, config: dict) -> None:
+    """Make ``out`` hold the city of ``config``: write its ``synth.json`` into a new or empty folder, accept a folder
+    whose ``synth.json`` matches, refuse (``SynthError``) one holding another city or unknown data set files."""
+    cfg_path = out / "synth.json"
+    if not cfg_path.exists():
+        if out.exists() and any((out / n).exists() for n in ("panoramas", "satellite", "queries", "manifest.json",
+                                                             "graph.json")):
+            raise SynthError(f"{out} holds data set files but no synth.json, so it cannot be told which city they "
+                             "belong to; use another --out folder or delete this one")
+        out.mkdir(parents=True, exist_ok=True)
+        _write_json(cfg_path, config)
+        return
+    try:
+        old = json.loads(cfg_path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise SynthError(f"{cfg_path} is not valid JSON ({exc}); peng-geo writes it atomically, so this folder was "
+                         "not made by `peng-geo synth`: use another --out folder or delete this one") from None
+    if old != config:
+        diff = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k)) if isinstance(old, dict) \
+            else ["all"]
+        raise SynthError(f"{out} already holds a synthetic city generated with other settings ({', '.join(diff)} "
+                         "differ); use another --out folder or delete this one")
+
+
+def _complete_jpeg(path: Path) -> bool:
+    """True when ``path`` is a whole JPEG: it starts with the SOI marker and ends with the EOI marker, as every file
+    OpenCV writes does. A file cut short (an earlier crash of a non-atomic writer, a full disk, a copy interrupted)
+    fails the test without decoding it."""
+    try:
+        size = path.stat().st_size
+        if size < 4:
+            return False
+        with open(path, "rb") as fh:
+            head = fh.read(2)
+            fh.seek(-2, os.SEEK_END)
+            return head == b"\xff\xd8" and fh.read(2) == b"\xff\xd9"
+    except OSError:
+        return False
+
+
 def generate_city(out: str | Path, preset: str = "tiny", seed: int = 0, difficulty_name: str = "realistic",
                   fov_deg: float = 90.0, workers: int = 1, data_root: Path | None = None, progress: bool = True,
                   n_queries: int | None = None) -> dict:
     """Write (or finish writing) a synthetic city into ``out``; returns a summary with timings.
 
-    A rerun with the same arguments skips images already written; different arguments on a folder holding another
-    city raise ``SynthError``.
+    A rerun with the same arguments renders only the images that are missing or not whole JPEGs; different
+    arguments on a folder holding another city raise ``SynthError``. ``manifest.json`` is removed while images
+    remain to be rendered and written last, so its presence means the folder is complete.
     """
     out = Path(out)
     plan = make_plan(preset, seed, difficulty_name, fov_deg, data_root, n_queries)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg_path = out / "synth.json"
-    if cfg_path.exists():
-        old = json.loads(cfg_path.read_text(encoding="utf-8"))
-        if old != plan.config:
-            diff = sorted(k for k in set(old) | set(plan.config) if old.get(k) != plan.config.get(k))
-            raise SynthError(f"{out} already holds a synthetic city generated with other settings ({', '.join(diff)} "
-                             "differ); use another --out folder or delete this one")
-    else:
-        _write_json(cfg_path, plan.config)
-    pending = [t for t in plan.tasks() if not plan.path(out, *t).exists()]
+    _claim_folder(out, plan.config)
+    pending = [t for t in plan.tasks() if not _complete_jpeg(plan.path(out, *t))]
     summary = {"out": str(out), "images": len(plan.tasks()), "skipped": len(plan.tasks()) - len(pending)}
     t0 = time.perf_counter()
     seconds: dict[str, list[float]] = {"pano": [], "sat": [], "query": []}
     if pending:
+        (out / "manifest.json").unlink(missing_ok=True)
         city = build_city_for(plan)
         summary["build_s"] = time.perf_counter() - t0
         summary["build"] = city.timings
@@ -259,7 +295,7 @@ def generate_city(out: str | Path, preset: str = "tiny", seed: int = 0, difficul
             _WORKER.clear()
     summary["render_s"] = time.perf_counter() - t0 - summary.get("build_s", 0.0)
     summary["mean_s"] = {k: float(np.mean(v)) for k, v in seconds.items() if v}
-    save_graph_atomic(plan.stored, out / "graph.json")
+    save_graph(plan.stored, out / "graph.json")
     _write_json(out / "manifest.json", manifest(plan))
     summary["total_s"] = time.perf_counter() - t0
     return summary
@@ -288,11 +324,6 @@ def _iterate(tasks: list[tuple[str, int]], workers: int, progress: bool):
                 cv2.setNumThreads(threads)
     finally:
         bar.close()
-
-
-def save_graph_atomic(graph: CityGraph, path: Path) -> None:
-    from peng_geo.graph.io import save_graph
-    save_graph(graph, path)
 
 
 # ---------------------------------------------------------------------------------------------------- manifest
@@ -395,16 +426,32 @@ class SynthCity:
 
 def load_synth_city(root: str | Path) -> SynthCity:
     """Load a generated city folder; raises ``SynthError`` when it is incomplete or not a synthetic city."""
-    from peng_geo.graph.io import load_graph
     root = Path(root)
     man_path = root / "manifest.json"
     if not man_path.is_file():
         raise SynthError(f"{root}: no manifest.json; the folder is not a synthetic city or its generation did not "
                          "finish (rerun the same `peng-geo synth` command to complete it)")
-    man = json.loads(man_path.read_text(encoding="utf-8"))
-    if man.get("format") != FORMAT:
-        raise SynthError(f"{man_path}: format {man.get('format')!r}, expected {FORMAT!r}")
+    try:
+        man = json.loads(man_path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise SynthError(f"{man_path} is not valid JSON ({exc}); rerun the same `peng-geo synth` command to "
+                         "rewrite it") from None
+    if not isinstance(man, dict) or man.get("format") != FORMAT:
+        raise SynthError(f"{man_path}: format {man.get('format') if isinstance(man, dict) else None!r}, "
+                         f"expected {FORMAT!r}")
     graph = load_graph(root / "graph.json")
+    try:
+        nodes, queries = _truth_from_manifest(root, man)
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise SynthError(f"{man_path}: malformed entry ({type(exc).__name__}: {exc}); rerun the same `peng-geo "
+                         "synth` command to rewrite it") from None
+    if len(nodes) != graph.num_nodes:
+        raise SynthError(f"{root}: manifest has {len(nodes)} nodes but graph.json {graph.num_nodes}")
+    return SynthCity(root=root, config={k: man[k] for k in man if k not in ("nodes", "queries")}, graph=graph,
+                     nodes=nodes, queries=queries)
+
+
+def _truth_from_manifest(root: Path, man: dict) -> tuple[list[NodeTruth], list[QueryTruth]]:
     nodes = [NodeTruth(id=n["id"], index=n["index"], kind=n["kind"], lat=n["lat"], lon=n["lon"],
                        yaw_deg=n["yaw_deg"], pose=Pose(np.array(n["R"]), np.array(n["t"])),
                        panorama=root / n["panorama"], satellite=root / n["satellite"],
@@ -415,7 +462,4 @@ def load_synth_city(root: str | Path) -> SynthCity:
                           pose=Pose(np.array(q["R"]), np.array(q["t"])), camera=Camera.from_dict(q["camera"]),
                           edge=q["edge"], along_m=q["along_m"], lateral_m=q["lateral_m"], forward=q["forward"],
                           appearance=q["appearance"]) for q in man["queries"]]
-    if len(nodes) != graph.num_nodes:
-        raise SynthError(f"{root}: manifest has {len(nodes)} nodes but graph.json {graph.num_nodes}")
-    return SynthCity(root=root, config={k: man[k] for k in man if k not in ("nodes", "queries")}, graph=graph,
-                     nodes=nodes, queries=queries)
+    return nodes, queries

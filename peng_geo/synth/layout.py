@@ -88,9 +88,6 @@ class CityLayout:
     options: LayoutOptions
     seed: int
 
-    def road_of_edge(self, edge: int) -> Road:
-        return self.roads[edge]
-
 
 # ---------------------------------------------------------------------------------------------------- roads
 def _is_major(graph: CityGraph, edge_index: int, rng: np.random.Generator) -> bool:

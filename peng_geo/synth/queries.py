@@ -110,7 +110,12 @@ def place_queries(graph: CityGraph, layout: CityLayout, n: int, spec: Difficulty
         raise SynthError("no edge is longer than 12 m: the graph is too small to place queries on")
     p = np.where(usable, lengths, 0.0) / lengths[usable].sum()
     out = []
+    draws = 0
     while len(out) < n:
+        draws += 1
+        if draws > 100 * n + 1000:
+            raise SynthError(f"placed only {len(out)} of {n} queries: reference nodes stand so densely that almost "
+                             f"no point of an edge lies {min_node_gap_m} m from all of them")
         e = graph.edges[int(rng.choice(len(lengths), p=p))]
         along = float(rng.uniform(5.0, e.length_m - 5.0))
         stops = np.array([0.0, *e.offsets_m, e.length_m])

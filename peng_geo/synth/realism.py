@@ -45,7 +45,7 @@ def sift_matches(img1: np.ndarray, img2: np.ndarray, n_features: int = 4000,
     return p1, p2
 
 
-def fundamental(cam1: Camera, pose1: Pose, cam2: Pose | Camera, pose2: Pose) -> np.ndarray:
+def fundamental(cam1: Camera, pose1: Pose, cam2: Camera, pose2: Pose) -> np.ndarray:
     """F (3, 3) with x2^T F x1 = 0 for world-to-camera poses pose1, pose2."""
     R = pose2.R @ pose1.R.T
     t = pose2.t - R @ pose1.t

@@ -449,10 +449,13 @@ def sky_texture(rng: np.random.Generator, sun_azimuth_deg: float, sun_elevation_
     sa, se = np.radians(sun_azimuth_deg), np.radians(sun_elevation_deg)
     cosang = np.sin(el)[:, None] * np.sin(se) + np.cos(el)[:, None] * np.cos(se) * np.cos(az[None, :] - sa)
     img = img + 0.25 * np.clip(cosang, 0, 1)[..., None] ** 8
-    # Periodic clouds: sum of sinusoid-warped noise, made periodic by blending the seam.
-    n = sum(_smooth_noise(rng, height, width, cell) * a for cell, a in ((96, 1.0), (40, 0.5), (16, 0.25)))
-    ramp = np.linspace(0, 1, 64, dtype=np.float32)
-    n[:, -64:] = n[:, -64:] * (1 - ramp) + n[:, :64] * ramp
+    # Clouds: noise drawn ``blend`` columns wider than the sky, its overhang cross-faded into the first columns so
+    # that the last column continues into the first (north, where azimuth wraps) without a seam.
+    blend = 128
+    wide = sum(_smooth_noise(rng, height, width + blend, cell) * a for cell, a in ((96, 1.0), (40, 0.5), (16, 0.25)))
+    ramp = np.linspace(0, 1, blend, dtype=np.float32)
+    n = wide[:, :width].copy()
+    n[:, :blend] = wide[:, :blend] * ramp + wide[:, width:] * (1 - ramp)
     cover = np.clip((n - (1.2 - 2.0 * cloudiness)) * 0.8, 0, 1) * (0.3 + 0.7 * t[..., 0])
     img = img * (1 - cover[..., None]) + np.array([0.93, 0.93, 0.95]) * cover[..., None] * (0.85 + 0.1 * n[..., None])
     return _to_uint8(img)
