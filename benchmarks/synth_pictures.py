@@ -17,7 +17,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("docs"))
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--node", default="E31S3", help="demo node id for the panorama and tile")
+    ap.add_argument("--node", default="E13S5", help="demo node id for the panorama and tile")
     args = ap.parse_args(argv)
     from peng_geo.imagery import save_image
     from peng_geo.synth.dataset import build_city_for, make_plan, render_task

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from peng_geo.errors import ImageError
+from peng_geo.fileio import atomic_write_bytes
 from solvers import Camera, Pose
 
 
@@ -59,15 +60,12 @@ def to_rgb_uint8(img: np.ndarray, name: str = "image", bgr: bool = False) -> np.
 def save_image(path: str | Path, rgb: np.ndarray, jpeg_quality: int = 92) -> None:
     """Write an RGB uint8 image atomically (a temp file then rename), JPEG or PNG by extension."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     ext = path.suffix.lower()
     params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if ext in (".jpg", ".jpeg") else []
     ok, buf = cv2.imencode(ext, np.ascontiguousarray(rgb[:, :, ::-1]), params)
     if not ok:
         raise ImageError(f"{path}: could not encode image as {ext}")
-    tmp = path.with_name(f".{path.name}.tmp")
-    buf.tofile(tmp)
-    tmp.replace(path)
+    atomic_write_bytes(path, buf.tobytes())
 
 
 def camera_rotation(yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> np.ndarray:

@@ -1,10 +1,12 @@
 """Figures a user looks at. Matplotlib with the Agg back end (no display needed); every function writes a file."""
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
 
+from peng_geo.fileio import atomic_write_bytes
 from peng_geo.graph.model import CityGraph
 
 
@@ -20,7 +22,6 @@ def plot_graph(graph: CityGraph, out: str | Path, *, title: str | None = None, d
     from matplotlib.collections import LineCollection
 
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     xy = graph.xy
     lo, hi = (xy.min(axis=0), xy.max(axis=0)) if bbox is None else (np.array(bbox[:2]), np.array(bbox[2:]))
     inside = np.all((xy >= lo) & (xy <= hi), axis=1)
@@ -46,8 +47,7 @@ def plot_graph(graph: CityGraph, out: str | Path, *, title: str | None = None, d
                  fontsize=9)
     ax.legend(loc="upper right", fontsize=8, markerscale=3)
     fig.tight_layout()
-    tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")  # keep the suffix: it picks the format
-    fig.savefig(tmp)
+    buf = io.BytesIO()
+    fig.savefig(buf, format=out.suffix.lstrip(".").lower() or "png")
     plt.close(fig)
-    tmp.replace(out)
-    return out
+    return atomic_write_bytes(out, buf.getvalue())

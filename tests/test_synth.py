@@ -184,7 +184,7 @@ def test_panoramas_on_disk_are_taken_at_the_true_pose_with_the_streetlearn_yaw(t
         for xy in (worst.pose.center[:2], city.graph.xy[worst.index]):
             view = render_perspective(tiny_model.scene_ref, cam, xy, yaw).image
             diffs.append(np.mean(np.abs(crop.astype(float) - view)))
-        assert diffs[0] < 6.0 and diffs[0] < 0.7 * diffs[1], (look, diffs)
+        assert diffs[0] < 5.0 and diffs[0] < 0.3 * diffs[1], (look, diffs)
 
 
 def test_sky_has_no_seam_where_the_azimuth_wraps():

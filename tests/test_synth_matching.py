@@ -66,4 +66,4 @@ def test_a_hard_query_has_fewer_correct_matches_than_an_easy_one_at_the_same_pos
             st = match_stats(rr.image, rr.depth, CAM, _pose(g.xy[ref], yaw), img, CAM, _pose(xy, yaw))
             totals[name] += st.correct
     print(totals)
-    assert totals["hard"] < totals["easy"]
+    assert totals["hard"] < 0.6 * totals["easy"], "hard must cost a matcher clearly more than easy"

@@ -17,7 +17,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="the same seed gives byte-identical images")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--difficulty", choices=["easy", "realistic", "hard"], default="realistic",
-                   help="query appearance change and reference metadata error (see docs/synth.md)")
+                   help="query appearance change and reference metadata error (see the README's Difficulty table)")
     p.add_argument("--fov", type=float, choices=[70.0, 90.0, 120.0], default=90.0,
                    help="horizontal field of view of the queries, degrees")
     p.add_argument("--queries", type=int, default=None, help="number of queries (default: the preset's)")

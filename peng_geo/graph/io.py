@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 
 from peng_geo.errors import GraphError, GraphFormatError
+from peng_geo.fileio import atomic_write_json
 from peng_geo.geo import LocalFrame
 from peng_geo.graph.model import CityGraph
 
@@ -45,13 +45,7 @@ def graph_to_dict(graph: CityGraph) -> dict:
 
 def save_graph(graph: CityGraph, path: str | Path) -> Path:
     """Write ``graph`` as JSON atomically (a temp file renamed into place: a crash never leaves a half file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(graph_to_dict(graph), fh, separators=(",", ":"))
-    os.replace(tmp, path)
-    return path
+    return atomic_write_json(path, graph_to_dict(graph))
 
 
 def load_graph(path: str | Path) -> CityGraph:

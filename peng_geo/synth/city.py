@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from peng_geo.graph.model import CityGraph
-from peng_geo.synth.layout import CAMERA_HEIGHT_M, CityLayout, LayoutOptions, Vehicle, build_layout
+from peng_geo.synth.layout import CAMERA_HEIGHT_M, Building, CityLayout, LayoutOptions, Vehicle, build_layout
 from peng_geo.synth.render import Ortho, Scene, Walls, walls_from_footprints
 from peng_geo.synth.textures import (GroundRaster, TextureAtlas, _Canvas, facade_style, facade_texture,
                                      ground_raster, sky_texture, vehicle_texture)
@@ -94,6 +94,37 @@ def _vehicle_walls(layout: CityLayout, vehicles: list[Vehicle], atlas: TextureAt
     return walls, np.array([fp.mean(axis=0) for fp in fps])
 
 
+def _draw_roof(img: np.ndarray, cv: _Canvas, b: Building, seed: int, m_per_px: float) -> None:
+    """One building's roof in the orthophoto: a flat tone, a parapet inside the footprint, rooftop units and, on
+    some tall buildings, a water tank."""
+    brng = np.random.default_rng(np.random.SeedSequence([seed, 6, b.seed]))
+    tone = brng.choice([np.array([0.42, 0.42, 0.43]), np.array([0.25, 0.25, 0.27]), np.array([0.6, 0.58, 0.55]),
+                        np.array([0.5, 0.45, 0.4]), np.array([0.35, 0.45, 0.35])])
+    tone = tone * brng.uniform(0.85, 1.15)
+    cv.fill_convex(img, b.footprint, np.clip(tone * 255, 0, 255))
+    # The parapet is drawn inside the footprint (a line centred on the edge would make the roof too big).
+    c = b.footprint.mean(axis=0)
+    inner = c + (b.footprint - c) * (1.0 - 0.35 / max(0.5 * float(np.min(np.ptp(b.footprint, axis=0))), 1.0))
+    cv2.polylines(img, [cv.px(inner).reshape(-1, 1, 2)], True,
+                  tuple(int(x) for x in np.clip(tone * 170, 0, 255)), max(1, int(round(0.4 / m_per_px))),
+                  cv2.LINE_AA, cv.SHIFT)
+    u = (b.footprint[1] - b.footprint[0]) / max(np.linalg.norm(b.footprint[1] - b.footprint[0]), 1e-9)
+    n = np.array([-u[1], u[0]])
+    dims = np.ptp(b.footprint @ np.stack([u, n], 1), axis=0)      # roof extent along u and n
+    small = float(min(dims))
+    for _ in range(int(brng.integers(0, 5))):        # rooftop units, kept inside the parapet
+        a, bb = brng.uniform(0.6, 2.0), brng.uniform(0.6, 1.5)
+        a, bb = min(a, 0.2 * dims[0]), min(bb, 0.2 * dims[1])
+        p = c + u * brng.uniform(-1, 1) * (dims[0] / 2 - a - 0.5) + n * brng.uniform(-1, 1) * (dims[1] / 2 - bb - 0.5)
+        box = np.stack([p - u * a - n * bb, p + u * a - n * bb, p + u * a + n * bb, p - u * a + n * bb])
+        cv.fill_convex(img, box, np.clip(tone * 255 * brng.uniform(1.2, 1.6), 0, 255))
+    if b.height_m > 15 and small > 8 and brng.random() < 0.3:      # a water tank on its stand
+        r = min(2.2, 0.3 * small)
+        tank = cv.px(c + u * brng.uniform(-1, 1) * (dims[0] / 2 - r - 0.5))[0]
+        cv2.circle(img, tuple(tank), int(r / m_per_px * (1 << cv.SHIFT)), (96, 70, 52), -1, cv2.LINE_AA,
+                   cv.SHIFT)
+
+
 def build_ortho(layout: CityLayout, ground: GroundRaster, vehicles: list[Vehicle], m_per_px: float = 0.2) -> Ortho:
     """The top-down view: ground resampled to ``m_per_px``, parked cars, then roofs from the lowest building up
     (taller roofs cover lower ones, as an orthographic view would), each with parapet, rooftop units and a water tank
@@ -110,33 +141,7 @@ def build_ortho(layout: CityLayout, ground: GroundRaster, vehicles: list[Vehicle
         c = v.footprint.mean(axis=0)
         cv.fill_convex(img, c + (v.footprint - c) * 0.45, np.asarray(v.colour) * 200)
     for b in sorted(layout.buildings, key=lambda b: b.height_m):
-        brng = np.random.default_rng(np.random.SeedSequence([layout.seed, 6, b.seed]))
-        tone = brng.choice([np.array([0.42, 0.42, 0.43]), np.array([0.25, 0.25, 0.27]), np.array([0.6, 0.58, 0.55]),
-                            np.array([0.5, 0.45, 0.4]), np.array([0.35, 0.45, 0.35])])
-        tone = tone * brng.uniform(0.85, 1.15)
-        cv.fill_convex(img, b.footprint, np.clip(tone * 255, 0, 255))
-        # The parapet is drawn inside the footprint (a line centred on the edge would make the roof too big).
-        cen = b.footprint.mean(axis=0)
-        inner = cen + (b.footprint - cen) * (1.0 - 0.35 / max(0.5 * float(np.min(np.ptp(b.footprint, axis=0))), 1.0))
-        cv2.polylines(img, [cv.px(inner).reshape(-1, 1, 2)], True,
-                      tuple(int(x) for x in np.clip(tone * 170, 0, 255)), max(1, int(round(0.4 / m_per_px))),
-                      cv2.LINE_AA, cv.SHIFT)
-        c = b.footprint.mean(axis=0)
-        u = (b.footprint[1] - b.footprint[0]) / max(np.linalg.norm(b.footprint[1] - b.footprint[0]), 1e-9)
-        n = np.array([-u[1], u[0]])
-        dims = np.ptp(b.footprint @ np.stack([u, n], 1), axis=0)      # roof extent along u and n
-        small = float(min(dims))
-        for _ in range(int(brng.integers(0, 5))):        # rooftop units, kept inside the parapet
-            a, bb = brng.uniform(0.6, 2.0), brng.uniform(0.6, 1.5)
-            a, bb = min(a, 0.2 * dims[0]), min(bb, 0.2 * dims[1])
-            p = c + u * brng.uniform(-1, 1) * (dims[0] / 2 - a - 0.5) + n * brng.uniform(-1, 1) * (dims[1] / 2 - bb - 0.5)
-            box = np.stack([p - u * a - n * bb, p + u * a - n * bb, p + u * a + n * bb, p - u * a + n * bb])
-            cv.fill_convex(img, box, np.clip(tone * 255 * brng.uniform(1.2, 1.6), 0, 255))
-        if b.height_m > 15 and small > 8 and brng.random() < 0.3:      # a water tank on its stand
-            r = min(2.2, 0.3 * small)
-            cen = cv.px(c + u * brng.uniform(-1, 1) * (dims[0] / 2 - r - 0.5))[0]
-            cv2.circle(img, tuple(cen), int(r / m_per_px * (1 << cv.SHIFT)), (96, 70, 52), -1, cv2.LINE_AA,
-                       cv.SHIFT)
+        _draw_roof(img, cv, b, layout.seed, m_per_px)
     img = cv2.GaussianBlur(img, (0, 0), 0.6)
     noise = rng.normal(0, 3.0, img.shape[:2]).astype(np.float32)[..., None]
     img = np.clip(img.astype(np.float32) + noise, 0, 255).astype(np.uint8)

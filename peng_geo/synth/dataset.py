@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from peng_geo.errors import SynthError
+from peng_geo.fileio import atomic_write_json
 from peng_geo.graph.io import load_graph, save_graph
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import camera_rotation, load_image, save_image
@@ -219,13 +220,6 @@ def _run_task(task: tuple[str, int]) -> tuple[str, float]:
     return kind, time.perf_counter() - t0
 
 
-def _write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(obj, fh, indent=1)
-    os.replace(tmp, path)
-
-
 def _claim_folder(out: Path, config: dict) -> None:
     """Make ``out`` hold the city of ``config``: write its ``synth.json`` into a new or empty folder, accept a folder
     whose ``synth.json`` matches, refuse (``SynthError``) one holding another city or unknown data set files."""
@@ -236,7 +230,7 @@ def _claim_folder(out: Path, config: dict) -> None:
             raise SynthError(f"{out} holds data set files but no synth.json, so it cannot be told which city they "
                              "belong to; use another --out folder or delete this one")
         out.mkdir(parents=True, exist_ok=True)
-        _write_json(cfg_path, config)
+        atomic_write_json(cfg_path, config, indent=1)
         return
     try:
         old = json.loads(cfg_path.read_text(encoding="utf-8"))
@@ -296,7 +290,7 @@ def generate_city(out: str | Path, preset: str = "tiny", seed: int = 0, difficul
     summary["render_s"] = time.perf_counter() - t0 - summary.get("build_s", 0.0)
     summary["mean_s"] = {k: float(np.mean(v)) for k, v in seconds.items() if v}
     save_graph(plan.stored, out / "graph.json")
-    _write_json(out / "manifest.json", manifest(plan))
+    atomic_write_json(out / "manifest.json", manifest(plan), indent=1)
     summary["total_s"] = time.perf_counter() - t0
     return summary
 
