@@ -15,6 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+import matchers
+from matchers.errors import MatcherError
 from peng_geo.errors import ImageError
 from peng_geo.fileio import atomic_write_bytes
 from solvers import Camera, Pose
@@ -22,39 +24,11 @@ from solvers import Camera, Pose
 
 def load_image(path: str | Path) -> np.ndarray:
     """Read an image file as RGB uint8 (H, W, 3). Grey, RGBA and 16-bit files are normalised; a missing, empty or
-    corrupt file raises ``ImageError`` naming it."""
-    path = Path(path)
-    if not path.is_file():
-        raise ImageError(f"{path}: image file not found")
-    data = np.fromfile(path, dtype=np.uint8)
-    if data.size == 0:
-        raise ImageError(f"{path}: image file is empty")
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ImageError(f"{path}: not a readable image (corrupt or unsupported format)")
-    return to_rgb_uint8(img, str(path), bgr=True)
-
-
-def to_rgb_uint8(img: np.ndarray, name: str = "image", bgr: bool = False) -> np.ndarray:
-    """Normalise an array image to RGB uint8 (H, W, 3): grey -> 3 channels, alpha dropped, 16-bit and float
-    rescaled. ``bgr`` says the channels come in OpenCV's BGR order."""
-    img = np.asarray(img)
-    if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (1, 3, 4)):
-        raise ImageError(f"{name}: expected an HxW, HxWx1, HxWx3 or HxWx4 image, got shape {img.shape}")
-    if img.shape[0] == 0 or img.shape[1] == 0:
-        raise ImageError(f"{name}: image has zero size {img.shape}")
-    if img.dtype == np.uint16:
-        img = (img.astype(np.float64) / 257.0 + 0.5).astype(np.uint8)
-    elif np.issubdtype(img.dtype, np.floating):
-        if not np.all(np.isfinite(img)):
-            raise ImageError(f"{name}: float image contains NaN or infinite values")
-        img = (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-    elif img.dtype != np.uint8:
-        raise ImageError(f"{name}: unsupported pixel type {img.dtype}; use uint8, uint16 or float in [0, 1]")
-    if img.ndim == 2 or img.shape[2] == 1:
-        return np.repeat(img.reshape(img.shape[0], img.shape[1], 1), 3, axis=2)
-    img = img[:, :, :3]
-    return np.ascontiguousarray(img[:, :, ::-1] if bgr else img)
+    corrupt file raises ``ImageError`` naming it. (One decoder for the whole project: ``matchers.load_image``.)"""
+    try:
+        return matchers.load_image(Path(path))
+    except MatcherError as exc:
+        raise ImageError(str(exc)) from None
 
 
 def save_image(path: str | Path, rgb: np.ndarray, jpeg_quality: int = 92) -> None:

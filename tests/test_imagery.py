@@ -95,13 +95,13 @@ def test_load_image_normalises_layouts(tmp_path):
 
 
 def test_load_image_errors_name_the_file(tmp_path):
-    with pytest.raises(ImageError, match="missing.jpg: image file not found"):
+    with pytest.raises(ImageError, match="missing.jpg does not exist"):
         load_image(tmp_path / "missing.jpg")
     (tmp_path / "empty.jpg").write_bytes(b"")
-    with pytest.raises(ImageError, match="empty.jpg: image file is empty"):
+    with pytest.raises(ImageError, match="empty.jpg is empty, corrupt"):
         load_image(tmp_path / "empty.jpg")
     (tmp_path / "corrupt.jpg").write_bytes(b"\xff\xd8\xff\xe0 not really a jpeg" * 10)
-    with pytest.raises(ImageError, match="corrupt.jpg: not a readable image"):
+    with pytest.raises(ImageError, match="corrupt.jpg is empty, corrupt"):
         load_image(tmp_path / "corrupt.jpg")
 
 
