@@ -55,6 +55,16 @@ def camera_rotation(yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.
     return np.stack([right_r, -up_r, forward])
 
 
+def pano_column_bearings_rad(pano_yaw_deg: float, width: int) -> np.ndarray:
+    """Bearing (radians, clockwise from north, not wrapped) that each column centre of a panorama faces, (width,)."""
+    return np.radians(pano_yaw_deg) + ((np.arange(width) + 0.5) / width - 0.5) * 2 * np.pi
+
+
+def pano_row_elevations_rad(height: int) -> np.ndarray:
+    """Elevation (radians, up positive) that each row centre of a panorama looks at, (height,)."""
+    return np.pi / 2 - (np.arange(height) + 0.5) / height * np.pi
+
+
 def pano_pixel_from_direction(directions_world: np.ndarray, pano_yaw_deg: float, width: int,
                               height: int) -> np.ndarray:
     """World directions (N, 3) -> equirectangular pixel coordinates (N, 2) (u in [-0.5, W-0.5), OpenCV convention)."""

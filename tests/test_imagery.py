@@ -110,3 +110,14 @@ def test_save_image_round_trip_png(tmp_path):
     save_image(tmp_path / "a.png", img)
     assert np.array_equal(load_image(tmp_path / "a.png"), img)
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_pano_pixel_grid_inverts_pano_pixel_from_direction():
+    from peng_geo.imagery import pano_column_bearings_rad, pano_pixel_from_direction, pano_row_elevations_rad
+
+    W, H, yaw = 64, 32, 200.0
+    az, el = np.meshgrid(pano_column_bearings_rad(yaw, W), pano_row_elevations_rad(H))
+    d = np.stack([np.sin(az) * np.cos(el), np.cos(az) * np.cos(el), np.sin(el)], axis=-1).reshape(-1, 3)
+    u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+    np.testing.assert_allclose(pano_pixel_from_direction(d, yaw, W, H), np.stack([u.ravel(), v.ravel()], 1),
+                               atol=1e-9)

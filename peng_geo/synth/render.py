@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from peng_geo.imagery import pano_column_bearings_rad, pano_row_elevations_rad
 from peng_geo.synth.textures import TextureAtlas
 from solvers import Camera
 
@@ -102,8 +103,8 @@ def render_panorama(scene: Scene, centre_xy: np.ndarray, yaw_deg: float, width: 
                     with_depth: bool = False, exclude_vehicles_within_m: float = 0.0) -> Render:
     """An equirectangular panorama (height, width, 3) whose centre column faces bearing ``yaw_deg`` (StreetLearn),
     taken ``scene.camera_height`` above the ground at ``centre_xy`` (2,) local metres."""
-    az = np.radians(yaw_deg) + ((np.arange(width) + 0.5) / width - 0.5) * 2 * np.pi
-    el = np.pi / 2 - (np.arange(height) + 0.5) / height * np.pi
+    az = pano_column_bearings_rad(yaw_deg, width)        # the StreetLearn convention, defined in peng_geo.imagery
+    el = pano_row_elevations_rad(height)
     T = np.tan(el)[:, None]
     dtheta = np.full(width, 2 * np.pi / width)
     dphi = np.full((height, 1), np.pi / height)
