@@ -109,12 +109,19 @@ class LocalFrame:
 
     @classmethod
     def centred_on(cls, lat: np.ndarray, lon: np.ndarray) -> "LocalFrame":
-        """A frame whose origin is the centre of the bounding box of the given points."""
+        """A frame whose origin is the centre of the bounding box of the given points.
+
+        Longitudes are taken relative to the first point (wrapped to [-180, 180)), so a city that straddles the
+        antimeridian (Fiji, Chukotka) is centred on itself rather than on the far side of the globe.
+        """
         lat, lon = np.asarray(lat, dtype=float), np.asarray(lon, dtype=float)
         if lat.size == 0:
             raise GeoError("cannot centre a LocalFrame on zero points")
         validate_latlon(lat, lon)
-        return cls(0.5 * (lat.min() + lat.max()), 0.5 * (lon.min() + lon.max()))
+        ref = float(lon.reshape(-1)[0])
+        rel = wrap_deg(lon - ref)
+        lon0 = float(wrap_deg(ref + 0.5 * (rel.min() + rel.max())))
+        return cls(0.5 * (lat.min() + lat.max()), lon0)
 
     @property
     def _origin(self) -> np.ndarray:

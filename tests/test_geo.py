@@ -111,3 +111,16 @@ def test_angle_diff_wraps():
     assert angle_diff_deg(359.0, 1.0) == pytest.approx(2.0)
     assert angle_diff_deg(-170.0, 170.0) == pytest.approx(20.0)
     assert math.isclose(float(angle_diff_deg(90.0, 270.0)), 180.0)
+
+
+def test_centred_on_a_city_straddling_the_antimeridian_stays_on_that_city():
+    # Two points 2 km apart either side of 180 degrees (Fiji): the bbox centre of the raw longitudes would be 0.
+    lat, lon = np.array([-17.0, -17.0]), np.array([179.99, -179.99])
+    frame = LocalFrame.centred_on(lat, lon)
+    assert angle_diff_deg(frame.lon0, 180.0) < 1e-9
+    xy = frame.to_xy(lat, lon)
+    assert np.abs(xy).max() < 1500.0
+    assert np.linalg.norm(xy[0] - xy[1]) == pytest.approx(distance_m(-17.0, 179.99, -17.0, -179.99), abs=0.01)
+    back_lat, back_lon = frame.to_latlon(xy)
+    np.testing.assert_allclose(back_lat, lat, atol=1e-9)
+    np.testing.assert_allclose(angle_diff_deg(back_lon, lon), 0.0, atol=1e-9)

@@ -249,5 +249,66 @@ def test_manhattan_stored_yaw_is_along_the_road(manhattan):
     # for most secondary nodes it should match one of the two chain directions.
     g = manhattan
     idx = g.secondary_indices()[::50]
-    diffs = [min(angle_diff_deg(g.yaw_deg[i], b) for b in g.node(i).bearings_deg) for i in idx]
+    # (a bearing is NaN where every node that way shares the node's position: Touchdown has a few duplicates)
+    diffs = [np.nanmin(angle_diff_deg(g.yaw_deg[i], np.array(g.node(i).bearings_deg))) for i in idx]
     assert np.median(diffs) < 10.0
+
+
+# ---------------------------------------------------------------------------------------------------- review fixes
+def _graph(xy: dict, chains: list[list[str]]):
+    ids = list(xy)
+    lat, lon = FRAME.to_latlon(np.array([xy[k] for k in ids], dtype=float))
+    index = {k: i for i, k in enumerate(ids)}
+    from peng_geo.graph import CityGraph
+    return CityGraph.from_chains(node_ids=ids, lat=lat, lon=lon, chains=[[index[k] for k in c] for c in chains],
+                                 frame=FRAME)
+
+
+def test_from_chains_rejects_a_node_that_is_both_primary_and_secondary():
+    xy = {"u": (0, 0), "q": (10, 0), "v": (20, 0), "w": (10, 10)}
+    with pytest.raises(GraphError, match="'q' is an end of one chain and inside another"):
+        _graph(xy, [["u", "q", "v"], ["q", "w"]])
+    with pytest.raises(GraphError, match="'q' is an end of one chain and inside another"):
+        _graph(xy, [["u", "q", "v"], ["w", "u"], ["q"]])        # listed as isolated too
+
+
+def test_from_chains_rejects_bad_chains_with_graph_errors():
+    xy = {"u": (0, 0), "v": (20, 0)}
+    from peng_geo.graph import CityGraph
+    lat, lon = FRAME.to_latlon(np.array(list(xy.values()), dtype=float))
+    with pytest.raises(GraphError, match="outside"):
+        CityGraph.from_chains(node_ids=list(xy), lat=lat, lon=lon, chains=[[0, 5]])
+    with pytest.raises(GraphError, match="chain 1 is empty"):
+        CityGraph.from_chains(node_ids=list(xy), lat=lat, lon=lon, chains=[[0, 1], []])
+    with pytest.raises(GraphError, match="'v' is in no chain"):
+        CityGraph.from_chains(node_ids=list(xy), lat=lat, lon=lon, chains=[[0]])
+
+
+def test_graph_file_with_a_junction_inside_an_edge_is_rejected(tmp_path):
+    g = _graph({"u": (0, 0), "q": (10, 0), "v": (20, 0)}, [["u", "q", "v"]])
+    save_graph(g, tmp_path / "g.json")
+    doc = json.loads((tmp_path / "g.json").read_text())
+    doc["isolated"] = [doc["edges"][0]["secondary"][0]]
+    (tmp_path / "bad.json").write_text(json.dumps(doc))
+    with pytest.raises(GraphFormatError, match="bad.json: inconsistent graph"):
+        load_graph(tmp_path / "bad.json")
+    doc["isolated"], doc["edges"][0]["secondary"] = [], 1
+    (tmp_path / "bad.json").write_text(json.dumps(doc))
+    with pytest.raises(GraphFormatError, match=r"edges\[0\].secondary must be a list"):
+        load_graph(tmp_path / "bad.json")
+
+
+def test_duplicate_coordinates_give_no_fake_north_bearing():
+    # D sits exactly on J (two panoramas at one spot); the step J -> D has no direction. q2 duplicates q1.
+    xy = {"J": (0, 0), "D": (0, 0), "A": (30, 0), "q1": (-10, 0), "q2": (-10, 0), "W": (-20, 0), "S": (0, -20)}
+    g = _graph(xy, [["J", "D"], ["J", "A"], ["J", "q1", "q2", "W"], ["J", "S"]])
+    J, D = g.index_of("J"), g.index_of("D")
+    zero = next(e for e in g.edges if {e.u, e.v} == {J, D})
+    assert zero.length_m == 0.0 and math.isnan(zero.bearing_u_deg) and math.isnan(zero.bearing_v_deg)
+    for heading in (0.0, 90.0, 180.0, 270.0):    # the zero-length edge is never "compatible" with a compass heading
+        assert zero not in g.edges_compatible_with_heading(J, heading, tolerance_deg=90.0)
+    assert [round(b) for b in g.node(g.index_of("A")).bearings_deg] == [270]
+    # q1's neighbour q2 shares its position: the bearing that way is to W beyond it, west, not a fake 0.
+    assert sorted(round(b) for b in g.node(g.index_of("q1")).bearings_deg) == [90, 270]
+    assert sorted(round(b) for b in g.node(g.index_of("q2")).bearings_deg) == [90, 270]
+    assert math.isnan(g.node(D).bearings_deg[0])

@@ -109,6 +109,7 @@ def graph_from_dict(doc: dict) -> CityGraph:
     _require(isinstance(doc["edges"], list), "edges must be a list")
     for k, e in enumerate(doc["edges"]):
         _require(isinstance(e, dict) and {"u", "v", "secondary"} <= set(e), f"edges[{k}] needs u, v, secondary")
+        _require(isinstance(e["secondary"], list), f"edges[{k}].secondary must be a list of node indices")
         chain = [e["u"], *e["secondary"], e["v"]]
         _require(all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < n for i in chain),
                  f"edges[{k}] refers to node indices outside [0, {n})")
@@ -121,9 +122,13 @@ def graph_from_dict(doc: dict) -> CityGraph:
             shape = arr
         shapes.append(shape)
     isolated = doc.get("isolated", [])
-    _require(all(isinstance(i, int) and 0 <= i < n for i in isolated), "isolated refers to unknown nodes")
+    _require(isinstance(isolated, list) and all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < n
+                                                for i in isolated),
+             f"isolated must be a list of node indices in [0, {n})")
+    metadata = doc.get("metadata") or {}
+    _require(isinstance(metadata, dict), "metadata must be a JSON object")
     chains += [[i] for i in isolated]
     return CityGraph.from_chains(node_ids=ids, lat=np.array(lat), lon=np.array(lon), chains=chains,
                                  yaw_deg=np.array(yaw), street_images=street, satellite_images=sat,
                                  shapes_xy=shapes, frame=LocalFrame(frame["lat0"], frame["lon0"]),
-                                 metadata=doc.get("metadata") or {})
+                                 metadata=metadata)

@@ -42,7 +42,8 @@ class Edge:
     ``secondary`` are node indices ordered from u to v; ``offsets_m`` their distances along the edge from u;
     ``shape_xy`` (M, 2) the road's polyline in the local frame from u to v (through the secondaries for panorama
     graphs, the way geometry for OSM); ``bearing_u_deg`` the bearing leaving u along the edge, ``bearing_v_deg``
-    the bearing leaving v back along it.
+    the bearing leaving v back along it. Both are NaN for a zero-length edge (its two ends share a position), which
+    has no direction; ``edges_compatible_with_heading`` never returns such an edge.
     """
 
     index: int
@@ -90,6 +91,10 @@ def interpolate_polyline(shape_xy: np.ndarray, along_m: np.ndarray | float) -> n
     return np.stack([np.interp(s, cum, shape_xy[:, 0]), np.interp(s, cum, shape_xy[:, 1])], axis=-1)
 
 
+#: Steps shorter than this (metres) have no direction: duplicate coordinates, e.g. two panoramas at one spot.
+_MIN_STEP_M = 1e-3
+
+
 def _polyline_bearing(shape_xy: np.ndarray, from_start: bool, look_m: float = 10.0) -> float:
     """Bearing (local frame) of a polyline leaving one of its ends, measured over its first ``look_m`` metres.
 
@@ -98,6 +103,8 @@ def _polyline_bearing(shape_xy: np.ndarray, from_start: bool, look_m: float = 10
     """
     pts = shape_xy if from_start else shape_xy[::-1]
     cum = polyline_lengths(pts)
+    if cum[-1] < _MIN_STEP_M:  # both ends at the same place (duplicate panoramas): no direction to report
+        return float("nan")
     target = interpolate_polyline(pts, min(look_m, cum[-1]))
     d = target - pts[0]
     return float(np.degrees(np.arctan2(d[0], d[1])) % 360.0)
@@ -153,6 +160,7 @@ class CityGraph:
             raise GraphError("node ids must be unique")
         frame = frame or LocalFrame.centred_on(lat, lon)
         xy = frame.to_xy(lat, lon)
+        _check_chains(chains, node_ids)
         is_primary = np.zeros(n, dtype=bool)
         on_chain = np.zeros(n, dtype=int)
         edges: list[Edge] = []
@@ -180,6 +188,9 @@ class CityGraph:
         secondary_count = on_chain[~is_primary]
         if np.any(secondary_count != 1):
             bad = int(np.flatnonzero(~is_primary)[np.flatnonzero(secondary_count != 1)[0]])
+            if on_chain[bad] == 0:
+                raise GraphError(f"node {node_ids[bad]!r} is in no chain; every node must be on an edge, or be listed "
+                                 "as a one-node chain [i] if it is isolated")
             raise GraphError(f"node {node_ids[bad]!r} is a secondary node on {on_chain[bad]} chains; every secondary "
                              "node must lie on exactly one edge")
         if yaw_deg is None:
@@ -288,29 +299,39 @@ class CityGraph:
         """Primary nodes with no edge (single-node components kept by a builder)."""
         return [int(i) for i in self.primary_indices() if int(i) not in self._edges_at]
 
-    def _neighbours(self, i: int) -> list[int]:
-        """Adjacent nodes along the roads: chain predecessors/successors."""
+    def _directions(self, i: int) -> list[list[int]]:
+        """The chain nodes met leaving node ``i`` along each road direction, nearest first (one list per neighbour:
+        two for a secondary node, one per edge end for a primary node, so two for a loop edge)."""
         if self.is_primary[i]:
             out = []
             for k in self._edges_at.get(i, []):
                 e = self.edges[k]
                 chain = [e.u, *e.secondary, e.v]
                 if e.u == i:
-                    out.append(chain[1])
+                    out.append(chain[1:])
                 if e.v == i:
-                    out.append(chain[-2])
+                    out.append(chain[-2::-1])
             return out
         e = self.edges[self._edge_of_secondary[i]]
         chain = [e.u, *e.secondary, e.v]
         pos = chain.index(i)
-        return [chain[pos - 1], chain[pos + 1]]
+        return [chain[pos - 1::-1], chain[pos + 1:]]
 
     def node(self, i: int) -> Node:
-        """The value view of node ``i`` (attributes of the paper: images, location, yaw, bearings to neighbours)."""
+        """The value view of node ``i`` (attributes of the paper: images, location, yaw, bearings to neighbours).
+
+        ``bearings_deg`` has one entry per road direction leaving the node: the geodesic bearing to the neighbour
+        that way, or, where that neighbour shares the node's position (duplicate coordinates), to the first node
+        beyond it that does not; NaN where every node that way shares the position.
+        """
         self._check_node(i)
-        nb = self._neighbours(i)
-        bearings = tuple(float(b) for b in fast_initial_bearing_deg(
-            np.full(len(nb), self.lat[i]), np.full(len(nb), self.lon[i]), self.lat[nb], self.lon[nb]))
+        targets = []
+        for seq in self._directions(int(i)):
+            targets.append(next((j for j in seq if np.linalg.norm(self.xy[j] - self.xy[i]) >= _MIN_STEP_M), -1))
+        nb = np.array([t if t >= 0 else i for t in targets], dtype=int)
+        bearings = fast_initial_bearing_deg(np.full(len(nb), self.lat[i]), np.full(len(nb), self.lon[i]),
+                                            self.lat[nb], self.lon[nb])
+        bearings = tuple(float(b) if t >= 0 else float("nan") for b, t in zip(bearings, targets))
         return Node(index=int(i), id=self.node_ids[i], kind=PRIMARY if self.is_primary[i] else SECONDARY,
                     lat=float(self.lat[i]), lon=float(self.lon[i]), yaw_deg=float(self.yaw_deg[i]),
                     street_image=self.street_images[i], satellite_image=self.satellite_images[i],
@@ -348,6 +369,8 @@ class CityGraph:
             raise GraphError(f"heading must be a finite number of degrees, got {heading_deg}")
         scored = []
         for e in self.edges_at(node):
+            if np.isnan(e.bearing_u_deg):
+                continue  # a zero-length edge (duplicate positions) has no direction to compare
             diffs = [float(angle_diff_deg(e.bearing_leaving(node), heading_deg))]
             if e.u == e.v:  # a loop leaves its junction in two directions
                 diffs.append(float(angle_diff_deg(e.bearing_v_deg, heading_deg)))
@@ -455,6 +478,27 @@ class CityGraph:
             "median_secondary_spacing_m": med(steps), "total_road_km": float(lengths.sum() / 1000.0),
             "area_km2": float(area_km2),
         }
+
+
+def _check_chains(chains: list[list[int]], node_ids: list[str]) -> None:
+    """Chains must be non-empty lists of node indices in range, and no node may be both an end (primary) and an
+    interior (secondary) node: that would put a junction inside an edge."""
+    n = len(node_ids)
+    ends: set[int] = set()
+    interior: set[int] = set()
+    for k, chain in enumerate(chains):
+        if len(chain) == 0:
+            raise GraphError(f"chain {k} is empty; a chain is [u, q1, ..., qk, v] or [u] for an isolated node")
+        bad = [i for i in chain if not (isinstance(i, (int, np.integer)) and 0 <= int(i) < n)]
+        if bad:
+            raise GraphError(f"chain {k} refers to node index {bad[0]!r}, outside [0, {n})")
+        ends.update((int(chain[0]), int(chain[-1])))
+        interior.update(int(i) for i in chain[1:-1])
+    both = ends & interior
+    if both:
+        i = min(both)
+        raise GraphError(f"node {node_ids[i]!r} is an end of one chain and inside another; a node is either primary "
+                         "(the end of edges, or isolated) or secondary (inside exactly one edge), not both")
 
 
 def _not_collinear(xy: np.ndarray) -> bool:
