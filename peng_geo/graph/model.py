@@ -420,11 +420,8 @@ class CityGraph:
         """The edge whose polyline passes nearest to (lat, lon), the distance to it and the metres along it."""
         q = self.frame.to_xy(lat, lon)
         starts, ends, owner = self._segments
-        d = ends - starts
-        L2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-12)
-        t = np.clip(np.einsum("ij,ij->i", q - starts, d) / L2, 0.0, 1.0)
-        dist = np.linalg.norm(starts + t[:, None] * d - q, axis=1)
-        e = self.edges[int(owner[int(np.argmin(dist))])]
+        points, _, _ = _project_onto_segments(starts, ends, q)
+        e = self.edges[int(owner[int(np.argmin(np.linalg.norm(points - q, axis=1)))])]
         point, along = _project_onto_polyline(e.shape_xy, polyline_lengths(e.shape_xy), q)
         return EdgeHit(edge=e.index, distance_m=float(np.linalg.norm(point - q)), along_m=float(along), xy=point)
 
@@ -508,10 +505,15 @@ def _not_collinear(xy: np.ndarray) -> bool:
 
 def _project_onto_polyline(shape: np.ndarray, cum: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, float]:
     """Nearest point of a polyline to q and its distance along the polyline."""
-    a, b = shape[:-1], shape[1:]
+    p, t, length = _project_onto_segments(shape[:-1], shape[1:], q)
+    k = int(np.argmin(np.linalg.norm(p - q, axis=1)))
+    return p[k], float(cum[k] + t[k] * length[k])
+
+
+def _project_onto_segments(a: np.ndarray, b: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Project q (2,) onto segments a -> b (S, 2): nearest points (S, 2), their fraction t (S,) along each segment
+    and the segment lengths (S,)."""
     d = b - a
     L2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-12)
     t = np.clip(np.einsum("ij,ij->i", q - a, d) / L2, 0.0, 1.0)
-    p = a + t[:, None] * d
-    k = int(np.argmin(np.linalg.norm(p - q, axis=1)))
-    return p[k], float(cum[k] + t[k] * np.sqrt(L2[k]))
+    return a + t[:, None] * d, t, np.sqrt(L2)
