@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -21,3 +22,14 @@ def data_root() -> Path:
     if not root.is_dir():
         pytest.skip(f"real data root {root} is absent (set PENG_GEO_DATA to the folder holding shared/data)")
     return root
+
+
+# Hypothesis profiles. "ci" is derandomised (examples derived from each test's source, not a random seed) and keeps no
+# example database, so every run on every machine tries the same examples: a property test cannot fail CI at random,
+# and a failure reproduces exactly. It is loaded always, not only when $CI is set, because .ci/run does not set CI and
+# a random failure on a developer's machine is as misleading as one in CI. Per-test @settings (max_examples,
+# deadline) still apply on top of the profile. To hunt for new counterexamples, opt in to random search:
+# HYPOTHESIS_PROFILE=explore python -m pytest tests/test_solvers_synthetic.py (then pin what it finds as a test).
+settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
+settings.register_profile("explore", derandomize=False, database=None, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))

@@ -51,7 +51,9 @@ def test_crop_maps_known_direction_to_predicted_pixel(pano_yaw, crop_yaw, bearin
     cam = crop.camera
     want = expected_pixel(cam.fx, cam.cx, cam.cy, bearing - crop_yaw, elevation, pitch)
     got = centroid(crop.image)
-    assert np.linalg.norm(got - want) < 0.5
+    # Measured 0.025-0.041 px; sampling shifted by half a panorama pixel gives 0.10-0.40 px (less at wide FOV,
+    # where a crop pixel spans more panorama pixels), so 0.08 px is both ~2x headroom and a test of that shift.
+    assert np.linalg.norm(got - want) < 0.08
     # The returned pose agrees with the same closed form (camera_rotation is the crop's orientation).
     d = np.array([math.sin(math.radians(bearing)) * math.cos(math.radians(elevation)),
                   math.cos(math.radians(bearing)) * math.cos(math.radians(elevation)), math.sin(math.radians(elevation))])

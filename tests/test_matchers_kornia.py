@@ -9,16 +9,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import kornia.feature as KF  # required dependencies (setup.cfg): a broken install must fail here, not skip
 import numpy as np
 import pytest
+import torch
 
-torch = pytest.importorskip("torch")
-KF = pytest.importorskip("kornia.feature")
-
-import matchers  # noqa: E402
-from matchers import MatcherError, MatcherUnavailable, plan_resize  # noqa: E402
-from matchers.kornia_matchers import (DISK_WEIGHTS, LIGHTGLUE_DISK_WEIGHTS, LOFTR_WEIGHTS,  # noqa: E402
-                                      _rename_lightglue_keys)
+import matchers
+from matchers import MatcherError, MatcherUnavailable, plan_resize
+from matchers.kornia_matchers import DISK_WEIGHTS, LIGHTGLUE_DISK_WEIGHTS, LOFTR_WEIGHTS, _rename_lightglue_keys
 
 H0, W0 = 313, 471  # odd sizes
 H1, W1 = 240, 320

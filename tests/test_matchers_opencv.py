@@ -83,6 +83,23 @@ def test_resized_extraction_lands_on_full_resolution_keypoints(warped_pair: tupl
     assert np.all(np.abs(np.median(residual[close], axis=0)) < 0.05)
 
 
+def test_orb_positions_agree_across_pyramid_levels() -> None:
+    """ORB finds a texture's features at pyramid level l in the full image and near level l - 4 in the image at
+    exactly half size (1.2^4 ~ 2), so matched keypoints compare positions across levels. Mapped to full-size pixels
+    with the pixel-centre rule, here in the test, they must agree. Without ORB's level-position correction
+    (reported x_l * 1.2^l instead of (x_l + 0.5) * 1.2^l - 0.5) the median offset is 0.82 px; measured with it:
+    0.16 px (FAST's integer corners at two scales do not quantise alike, so not 0)."""
+    image = texture(480, 640)
+    half = cv2.resize(image, (320, 240), interpolation=cv2.INTER_AREA)  # exactly 0.5 on both axes
+    orb = matchers.get_matcher("orb")
+    result = orb.match_features(orb.extract(image), orb.extract(half))
+    in_full_pixels = (result.keypoints1 + 0.5) * 2.0 - 0.5
+    residual = in_full_pixels - result.keypoints0
+    close = np.linalg.norm(residual, axis=1) < 3.0  # the correct matches (measured: 1080 of 1164)
+    assert close.sum() >= 500
+    assert np.linalg.norm(np.median(residual[close], axis=0)) < 0.3
+
+
 def test_match_equals_extract_then_match_features(warped_pair: tuple[np.ndarray, np.ndarray]) -> None:
     image0, image1 = warped_pair
     sift = matchers.get_matcher("sift", max_keypoints=1000)

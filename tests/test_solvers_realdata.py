@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import matchers  # the project's own package: a broken install fails here; only absent *data* skips
 from solvers import (ABSOLUTE_METHODS, RELATIVE_METHODS, Camera, Pose, estimate_absolute_pose,
                      estimate_relative_pose, rotation_error_deg, triangulate)
 
@@ -26,7 +27,6 @@ class Views:
     """Lazily extracted SIFT features and cached matches of one image set."""
 
     def __init__(self, paths: dict[int, Path]) -> None:
-        matchers = pytest.importorskip("matchers", reason="the matchers package is needed for real-data tests")
         self.matcher = matchers.get_matcher("sift", max_keypoints=8000)
         self.paths = paths
         self._features: dict[int, object] = {}
@@ -97,7 +97,9 @@ def test_fountain_relative_pose_every_method(fountain) -> None:
             res = estimate_relative_pose(m.keypoints0, m.keypoints1, cams[i], cams[i + 1], method)
             assert res.success, f"pair ({i}, {i + 1}) {method}: {res.reason}"
             err = rotation_error_deg(res.pose.R, gt.R)
-            assert err < 1.0, f"pair ({i}, {i + 1}) {method}: rotation error {err:.3f} deg"
+            # The project's target is 1 deg (README); measured worst 0.032-0.036 deg, so the bound sits at ~4x the
+            # measured value: a regression shows long before the target is missed.
+            assert err < 0.15, f"pair ({i}, {i + 1}) {method}: rotation error {err:.3f} deg"
             worst[method] = max(worst[method], err)
     print("\nfountain relative, worst rotation error (deg):", {k: round(v, 3) for k, v in worst.items()})
 
@@ -112,7 +114,8 @@ def test_fountain_triangulate_then_pnp_every_method(fountain) -> None:
             res = estimate_absolute_pose(p2d, p3d, cams[i], method)
             assert res.success, f"image {i} {method}: {res.reason}"
             err = float(np.linalg.norm(res.pose.center - poses[i].center))
-            assert err < 0.02, f"image {i} {method}: centre error {err * 100:.2f} cm"
+            # Target 2 cm (README); measured worst 2.7-2.8 mm: bound at ~3.5x.
+            assert err < 0.01, f"image {i} {method}: centre error {err * 100:.2f} cm"
             errors[method].append(err)
     print("\nfountain PnP centre error (mm) median/max:",
           {m: (round(float(np.median(e)) * 1e3, 2), round(float(max(e)) * 1e3, 2)) for m, e in errors.items()})

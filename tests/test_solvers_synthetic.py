@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, note, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -71,7 +71,7 @@ def test_relative_pose_recovers_ground_truth(method: str, seed: int) -> None:
     assert np.median(np.abs(_sampson_residuals(res.pose.R, res.pose.t, n0, n1))) * 600 < 1.0
     E = res.essential_matrix
     x0, x1 = CAM0.unproject(s.kpts0[~s.outliers]), CAM1.unproject(s.kpts1[~s.outliers])
-    assert np.median(np.abs(np.sum(x1 * (x0 @ E.T), axis=1))) < 5e-3
+    assert np.median(np.abs(np.sum(x1 * (x0 @ E.T), axis=1))) < 2e-3  # measured <= 7e-4
     F = res.fundamental_matrix(CAM0, CAM1)
     assert F.shape == (3, 3) and np.linalg.matrix_rank(F) == 2
 
@@ -110,16 +110,72 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+def median_parallax_deg(s: Scene) -> float:
+    """Median angle at the true points between the rays to the two camera centres (independent of any estimate)."""
+    a, b = s.pose0.center - s.X, s.pose1.center - s.X
+    cos = np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+    return float(np.degrees(np.median(np.arccos(np.clip(cos, -1.0, 1.0)))))
+
+
+# Hypothesis runs under tests/conftest.py's "ci" profile (derandomised, no example database): the same examples on
+# every run and machine, so this test cannot fail CI at random.
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10_000), method=st.sampled_from(sorted(RELATIVE_METHODS)),
-       angle=st.floats(0.0, 0.5), baseline=st.floats(0.3, 3.0))
+       angle=st.floats(0.0, 0.5), baseline=st.floats(0.5, 3.0))
 def test_relative_pose_property_random_poses(seed: int, method: str, angle: float, baseline: float) -> None:
     s = make_scene(seed, n=200, noise_px=0.3, outlier_ratio=0.2, max_angle_rad=angle, baseline=baseline)
+    # Parallax floor: below ~2 deg median parallax the translation direction is barely determined (the rotation-
+    # translation valley of the 5-DoF cost is nearly flat and has local minima; docs/solvers.md, "Low parallax").
+    # Measured over 150 scenes at 1.7 deg (baseline 0.375): every back end has a tail of 4-9 deg translation error,
+    # opencv-magsac the longest. At >= 2 deg the worst of 400 random scenes was 1.9 deg (rotation 0.29 deg), so
+    # the bounds have ~2.5x slack for RANSAC randomness across scenes.
+    # A baseline of 0.5 gives ~2.2 deg for sideways motion; motion along the optical axis gives less, hence assume().
+    assume(median_parallax_deg(s) >= 2.0)
+    note(f"median parallax {median_parallax_deg(s):.2f} deg")
     res = estimate_relative_pose(s.kpts0, s.kpts1, CAM0, CAM1, method, seed=0)
     assert res.success, res.reason
     gt = s.pose1 @ s.pose0.inverse()
     assert rotation_error_deg(res.pose.R, gt.R) < 0.5
     assert translation_direction_error_deg(res.pose.t, gt.t) < 5.0
+
+
+@pytest.mark.parametrize("method", sorted(RELATIVE_METHODS))
+def test_relative_noise_free_is_exact(method: str) -> None:
+    """No noise, 25 % outliers: every back end must return the true pose to optimiser precision and keep every true
+    inlier. A systematic pixel error in an adapter (e.g. a missing or doubled +0.5 shift at the pycolmap boundary:
+    6.6e-3 deg rotation, 0.11 deg translation) shows up here and nowhere near the noisy tests' bounds."""
+    s = make_scene(11, noise_px=0.0)
+    res = estimate_relative_pose(s.kpts0, s.kpts1, CAM0, CAM1, method, seed=0)
+    assert res.success, res.reason
+    gt = s.pose1 @ s.pose0.inverse()
+    # Measured: PoseLib/pycolmap ~1e-6 deg; OpenCV 7e-5 / 7e-4 deg (the Sampson refinement stops at scipy's ftol).
+    assert rotation_error_deg(res.pose.R, gt.R) < 1e-3
+    assert translation_direction_error_deg(res.pose.t, gt.t) < 1e-2
+    assert res.inliers[~s.outliers].all()
+
+
+@pytest.mark.parametrize("method", sorted(RELATIVE_METHODS))
+def test_fundamental_matrix_matches_ground_truth_with_two_cameras(method: str) -> None:
+    """F must be K1^-T [t]x R K0^-1 (camera 1 on the left): built here from the true pose and the two (different)
+    cameras, compared up to scale and sign, and checked geometrically: the noise-free projections of the true points
+    lie on the estimated F's epipolar lines."""
+    s = make_scene(0)
+    res = estimate_relative_pose(s.kpts0, s.kpts1, CAM0, CAM1, method, seed=0)
+    assert res.success, res.reason
+    gt = s.pose1 @ s.pose0.inverse()
+    F_true = np.linalg.inv(CAM1.K).T @ _skew(gt.t) @ gt.R @ np.linalg.inv(CAM0.K)
+    F_true /= np.linalg.norm(F_true)
+    F = res.fundamental_matrix(CAM0, CAM1)
+    assert np.linalg.norm(F) == pytest.approx(1.0)
+    # Measured 1.0-1.7e-5 (0.5 px noise); with the two intrinsics swapped 3.0e-3.
+    assert min(np.linalg.norm(F - F_true), np.linalg.norm(F + F_true)) < 1e-4
+    u0 = CAM0.project(s.pose0.transform(s.X))  # the true inliers, without the noise
+    u1 = CAM1.project(s.pose1.transform(s.X))
+    lines = np.column_stack([u0, np.ones(len(u0))]) @ F.T
+    distance = np.abs(np.sum(np.column_stack([u1, np.ones(len(u1))]) * lines, axis=1)) / np.hypot(*lines[:, :2].T)
+    # Measured: median 0.12-0.14 px, max 0.9-1.2 px (the pose itself is estimated from 0.5 px noise);
+    # with the two intrinsics swapped: median 48 px.
+    assert np.median(distance) < 0.5 and distance.max() < 2.0
 
 
 def test_relative_nan_rows_are_dropped_not_fatal() -> None:
@@ -143,7 +199,8 @@ def test_relative_degenerate_inputs_fail_with_reason(method: str) -> None:
         "all NaN": (np.full((50, 2), np.nan), s.kpts1[:50], "finite"),
         "all outliers": (random0, random1, "inliers"),
         "collinear": (line, line + [5.0, 0.0], "collinear"),
-        "no baseline": (s.kpts0, s.kpts0, ""),  # identical images: OpenCV finds no E, the others no parallax
+        # Identical images: OpenCV's E has no decomposition with the points in front; the others see no parallax.
+        "no baseline": (s.kpts0, s.kpts0, "in front of both cameras" if method.startswith("opencv") else "parallax"),
         "empty": (np.empty((0, 2)), np.empty((0, 2)), "at least"),
     }
     for name, (k0, k1, word) in cases.items():
@@ -175,6 +232,31 @@ def test_triangulate_property_noise_free(seed: int, refine: int) -> None:
     # Points seen at an angle under 1 degree are rejected by design; every other point is recovered.
     assert valid.mean() > 0.5
     np.testing.assert_allclose(X[valid], s.X[valid], atol=1e-6)
+
+
+def test_triangulate_refinement_reaches_the_reprojection_optimum_on_noisy_data() -> None:
+    """1 px noise: DLT minimises an algebraic error, not the pixel error; refine_iterations must reach the pixel-error
+    minimum of each point, found here independently by scipy from the true point (measured: DLT's mean summed squared
+    error 0.911 px^2, the optimum 0.8415, refined 3 steps equal to the optimum within 1e-12)."""
+    from scipy.optimize import least_squares
+
+    s = make_scene(12, n=100, noise_px=1.0, outlier_ratio=0.0)
+    views = [(CAM0, s.pose0, s.kpts0), (CAM1, s.pose1, s.kpts1)]
+
+    def sq_error(X: np.ndarray) -> np.ndarray:  # summed squared pixel error of each point over both views
+        return sum(np.sum((cam.project(pose.transform(X)) - px) ** 2, axis=1) for cam, pose, px in views)
+
+    def residuals(x: np.ndarray, i: int) -> np.ndarray:
+        return np.concatenate([cam.project(pose.transform(x[None]))[0] - px[i] for cam, pose, px in views])
+
+    optimum = np.array([least_squares(residuals, s.X[i], args=(i,), xtol=1e-14, ftol=1e-14, gtol=1e-14).x
+                        for i in range(len(s.X))])
+    X_dlt, valid_dlt = triangulate(s.kpts0, s.kpts1, CAM0, s.pose0, CAM1, s.pose1)
+    X_ref, valid_ref = triangulate(s.kpts0, s.kpts1, CAM0, s.pose0, CAM1, s.pose1, refine_iterations=3)
+    assert valid_dlt.all() and valid_ref.all()
+    e_dlt, e_ref, e_opt = sq_error(X_dlt), sq_error(X_ref), sq_error(optimum)
+    np.testing.assert_allclose(e_ref, e_opt, atol=1e-8)
+    assert np.all(e_ref <= e_dlt + 1e-12) and e_ref.mean() < 0.95 * e_dlt.mean()
 
 
 def test_triangulate_filters() -> None:
@@ -239,13 +321,28 @@ def test_absolute_pose_recovers_ground_truth(method: str, seed: int) -> None:
     assert res.method == method and res.runtime_s > 0
 
 
+@pytest.mark.parametrize("method", sorted(ABSOLUTE_METHODS))
+def test_absolute_noise_free_is_exact(method: str) -> None:
+    """No noise, 30 % outliers: the true pose to optimiser precision and every true inlier kept. A half-pixel shift
+    of the keypoints but not of the principal point at the pycolmap boundary moves the pose by 0.05 deg / 1.9 mm,
+    well inside test_absolute_pose_recovers_ground_truth's bounds, but not this test's."""
+    uv, X, pose, outliers = make_pnp(11, noise_px=0.0)
+    res = estimate_absolute_pose(uv, X, CAM1, method, seed=0)
+    assert res.success, res.reason
+    # Measured: rotation <= 1.2e-6 deg, centre <= 8e-8 m for every back end.
+    assert rotation_error_deg(res.pose.R, pose.R) < 1e-4
+    assert np.linalg.norm(res.pose.center - pose.center) < 1e-5
+    assert res.inliers[~outliers].all()
+
+
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 10_000), method=st.sampled_from(sorted(ABSOLUTE_METHODS)))
 def test_absolute_pose_property_random_poses(seed: int, method: str) -> None:
     uv, X, pose, _ = make_pnp(seed, n=120, noise_px=0.3, outlier_ratio=0.2)
     res = estimate_absolute_pose(uv, X, CAM1, method, seed=0)
     assert res.success, res.reason
-    assert rotation_error_deg(res.pose.R, pose.R) < 0.2
+    # Measured over 200 random scenes: worst 0.030 deg and 5.3 mm.
+    assert rotation_error_deg(res.pose.R, pose.R) < 0.1
     assert np.linalg.norm(res.pose.center - pose.center) < 0.02
 
 
@@ -290,7 +387,10 @@ def test_absolute_degenerate_inputs_fail_with_reason(method: str) -> None:
         "NaN": (np.full((40, 2), np.nan), X[:40], "finite"),
         "collinear 3D": (CAM0.project(line3d), line3d, "collinear"),
         "camera in the points' plane": (CAM0.project(plane_through_centre), plane_through_centre, "collinear"),
-        "all outliers": (rng.uniform([0, 0], [800, 600], (300, 2)), random3d, ""),
+        # OpenCV's EPnP / SQPnP RANSAC give up ("found no pose"); P3P, pycolmap and PoseLib return a pose that
+        # explains a handful of points, which min_inliers rejects.
+        "all outliers": (rng.uniform([0, 0], [800, 600], (300, 2)), random3d,
+                         "found no pose" if method in ("opencv-epnp", "opencv-sqpnp") else "inliers"),
         "empty": (np.empty((0, 2)), np.empty((0, 3)), "at least"),
     }
     for name, (p2d, p3d, word) in cases.items():
