@@ -1,10 +1,37 @@
 """The ``peng-geo`` command line. Each sub-command lives in ``peng_geo/commands/<name>.py`` and exposes
-``register(subparsers)``; this module only wires them together and turns library errors into clear exits."""
+``register(subparsers)``; this module only wires them together and turns failures into clear exits.
+
+Failure contract (every command gets it without doing anything; :func:`run` implements it):
+
+* **Expected failures print one line on stderr and exit with code 2**: ``peng-geo: error: <message>``. They are
+  argparse usage errors (bad or missing options, values failing a ``type=``), any ``peng_geo.errors.PengGeoError``
+  (printed with :meth:`~peng_geo.errors.PengGeoError.cli_message`, so a CLI hint replaces an API hint), the
+  ``solvers`` / ``matchers`` input errors, and ``OSError``\\s that name a file (permission denied, disk full...).
+* **Unexpected exceptions** (bugs) print one line, ``peng-geo: internal error: <Type>: <message>``, plus the path of
+  a file holding the full traceback, and exit with code 1. ``--debug`` (accepted after any sub-command too) or
+  ``PENG_GEO_DEBUG=1`` prints the traceback of any failure instead. Ctrl-C exits 130 with one line.
+
+How a command module should report problems:
+
+* Validate arguments **before doing work** (so a failure leaves no partial output) with :mod:`peng_geo.cliutil`:
+  ``output_file(args.out, "--out", suffixes={".json"})``, ``output_folder(args.out, "--out")``,
+  ``input_file(path, "--graph")``, ``input_folder(path, "--images")``; and argparse types
+  ``type=int_type(minimum=0)``, ``type=float_type(minimum=0, exclusive=True)``.
+* Raise ``UsageError("{name} must be ..., got ...", argument="seed", flag="--seed")`` for other bad values: the
+  message names ``seed`` in API use and ``--seed`` in CLI use.
+* A library error whose fix reads differently on the command line takes ``hint=`` (API) and ``cli_hint=`` (CLI):
+  ``GraphFormatError("x.jpg: no GPS", hint="pass on_bad_image='skip'", cli_hint="leave out --strict")``.
+* Never ``raise SystemExit("message")`` (exit code 1, no prefix) or print tracebacks; ``--debug`` is reserved.
+"""
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+import tempfile
+import traceback
+from collections.abc import Callable
 
 from peng_geo import __version__
 from peng_geo.errors import MatcherError, MatcherUnavailable, PengGeoError, SolverInputError
@@ -12,10 +39,26 @@ from peng_geo.errors import MatcherError, MatcherUnavailable, PengGeoError, Solv
 # Sub-command modules, in the order ``peng-geo --help`` lists them.
 COMMANDS = ("graph", "synth")
 
+EXIT_USAGE, EXIT_INTERNAL, EXIT_INTERRUPTED = 2, 1, 130
+_EXPECTED = (PengGeoError, SolverInputError, MatcherError, MatcherUnavailable)
+
+
+class CliParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line (``prog: error: ...; see prog --help``, exit 2) and which
+    accepts ``--debug`` at every level. Sub-parsers made with ``subparsers.add_parser`` are of this class too."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                          help="on failure, print the full Python traceback")
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {_one_line(message)}; see `{self.prog} --help`\n")
+
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="peng-geo", description="Pose-Enhanced Geo-Localisation: city graphs, "
-                                     "synthetic cities, matching and pose estimation.")
+    parser = CliParser(prog="peng-geo", description="Pose-Enhanced Geo-Localisation: city graphs, "
+                       "synthetic cities, matching and pose estimation.")
     parser.add_argument("--version", action="version", version=f"peng-geo {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
@@ -25,11 +68,66 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    debug = bool(getattr(args, "debug", False)) or os.environ.get("PENG_GEO_DEBUG", "") not in ("", "0")
+    return run(args.func, args, debug=debug)
+
+
+def run(func: Callable[[argparse.Namespace], int | None], args: argparse.Namespace, *, debug: bool = False) -> int:
+    """Call one command under the failure contract of this module's docstring; returns the exit code."""
     try:
-        return int(args.func(args) or 0)
-    except (PengGeoError, SolverInputError, MatcherError, MatcherUnavailable) as exc:
-        print(f"peng-geo: error: {exc}", file=sys.stderr)
-        return 2
+        return int(func(args) or 0)
+    except KeyboardInterrupt:
+        print("peng-geo: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except _EXPECTED as exc:
+        return _expected_failure(exc, exc.cli_message() if isinstance(exc, PengGeoError) else str(exc), debug)
+    except OSError as exc:
+        if exc.filename is None:
+            return _internal_failure(exc, debug)
+        return _expected_failure(exc, _os_error_text(exc), debug)
+    except Exception as exc:  # a bug: keep the traceback, show one line
+        return _internal_failure(exc, debug)
+
+
+def _expected_failure(exc: BaseException, text: str, debug: bool) -> int:
+    if debug:
+        traceback.print_exception(exc, file=sys.stderr)
+    print(f"peng-geo: error: {_one_line(text)}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def _internal_failure(exc: BaseException, debug: bool) -> int:
+    summary = _one_line(f"{type(exc).__name__}: {exc}")
+    if debug:
+        traceback.print_exception(exc, file=sys.stderr)
+        print(f"peng-geo: internal error: {summary}", file=sys.stderr)
+        return EXIT_INTERNAL
+    where = _save_traceback(exc)
+    print(f"peng-geo: internal error: {summary} (a bug: please report it; full traceback in {where}, or rerun "
+          "with --debug)", file=sys.stderr)
+    return EXIT_INTERNAL
+
+
+def _os_error_text(exc: OSError) -> str:
+    names = " -> ".join(str(n) for n in (exc.filename, exc.filename2) if n is not None)
+    return f"{names}: {exc.strerror or exc}"
+
+
+def _save_traceback(exc: BaseException) -> str:
+    """Write the traceback to a new file under ``$PENG_GEO_TRACEBACK_DIR`` (default: the temp folder)."""
+    text = "".join(traceback.format_exception(exc))
+    try:
+        folder = os.environ.get("PENG_GEO_TRACEBACK_DIR") or tempfile.gettempdir()
+        fd, path = tempfile.mkstemp(prefix="peng-geo-traceback-", suffix=".txt", dir=folder)
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(f"peng-geo {__version__}\n{' '.join(sys.argv)}\n{text}")
+        return path
+    except OSError:
+        return "nowhere (the temp folder is not writable)"
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
 
 
 if __name__ == "__main__":

@@ -49,7 +49,7 @@ def test_graph_build_osm_cli(tmp_path, data_root):
     assert stats["n_primary"] > 0 and 8.5 < stats["median_secondary_spacing_m"] < 11.5
 
 
-def test_graph_build_images_cli_missing_gps(tmp_path):
+def test_graph_build_images_cli_skips_missing_gps_or_fails_with_strict(tmp_path):
     from datetime import datetime, timedelta
 
     from test_graph_builders import ORIGIN, direct, write_geotagged
@@ -60,12 +60,106 @@ def test_graph_build_images_cli_missing_gps(tmp_path):
                         heading=0.0)
     write_geotagged(tmp_path / "drive" / "nogps.jpg", None, t0 + timedelta(seconds=10))
     out = tmp_path / "drive.json"
-    failed = run_cli("graph", "build", "--from", "images", tmp_path / "drive", "--out", out, check=False)
-    assert failed.returncode == 2 and "nogps.jpg" in failed.stderr and not out.exists()
-    run_cli("graph", "build", "--from", "images", tmp_path / "drive", "--out", out, "--skip-missing-gps")
+    failed = run_cli("graph", "build", "--from", "images", tmp_path / "drive", "--out", out, "--strict", check=False)
+    assert failed.returncode == 2 and "nogps.jpg" in failed.stderr and "--positions" in failed.stderr
+    assert not out.exists() and not (tmp_path / "drive.report.json").exists()
+    built = run_cli("graph", "build", "--from", "images", tmp_path / "drive", "--out", out)
+    assert "skipped 1 of 7 images (1 no gps): nogps.jpg" in built.stderr and "drive.report.json" in built.stderr
     stats = json.loads(run_cli("graph", "stats", out, "--json").stdout)
     assert stats["n_primary"] == 2 and stats["n_secondary"] == 4            # one straight drive: two dead ends
     assert stats["median_secondary_spacing_m"] == pytest.approx(10.0, abs=0.01)
+    report = json.loads((tmp_path / "drive.report.json").read_text())
+    assert [s["path"] for s in report["skipped_images"]] == ["nogps.jpg"] and report["build"]["images_used"] == 6
+
+
+def test_graph_build_50_good_and_3_corrupt_images_reports_the_3(tmp_path):
+    import numpy as np
+    from datetime import timedelta
+
+    from test_graph_builders import T0, _at, write_geotagged
+
+    folder = tmp_path / "capture"
+    for k in range(50):                                       # an L-shaped drive, 10 m steps, one image a second
+        x, y = (0.0, 10.0 * k) if k < 25 else (10.0 * (k - 24), 240.0)
+        write_geotagged(folder / f"IMG_{k:04d}.jpg", _at(x, y), T0 + timedelta(seconds=k))
+    good = (folder / "IMG_0000.jpg").read_bytes()
+    (folder / "IMG_9001.jpg").write_bytes(good[: len(good) // 3])                  # truncated
+    (folder / "IMG_9002.jpg").write_bytes(b"")                                     # empty
+    (folder / "IMG_9003.jpg").write_bytes(bytes(np.random.default_rng(1).integers(0, 256, 4000, dtype=np.uint8)))
+    out = tmp_path / "capture.json"
+    built = run_cli("graph", "build", "--from", "images", folder, "--out", out)
+    assert "skipped 3 of 53 images (3 unreadable): IMG_9001.jpg, IMG_9002.jpg, IMG_9003.jpg" in built.stderr
+    report = json.loads((tmp_path / "capture.report.json").read_text())
+    assert sorted(s["path"] for s in report["skipped_images"]) == ["IMG_9001.jpg", "IMG_9002.jpg", "IMG_9003.jpg"]
+    assert {s["reason"] for s in report["skipped_images"]} == {"unreadable"}
+    assert report["build"]["images_found"] == 53 and report["build"]["images_used"] == 50
+    assert report["build"]["images_skipped_unreadable"] == 3
+    stats = json.loads(run_cli("graph", "stats", out, "--json").stdout)
+    assert stats["n_primary"] + stats["n_secondary"] == 50 and stats["n_edges"] == 1
+
+
+def test_graph_build_mapillary_folder_cli(tmp_path):
+    from test_image_metadata import _mapillary_drive
+
+    names = _mapillary_drive(tmp_path / "mly")
+    out = tmp_path / "mly.json"
+    run_cli("graph", "build", "--from", "images", tmp_path / "mly", "--out", out)
+    report = json.loads((tmp_path / "mly.report.json").read_text())
+    assert report["build"]["sequences"] == 1 and report["build"]["time_from_mapillary"] == len(names)
+    assert report["skipped_images"] == []
+
+
+def test_raw_tracebacks_of_the_issue_are_one_line_errors(tmp_path):
+    """The five cases that printed tracebacks, run as a user runs them (a subprocess)."""
+    folder = write_panos(tmp_path / "panos")
+    graph = tmp_path / "g.json"
+    run_cli("graph", "build", "--from", "panos", folder, "--out", graph, "--min-component-size", "3")
+    (tmp_path / "adir").mkdir()
+    cases = [(("graph", "build", "--from", "panos", folder, "--out", tmp_path / "adir"), "--out"),
+             (("graph", "build", "--from", "panos", folder, "--out", "/proc/peng-geo/g.json"), "--out"),
+             (("graph", "plot", graph, "--out", tmp_path / "x.xyz"), "--out"),
+             (("synth", "--seed", "-1", "--out", tmp_path / "city"), "--seed"),
+             (("synth", "--out", graph), "--out")]
+    for argv, flag in cases:
+        proc = run_cli(*argv, check=False)
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1 and flag in proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["adir", "g.json", "g.report.json", "panos"]
+
+
+def test_unexpected_errors_give_one_line_and_a_traceback_file(tmp_path, capsys, monkeypatch):
+    import argparse
+
+    from peng_geo.cli import run
+
+    monkeypatch.setenv("PENG_GEO_TRACEBACK_DIR", str(tmp_path))
+
+    def buggy(args: argparse.Namespace) -> int:
+        return {}["missing key"]
+
+    assert run(buggy, argparse.Namespace()) == 1
+    err = capsys.readouterr().err
+    [saved] = list(tmp_path.glob("peng-geo-traceback-*.txt"))
+    assert err.count("\n") == 1 and "internal error: KeyError: 'missing key'" in err and str(saved) in err
+    assert "Traceback" not in err and "in buggy" in saved.read_text()
+    assert run(buggy, argparse.Namespace(), debug=True) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "in buggy" in err and len(list(tmp_path.iterdir())) == 1
+
+
+def test_debug_flag_after_the_sub_command_shows_the_traceback(tmp_path):
+    proc = run_cli("graph", "stats", tmp_path / "nope.json", "--debug", check=False)
+    assert proc.returncode == 2 and "Traceback" in proc.stderr and "UsageError" in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith("peng-geo: error: GRAPH")
+
+
+def test_api_and_cli_messages_name_the_argument_and_the_flag():
+    from peng_geo.errors import UsageError
+
+    exc = UsageError("{name} must be >= 0, got -1", argument="seed", flag="--seed", hint="pass 0")
+    assert str(exc) == "seed must be >= 0, got -1; pass 0"
+    assert exc.cli_message() == "--seed must be >= 0, got -1; pass 0"
+    assert isinstance(exc, ValueError)
 
 
 def test_graph_plot_draws_primary_and_secondary_nodes(tmp_path):

@@ -467,28 +467,36 @@ def test_images_one_link_per_contact(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- images: bad inputs
-def test_images_missing_gps_is_an_error_naming_the_file_or_skipped(tmp_path):
+def test_images_missing_gps_is_skipped_and_listed_or_an_error(tmp_path):
     for k in range(3):
         write_geotagged(tmp_path / f"ok{k}.jpg", direct(ORIGIN, 0, 10.0 * k), T0 + timedelta(seconds=k))
     write_geotagged(tmp_path / "sub" / "nogps.jpg", None, T0 + timedelta(seconds=5))
-    with pytest.raises(GraphFormatError, match="no GPS position") as info:
-        build_from_images(tmp_path)
-    assert "nogps.jpg" in str(info.value)
-    g = build_from_images(tmp_path, on_missing_gps="skip")
+    g = build_from_images(tmp_path)
     assert g.num_nodes == 3 and g.metadata["build"]["images_skipped_no_gps"] == 1
+    assert [(s["path"], s["reason"]) for s in g.metadata["skipped_images"]] == [("sub/nogps.jpg", "no_gps")]
+    with pytest.raises(GraphFormatError, match="no GPS position") as info:
+        build_from_images(tmp_path, on_bad_image="error")
+    assert "nogps.jpg" in str(info.value) and "on_bad_image" in str(info.value)
+    assert "--strict" in info.value.cli_message() and "on_bad_image" not in info.value.cli_message()
+    with pytest.raises(GraphFormatError, match="nogps.jpg"):
+        build_from_images(tmp_path, on_missing_gps="error")
 
 
 def test_images_folder_with_no_gps_at_all(tmp_path):
     write_geotagged(tmp_path / "x.jpg", None, T0)
-    with pytest.raises(GraphFormatError, match="none of the 1 images has a GPS position"):
-        build_from_images(tmp_path, on_missing_gps="skip")
+    with pytest.raises(GraphFormatError, match="none of the 1 images is usable .1 no gps.") as info:
+        build_from_images(tmp_path)
+    assert "positions=FILE" in str(info.value) and "--positions FILE" in info.value.cli_message()
 
 
-def test_images_corrupt_jpeg_is_an_error_naming_it(tmp_path):
+def test_images_corrupt_jpeg_is_skipped_or_an_error_naming_it(tmp_path):
     write_geotagged(tmp_path / "ok.jpg", ORIGIN, T0)
     (tmp_path / "garbage.jpg").write_bytes(b"\xff\xd8\xff\xe0 definitely not a jpeg" * 10)
+    g = build_from_images(tmp_path)
+    assert g.node_ids == ["ok.jpg"] and g.metadata["skipped_images"][0]["path"] == "garbage.jpg"
+    assert g.metadata["skipped_images"][0]["reason"] == "unreadable"
     with pytest.raises(ImageError, match="garbage.jpg"):
-        build_from_images(tmp_path)
+        build_from_images(tmp_path, on_bad_image="error")
 
 
 def test_images_truncated_jpeg_is_an_error_naming_it(tmp_path):
@@ -501,6 +509,8 @@ def test_images_truncated_jpeg_is_an_error_naming_it(tmp_path):
     full.unlink()
     (tmp_path / "cut.jpg").write_bytes(data[: len(data) * 2 // 3])
     with pytest.raises(ImageError, match="cut.jpg"):
+        build_from_images(tmp_path, on_bad_image="error")
+    with pytest.raises(GraphFormatError, match="none of the 1 images is usable .1 unreadable.*cut.jpg"):
         build_from_images(tmp_path)
 
 

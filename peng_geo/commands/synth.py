@@ -5,6 +5,8 @@ import argparse
 import os
 from pathlib import Path
 
+from peng_geo.cliutil import input_folder, int_type, output_folder
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("synth", help="generate a synthetic city with exact ground truth",
@@ -14,14 +16,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", choices=["tiny", "demo", "manhattan"], default="tiny",
                    help="tiny: 69 nodes (tests); demo: 473 nodes, 200 queries; manhattan: a box of the real "
                         "Touchdown graph (needs --data-root)")
-    p.add_argument("--seed", type=int, default=0, help="the same seed gives byte-identical images")
+    p.add_argument("--seed", type=int_type(minimum=0), default=0, help="the same seed gives byte-identical images")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--difficulty", choices=["easy", "realistic", "hard"], default="realistic",
                    help="query appearance change and reference metadata error (see the README's Difficulty table)")
     p.add_argument("--fov", type=float, choices=[70.0, 90.0, 120.0], default=90.0,
                    help="horizontal field of view of the queries, degrees")
-    p.add_argument("--queries", type=int, default=None, help="number of queries (default: the preset's)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
+    p.add_argument("--queries", type=int_type(minimum=0), default=None,
+                   help="number of queries (default: the preset's)")
+    p.add_argument("--workers", type=int_type(minimum=1), default=os.cpu_count() or 1,
+                   help="processes (default: all cores)")
     p.add_argument("--data-root", type=Path, default=None,
                    help="folder holding manhattan-touchdown/ (default $PENG_GEO_DATA or ../shared/data)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -30,8 +34,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from peng_geo.synth.dataset import generate_city
+    output_folder(args.out, "--out")
+    if args.data_root is not None:
+        input_folder(args.data_root, "--data-root", "data folder")
     s = generate_city(args.out, preset=args.preset, seed=args.seed, difficulty_name=args.difficulty,
-                      fov_deg=args.fov, workers=max(1, args.workers), data_root=args.data_root,
+                      fov_deg=args.fov, workers=args.workers, data_root=args.data_root,
                       progress=not args.quiet, n_queries=args.queries)
     means = ", ".join(f"{k} {v:.2f} s" for k, v in s["mean_s"].items())
     print(f"wrote {s['out']}: {s['images']} images ({s['skipped']} already there) in {s['total_s']:.1f} s"

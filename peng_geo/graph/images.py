@@ -1,4 +1,4 @@
-"""Builder from a folder of geotagged street images (EXIF GPS and compass heading, as phones and Mapillary write).
+"""Builder from a folder of geotagged street images (EXIF, Mapillary, XMP or a sidecar say where, when, which way).
 
 Every image becomes a node. Images are grouped into capture sequences in capture-time order: an image continues the
 open sequence whose last image is at most ``max_gap_s`` earlier and ``max_jump_m`` away (the nearest such), otherwise
@@ -8,118 +8,69 @@ sequence are linked. Where two sequences pass within ``junction_radius_m`` of ea
 place it visited much earlier) their mutually nearest images are linked, once per contact, so crossing drives make
 junctions. The shared ``decompose`` then makes primary nodes (degree != 2) and chains.
 
-EXIF read (Pillow): GPS IFD 0x8825: GPSLatitude/Ref, GPSLongitude/Ref (degree/minute/second rationals, or one decimal
-value), GPSImgDirection/Ref (``T`` true north, ``M`` magnetic: ``magnetic_declination_deg`` is added); Exif IFD
-0x8769: DateTimeOriginal + SubSecTimeOriginal + OffsetTimeOriginal, falling back to DateTime (IFD0) and then to the
-GPS UTC date/time stamp. Times with an offset are converted to UTC; times without one are compared as they are
-(one camera's clock is consistent with itself).
+Metadata: position, capture time, compass heading and sequence id are read by the readers of
+:mod:`peng_geo.graph.capture`, first source first: a sidecar ``positions`` file, Mapillary's ImageDescription JSON,
+EXIF, XMP. Images of one sequence id (Mapillary's ``MAPSequenceUUID``, a sidecar ``sequence`` column) form one capture
+sequence, ordered by time (or name) and never split; the others are grouped as above. With ``order="name"`` images
+are ordered by path (digit runs compared by value) and split only by ``max_jump_m``: for folders without capture times.
+
+Bad images (corrupt or truncated files, malformed metadata, no position, no capture time when ordering by time) are
+skipped and listed in ``metadata["skipped_images"]`` by default (``on_bad_image="skip"``): one bad file among hundreds
+should not stop a build, and the list says which to look at. ``on_bad_image="error"`` raises at the first one. A build
+with no usable image left always fails, saying why the images were skipped.
 """
 from __future__ import annotations
 
 import math
 import re
 from collections import Counter, defaultdict
-from dataclasses import dataclass
-from datetime import datetime, timedelta, timezone
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 from scipy.spatial import cKDTree
 
-from peng_geo.errors import GraphFormatError, ImageError
+from peng_geo.errors import GraphFormatError, ImageError, UsageError
 from peng_geo.geo import LocalFrame, fast_initial_bearing_deg
+from peng_geo.graph.capture import Capture, merge, read_exif, read_mapillary, read_positions, read_xmp
 from peng_geo.graph.model import CityGraph
 from peng_geo.graph.topology import decompose
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".tif", ".tiff", ".png", ".webp"})
 
-_GPS_IFD, _EXIF_IFD = 0x8825, 0x8769
-_GPS_LAT_REF, _GPS_LAT, _GPS_LON_REF, _GPS_LON = 1, 2, 3, 4
-_GPS_TIME, _GPS_DATE, _GPS_DIR_REF, _GPS_DIR = 7, 29, 16, 17
-_DATETIME, _DATETIME_ORIGINAL = 0x0132, 0x9003
-_OFFSET_TIME, _OFFSET_TIME_ORIGINAL = 0x9010, 0x9011
-_SUBSEC_TIME, _SUBSEC_TIME_ORIGINAL = 0x9290, 0x9291
-_EXIF_DATETIME = re.compile(r"(\d{4})[:\-](\d{2})[:\-](\d{2})[ T](\d{2}):(\d{2}):(\d{2})")
-_EXIF_OFFSET = re.compile(r"([+-])(\d{2}):?(\d{2})")
 _MIN_STEP_M = 1.0  # steps shorter than this (a car waiting at a light) give no usable travel direction
 
 
 @dataclass(frozen=True)
 class ImageRecord:
-    """What the builder needs from one image's EXIF."""
+    """What the builder needs from one image's metadata (merged from the sources of :mod:`.capture`)."""
 
     path: str                 # relative to the folder, POSIX separators
-    lat: float
-    lon: float
-    time_s: float             # capture time, seconds (POSIX time when the offset or GPS time is known)
+    lat: float | None
+    lon: float | None
+    time_s: float | None      # capture time, seconds (POSIX time when the offset is known)
     heading_deg: float | None  # true-north compass heading of the camera, None when absent
     heading_ref: str | None   # "T", "M" or None
+    sequence: str | None = None                        # capture-sequence id, None when the sources give none
+    sources: dict[str, str] = field(default_factory=dict)  # {"position": "exif", "time": "mapillary", ...}
 
 
-# ---------------------------------------------------------------------------------------------- EXIF reading
-def _text(value) -> str | None:
-    if value is None:
-        return None
-    if isinstance(value, bytes):
-        value = value.decode("ascii", "replace")
-    return str(value).strip("\x00 ").strip() or None
+@dataclass
+class SkippedImage:
+    """An image left out of a build and why: ``reason`` is one of ``SKIP_REASONS``; ``detail`` the full message."""
+
+    path: str
+    reason: str
+    detail: str
 
 
-def _degrees(value, ref, what: str, path: Path) -> float:
-    """EXIF degree/minute/second rationals (or one decimal value) and N/S/E/W ref -> signed decimal degrees."""
-    parts = value if isinstance(value, (tuple, list)) else (value,)
-    try:
-        nums = [float(p) for p in parts]
-    except (TypeError, ValueError, ZeroDivisionError):
-        raise GraphFormatError(f"{path}: EXIF {what} {value!r} is not a number of degrees") from None
-    if not 1 <= len(nums) <= 3 or not all(math.isfinite(x) for x in nums):
-        raise GraphFormatError(f"{path}: EXIF {what} {value!r} is not degrees/minutes/seconds")
-    deg = sum(x / 60.0 ** k for k, x in enumerate(nums))
-    return -deg if _text(ref) in ("S", "W") else deg
+#: Why an image can be left out: the file cannot be decoded; a metadata value is malformed; no position from any
+#: source; no capture time (only with ``order="time"``).
+SKIP_REASONS = ("unreadable", "bad_metadata", "no_gps", "no_time")
 
 
-def _parse_time(stamp: str | None, subsec: str | None, offset: str | None) -> float | None:
-    """EXIF 'YYYY:MM:DD HH:MM:SS' + sub-second digits + '+HH:MM' offset -> seconds, or None when unparseable."""
-    m = _EXIF_DATETIME.match(stamp or "")
-    if not m:
-        return None
-    try:
-        t = datetime(*(int(g) for g in m.groups()), tzinfo=timezone.utc)
-    except ValueError:  # e.g. the all-zero date some cameras write when their clock is unset
-        return None
-    seconds = t.timestamp()
-    if subsec and subsec.isdigit():
-        seconds += int(subsec) / 10 ** len(subsec)
-    om = _EXIF_OFFSET.fullmatch(offset or "")
-    if om:
-        sign = 1 if om.group(1) == "+" else -1
-        seconds -= sign * timedelta(hours=int(om.group(2)), minutes=int(om.group(3))).total_seconds()
-    return seconds
-
-
-def _gps_time(gps) -> float | None:
-    """GPSDateStamp + GPSTimeStamp (UTC) -> seconds, the fallback when no camera clock time is recorded."""
-    date, hms = _text(gps.get(_GPS_DATE)), gps.get(_GPS_TIME)
-    if not date or not isinstance(hms, (tuple, list)) or len(hms) != 3:
-        return None
-    try:
-        h, mi, s = (float(x) for x in hms)
-    except (TypeError, ValueError, ZeroDivisionError):
-        return None
-    base = _parse_time(f"{date} 00:00:00", None, None)
-    return None if base is None or not math.isfinite(h + mi + s) else base + 3600 * h + 60 * mi + s
-
-
-def _capture_time(exif, exif_ifd, gps) -> float | None:
-    t = _parse_time(_text(exif_ifd.get(_DATETIME_ORIGINAL)), _text(exif_ifd.get(_SUBSEC_TIME_ORIGINAL)),
-                    _text(exif_ifd.get(_OFFSET_TIME_ORIGINAL)))
-    if t is None:
-        t = _parse_time(_text(exif.get(_DATETIME)), _text(exif_ifd.get(_SUBSEC_TIME)),
-                        _text(exif_ifd.get(_OFFSET_TIME)))
-    return t if t is not None else _gps_time(gps)
-
-
+# ---------------------------------------------------------------------------------------------- reading one image
 def _open_checked(path: Path) -> Image.Image:
     """Open an image and decode it (at reduced scale for JPEG, which is cheap) so a corrupt file fails here."""
     try:
@@ -128,51 +79,42 @@ def _open_checked(path: Path) -> Image.Image:
         img.draft("RGB", (max(1, w // 8), max(1, h // 8)))
         img.load()
         return img
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
         raise ImageError(f"{path}: cannot read the image ({exc}); the file is corrupt, truncated or not an "
                          "image") from None
 
 
-def read_image_record(path: Path, folder: Path, magnetic_declination_deg: float = 0.0) -> ImageRecord | None:
-    """The EXIF position, capture time and heading of one image; None when it has no GPS position.
+def read_image_record(path: Path, folder: Path, magnetic_declination_deg: float = 0.0,
+                      sidecar: Capture | None = None) -> ImageRecord:
+    """The merged capture metadata of one image (sidecar row, Mapillary JSON, EXIF, XMP: see :mod:`.capture`).
 
-    Raises ImageError when the file cannot be read and GraphFormatError when its GPS or time is malformed.
+    Fields no source gives are None. Raises ImageError when the file cannot be decoded and GraphFormatError when a
+    metadata value is malformed.
     """
+    captures = {} if sidecar is None else {"positions": sidecar}
     with _open_checked(path) as img:
         try:
             exif = img.getexif()
-            gps, exif_ifd = exif.get_ifd(_GPS_IFD), exif.get_ifd(_EXIF_IFD)
+            captures["exif"] = read_exif(exif, path)
+        except GraphFormatError:
+            raise
         except Exception as exc:  # Pillow's EXIF parser raises many types on a damaged block; name the file
             raise ImageError(f"{path}: cannot parse the image's EXIF block ({exc!r})") from None
-    if gps.get(_GPS_LAT) is None or gps.get(_GPS_LON) is None:
-        return None
-    lat = _degrees(gps[_GPS_LAT], gps.get(_GPS_LAT_REF), "GPSLatitude", path)
-    lon = _degrees(gps[_GPS_LON], gps.get(_GPS_LON_REF), "GPSLongitude", path)
-    if lat == 0.0 and lon == 0.0:  # what some phones write before the first GPS fix: no position, not Null Island
-        return None
-    if abs(lat) > 90 or abs(lon) > 180:
-        raise GraphFormatError(f"{path}: EXIF GPS position lat={lat}, lon={lon} is out of range")
-    time_s = _capture_time(exif, exif_ifd, gps)
-    if time_s is None:
-        raise GraphFormatError(f"{path}: no capture time in EXIF (DateTimeOriginal, DateTime or GPS time stamp); "
-                               "images are ordered into sequences by capture time")
-    heading, ref = _heading(gps, magnetic_declination_deg)
-    return ImageRecord(path=path.relative_to(folder).as_posix(), lat=lat, lon=lon, time_s=time_s,
-                       heading_deg=heading, heading_ref=ref)
+        captures["mapillary"] = read_mapillary(exif, path)
+        captures["xmp"] = read_xmp(img, path)
+    merged = merge(captures)
+    cap = merged.capture
+    heading = cap.heading_deg
+    if heading is not None and cap.heading_ref == "M":
+        heading = (heading + magnetic_declination_deg) % 360.0
+    return ImageRecord(path=path.relative_to(folder).as_posix(), lat=cap.lat, lon=cap.lon, time_s=cap.time_s,
+                       heading_deg=heading, heading_ref=cap.heading_ref, sequence=cap.sequence,
+                       sources=merged.sources)
 
 
-def _heading(gps, magnetic_declination_deg: float) -> tuple[float | None, str | None]:
-    raw = gps.get(_GPS_DIR)
-    try:
-        heading = float(raw) if raw is not None else math.nan
-    except (TypeError, ValueError, ZeroDivisionError):
-        heading = math.nan
-    if not math.isfinite(heading):  # absent, or a 0/0 rational as some phones write without a compass fix
-        return None, None
-    ref = _text(gps.get(_GPS_DIR_REF)) or "T"
-    if ref == "M":
-        heading += magnetic_declination_deg
-    return heading % 360.0, ref
+def natural_key(name: str) -> tuple:
+    """Sort key comparing the digit runs of a file name by value: img_2 before img_10."""
+    return tuple((0, int(t), t) if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", name) if t)
 
 
 # ---------------------------------------------------------------------------------------------- sequences and links
@@ -262,9 +204,15 @@ def _first_away(xy: np.ndarray, i: int, candidates: list[int]) -> int | None:
     return next((j for j in candidates if np.linalg.norm(xy[j] - xy[i]) >= _MIN_STEP_M), None)
 
 
-# ---------------------------------------------------------------------------------------------- the builder
-def _collect(folder: Path, on_missing_gps: str, magnetic_declination_deg: float
-             ) -> tuple[list[ImageRecord], Counter]:
+# ---------------------------------------------------------------------------------------------- surveying a folder
+@dataclass
+class _Survey:
+    records: list[ImageRecord]
+    skipped: list[SkippedImage]
+    counts: Counter
+
+
+def _image_files(folder: Path) -> list[Path]:
     if not folder.is_dir():
         raise GraphFormatError(f"{folder}: image folder not found")
     files = sorted(p for p in folder.rglob("*")
@@ -272,53 +220,162 @@ def _collect(folder: Path, on_missing_gps: str, magnetic_declination_deg: float
     if not files:
         raise GraphFormatError(f"{folder}: no image files ({', '.join(sorted(IMAGE_SUFFIXES))}) in the folder or "
                                "its subfolders")
-    records, counts = [], Counter(images_found=len(files))
+    return files
+
+
+def _match_positions(rows: dict[str, Capture], files: list[Path], folder: Path, source: Path
+                     ) -> tuple[dict[Path, Capture], int]:
+    """Sidecar rows -> images: by path relative to the folder, else by a file name unique in the folder."""
+    by_rel = {p.relative_to(folder).as_posix(): p for p in files}
+    by_name: dict[str, list[Path]] = defaultdict(list)
     for p in files:
-        rec = read_image_record(p, folder, magnetic_declination_deg)
-        if rec is None:
-            if on_missing_gps == "error":
-                raise GraphFormatError(f"{p}: no GPS position in the image's EXIF (GPSLatitude/GPSLongitude); "
-                                       "pass on_missing_gps='skip' to leave such images out")
-            counts["images_skipped_no_gps"] += 1
+        by_name[p.name].append(p)
+    matched: dict[Path, Capture] = {}
+    for name, cap in rows.items():
+        rel = name[2:] if name.startswith("./") else name
+        p = by_rel.get(rel)
+        if p is None and "/" not in rel and len(by_name.get(rel, [])) == 1:
+            p = by_name[rel][0]
+        if p is not None:
+            matched[p] = cap
+    if not matched:
+        raise GraphFormatError(f"{source}: none of its {len(rows)} file names (e.g. {next(iter(rows))!r}) is an "
+                               f"image in {folder}; use paths relative to that folder, or file names unique in it")
+    return matched, len(rows) - len(matched)
+
+
+def _missing_field(rec: ImageRecord, order: str, path: Path) -> tuple[str, GraphFormatError] | None:
+    """Why a readable image cannot be used (no position; no time when ordering by time), or None."""
+    if rec.lat is None or rec.lon is None:
+        return "no_gps", GraphFormatError(
+            f"{path}: no GPS position (EXIF GPSLatitude/GPSLongitude, Mapillary MAPLatitude/MAPLongitude, XMP or a "
+            "positions file)", hint="give it a row in a positions file (positions=FILE) or pass on_bad_image='skip'",
+            cli_hint="give it a row in a --positions FILE, or leave out --strict to skip such images")
+    if order == "time" and rec.time_s is None:
+        return "no_time", GraphFormatError(
+            f"{path}: no capture time (EXIF DateTimeOriginal/DateTime/GPS time stamp, Mapillary MAPCaptureTime, XMP "
+            "or a positions file)", hint="pass order='name' to order images by file name instead",
+            cli_hint="pass --order name to order images by file name instead")
+    return None
+
+
+def _survey(folder: Path, files: list[Path], sidecar: dict[Path, Capture], order: str, on_bad_image: str,
+            on_missing_gps: str, declination: float) -> _Survey:
+    """Read every image; keep the usable ones, skip (or raise on) the others."""
+    survey = _Survey([], [], Counter(images_found=len(files)))
+    for p in files:
+        try:
+            rec = read_image_record(p, folder, declination, sidecar.get(p))
+            problem = _missing_field(rec, order, p)
+        except ImageError as exc:
+            problem = ("unreadable", exc)
+        except GraphFormatError as exc:
+            problem = ("bad_metadata", exc)
+        if problem is not None:
+            reason, exc = problem
+            if (on_missing_gps if reason == "no_gps" else on_bad_image) == "error":
+                raise exc
+            survey.skipped.append(SkippedImage(p.relative_to(folder).as_posix(), reason, exc.cli_message()))
+            survey.counts[f"images_skipped_{reason}"] += 1
             continue
-        counts[{"T": "headings_true", "M": "headings_magnetic", None: "headings_missing"}[rec.heading_ref]] += 1
-        records.append(rec)
-    if not records:
-        raise GraphFormatError(f"{folder}: none of the {len(files)} images has a GPS position in its EXIF")
-    return records, counts
+        survey.counts[{"T": "headings_true", "M": "headings_magnetic", None: "headings_missing"}[rec.heading_ref]] += 1
+        for group, source in rec.sources.items():
+            survey.counts[f"{group}_from_{source}"] += 1
+        survey.records.append(rec)
+    return survey
+
+
+def _nothing_usable(folder: Path, survey: _Survey) -> GraphFormatError:
+    """The error for a folder none of whose images can be used: counts by reason, the first detail, the likely fix."""
+    reasons = Counter(s.reason for s in survey.skipped)
+    top = reasons.most_common(1)[0][0]
+    first = next(s for s in survey.skipped if s.reason == top)
+    hints = {"no_gps": ("give positions=FILE (a CSV or GeoJSON of file name, lat, lon)",
+                        "give --positions FILE (a CSV or GeoJSON of file name, lat, lon)"),
+             "no_time": ("pass order='name' to order images by file name", "pass --order name to order images by "
+                                                                            "file name")}
+    hint, cli_hint = hints.get(top, (None, None))
+    counts = ", ".join(f"{n} {r.replace('_', ' ')}" for r, n in sorted(reasons.items()))
+    return GraphFormatError(f"{folder}: none of the {len(survey.skipped)} images is usable ({counts}); e.g. "
+                            f"{first.detail}", hint=hint, cli_hint=cli_hint)
+
+
+# ---------------------------------------------------------------------------------------------- the builder
+def _group_sequences(records: list[ImageRecord], times: np.ndarray, xy: np.ndarray, max_gap_s: float,
+                     max_jump_m: float) -> list[list[int]]:
+    """One sequence per sequence id (records are already in order); the rest grouped by gap and jump."""
+    by_id: dict[str, list[int]] = defaultdict(list)
+    rest: list[int] = []
+    for i, r in enumerate(records):
+        (by_id[r.sequence] if r.sequence else rest).append(i)
+    sequences = list(by_id.values())
+    if rest:
+        idx = np.array(rest)
+        sequences += [[rest[k] for k in seq] for seq in _sequences(times[idx], xy[idx], max_gap_s, max_jump_m)]
+    return sorted(sequences, key=lambda s: s[0])
+
+
+def _check_options(order: str, on_bad_image: str, on_missing_gps: str | None, **positive: float) -> None:
+    for name, value, allowed in (("order", order, ("time", "name")), ("on_bad_image", on_bad_image, ("skip", "error")),
+                                 ("on_missing_gps", on_missing_gps, ("skip", "error", None))):
+        if value not in allowed:
+            raise UsageError(f"{{name}} must be one of {[a for a in allowed if a]}, got {value!r}", argument=name)
+    for name, value in positive.items():
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise UsageError(f"{{name}} must be a positive number, got {value}", argument=name)
 
 
 def build_from_images(folder: str | Path, *, max_gap_s: float = 60.0, max_jump_m: float = 50.0,
-                      junction_radius_m: float = 12.0, min_component_size: int = 1, on_missing_gps: str = "error",
-                      magnetic_declination_deg: float = 0.0) -> CityGraph:
+                      junction_radius_m: float = 12.0, min_component_size: int = 1, order: str = "time",
+                      positions: str | Path | None = None, on_bad_image: str = "skip",
+                      on_missing_gps: str | None = None, magnetic_declination_deg: float = 0.0) -> CityGraph:
     """Build a CityGraph from a folder (searched recursively) of geotagged images.
 
     Args:
         folder: the image folder; node ids and ``street_images`` are the image paths relative to it.
         max_gap_s, max_jump_m: an image continues a capture sequence only within this time and distance of its
-            last image.
+            last image (``max_gap_s`` is not used with ``order="name"``).
         junction_radius_m: images of different sequences (or of a sequence returning to a place) closer than this
             are linked where mutually nearest, making junctions.
         min_component_size: components with fewer images are dropped and counted.
-        on_missing_gps: ``"error"`` (default) raises naming the first image without GPS; ``"skip"`` leaves such
-            images out and counts them in ``metadata["build"]["images_skipped_no_gps"]``.
-        magnetic_declination_deg: added to headings whose GPSImgDirectionRef is ``M`` (magnetic north) to make them
-            true; 0 leaves them as they are (PEnG's compass tolerance absorbs a few degrees).
+        order: ``"time"`` (capture time; images without one are bad) or ``"name"`` (path, digit runs by value).
+        positions: a sidecar CSV or GeoJSON (:func:`peng_geo.graph.capture.read_positions`) whose rows override the
+            images' own metadata; its file names are paths relative to ``folder`` or names unique in it.
+        on_bad_image: ``"skip"`` (default) leaves out unreadable images and images with malformed or missing
+            metadata, counted in ``metadata["build"]`` and listed in ``metadata["skipped_images"]``; ``"error"``
+            raises at the first.
+        on_missing_gps: overrides ``on_bad_image`` for images without a position only (None: follow it).
+        magnetic_declination_deg: added to magnetic headings (EXIF ref ``M``, Mapillary ``MagneticHeading``) to make
+            them true; 0 leaves them as they are (PEnG's compass tolerance absorbs a few degrees).
 
-    Node yaw is the EXIF compass heading where present, else the direction of travel along the sequence.
+    Node yaw is the compass heading where a source gives one, else the direction of travel along the sequence.
+    Raises GraphFormatError when no image is usable.
     """
-    if on_missing_gps not in ("error", "skip"):
-        raise ValueError(f"on_missing_gps must be 'error' or 'skip', got {on_missing_gps!r}")
-    for name, value in (("max_gap_s", max_gap_s), ("max_jump_m", max_jump_m),
-                        ("junction_radius_m", junction_radius_m)):
-        if not (math.isfinite(value) and value > 0):
-            raise ValueError(f"{name} must be a positive number, got {value}")
+    _check_options(order, on_bad_image, on_missing_gps, max_gap_s=max_gap_s, max_jump_m=max_jump_m,
+                   junction_radius_m=junction_radius_m)
     folder = Path(folder)
-    records, counts = _collect(folder, on_missing_gps, magnetic_declination_deg)
-    records.sort(key=lambda r: (r.time_s, r.path))
+    files = _image_files(folder)
+    sidecar, unmatched = {}, 0
+    if positions is not None:
+        sidecar, unmatched = _match_positions(read_positions(positions), files, folder, Path(positions))
+    survey = _survey(folder, files, sidecar, order, on_bad_image, on_missing_gps or on_bad_image,
+                     magnetic_declination_deg)
+    if not survey.records:
+        raise _nothing_usable(folder, survey)
+    if positions is not None:
+        survey.counts.update(positions_matched=len(sidecar), positions_unmatched=unmatched)
+    return _assemble(folder, survey, order, max_gap_s, max_jump_m, junction_radius_m, min_component_size)
+
+
+def _assemble(folder: Path, survey: _Survey, order: str, max_gap_s: float, max_jump_m: float,
+              junction_radius_m: float, min_component_size: int) -> CityGraph:
+    """Order, group into sequences, link, decompose and make the graph from the usable records."""
+    records = sorted(survey.records, key=(lambda r: natural_key(r.path)) if order == "name"
+                     else (lambda r: (r.time_s, natural_key(r.path))))
     lat, lon = np.array([r.lat for r in records]), np.array([r.lon for r in records])
     xy = LocalFrame.centred_on(lat, lon).to_xy(lat, lon).reshape(-1, 2)
-    sequences = _sequences(np.array([r.time_s for r in records]), xy, max_gap_s, max_jump_m)
+    times = np.arange(len(records), dtype=float) if order == "name" else np.array([r.time_s for r in records])
+    sequences = _group_sequences(records, times, xy, math.inf if order == "name" else max_gap_s, max_jump_m)
     seq_links = [(a, b) for seq in sequences for a, b in zip(seq[:-1], seq[1:])]
     cross_links = _junction_links(sequences, xy, junction_radius_m)
     links = np.array(seq_links + cross_links, dtype=np.int64).reshape(-1, 2)
@@ -329,11 +386,13 @@ def build_from_images(folder: str | Path, *, max_gap_s: float = 60.0, max_jump_m
     new_index = np.full(len(records), -1, dtype=int)
     new_index[keep] = np.arange(len(keep))
     paths = [records[i].path for i in keep]
-    build = {**dec.report(), **dict(sorted(counts.items())), "images_used": int(len(keep)),
-             "sequences": len(sequences), "junction_links": len(cross_links),
-             "yaw_unknown": int(np.isnan(yaw[keep]).sum()), "max_gap_s": max_gap_s, "max_jump_m": max_jump_m,
-             "junction_radius_m": junction_radius_m, "min_component_size": min_component_size}
+    build = {**dec.report(), **dict(sorted(survey.counts.items())), "images_used": int(len(keep)),
+             "images_skipped": len(survey.skipped), "sequences": len(sequences), "junction_links": len(cross_links),
+             "yaw_unknown": int(np.isnan(yaw[keep]).sum()), "order": order, "max_gap_s": max_gap_s,
+             "max_jump_m": max_jump_m, "junction_radius_m": junction_radius_m,
+             "min_component_size": min_component_size}
     # An image with neither heading nor a travel direction (a lone image) faces north: yaw_unknown counts them.
     return CityGraph.from_chains(node_ids=paths, lat=lat[keep], lon=lon[keep], yaw_deg=np.nan_to_num(yaw[keep]),
                                  chains=[new_index[c].tolist() for c in dec.chains], street_images=paths,
-                                 metadata={"source": "images", "path": str(folder), "build": build})
+                                 metadata={"source": "images", "path": str(folder), "build": build,
+                                           "skipped_images": [asdict(s) for s in survey.skipped]})

@@ -89,8 +89,11 @@ def graph_from_dict(doc: dict) -> CityGraph:
     _require(isinstance(doc, dict), "top level must be a JSON object")
     _require(doc.get("schema") == SCHEMA, f"schema must be {SCHEMA!r}, got {doc.get('schema')!r} "
              "(is this a peng-geo graph file?)")
-    _require(doc.get("version") == VERSION, f"unsupported version {doc.get('version')!r}; this peng-geo reads "
-             f"version {VERSION}")
+    version = doc.get("version")
+    _require(isinstance(version, int) and not isinstance(version, bool),
+             f"version must be the integer {VERSION}, got {type(version).__name__} {version!r}")
+    _require(version == VERSION, f"version {version} is not supported; this peng-geo reads version {VERSION} "
+             "(rebuild the graph with this peng-geo, or update peng-geo)")
     for key in ("frame", "nodes", "edges"):
         _require(key in doc, f"field {key!r} is missing")
     frame = doc["frame"]

@@ -301,7 +301,9 @@ def build_from_osm(path: str | Path, *, secondary_spacing_m: float = 10.0,
     if len(links) == 0:
         raise GraphFormatError(f"{path}: no road segment left: {len(data.ways)} selected ways, "
                                f"{seg_counts['segments_dropped_dangling']} segments with missing nodes, "
-                               f"{seg_counts['segments_dropped_bbox']} outside the bbox")
+                               f"{seg_counts['segments_dropped_bbox']} outside the bbox",
+                               hint="widen bbox" if bbox is not None else None,
+                               cli_hint="widen --bbox" if bbox is not None else None)
     lat = np.array([data.coords[i][0] for i in osm_ids.tolist()])
     lon = np.array([data.coords[i][1] for i in osm_ids.tolist()])
     dec = decompose(len(osm_ids), links, min_component_size=min_component_size)
@@ -329,5 +331,7 @@ def _read(path: Path, highway_types: frozenset[str]) -> _OsmData:
             _read_nodes_xml(path, open_stream, {r for refs in data.ways for r in refs}, data)
     if not data.ways:
         raise GraphFormatError(f"{path}: no ways with highway in {sorted(highway_types)} among "
-                               f"{data.counts['ways_read']} ways read; pass highway_types to select others")
+                               f"{data.counts['ways_read']} ways read", hint="pass highway_types to select others",
+                               cli_hint="add --include-service to keep service roads too, or check that the file "
+                               "covers roads")
     return data
