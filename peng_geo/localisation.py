@@ -1,0 +1,184 @@
+"""The value types of PEnG end to end: what goes in (a :class:`Query`), what stage 1 gives (:class:`Candidate`),
+what stage 2 gives per edge (:class:`EdgeEstimate`) and what comes out (:class:`Localisation`).
+
+Positions are in the graph's local frame (x east, y north, z up, metres) and as WGS84 lat/lon; poses are world-to-camera
+(``x_cam = R @ X + t``) in that local frame; yaws are degrees clockwise from north.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any, Union
+
+import numpy as np
+
+from peng_geo.errors import PengGeoError
+from solvers import Camera, Pose
+
+ImageInput = Union[np.ndarray, str, os.PathLike]
+
+
+class QueryError(PengGeoError, ValueError):
+    """A query is malformed (NaN heading, negative sigma, an image that is not an image)."""
+
+
+@dataclass(frozen=True)
+class GnssFix:
+    """A (degraded) GNSS position: WGS84 lat/lon and its 1-sigma horizontal error per axis in metres."""
+
+    lat: float
+    lon: float
+    sigma_m: float
+
+    def __post_init__(self) -> None:
+        for name in ("lat", "lon", "sigma_m"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise QueryError(f"GnssFix.{name} must be a finite number, got {value!r}")
+        if not -90 <= self.lat <= 90 or not -180 <= self.lon <= 180:
+            raise QueryError(f"GnssFix position ({self.lat}, {self.lon}) is outside WGS84 ranges")
+        if self.sigma_m <= 0:
+            raise QueryError(f"GnssFix.sigma_m must be positive metres, got {self.sigma_m}")
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Ground truth of a query, when known (evaluation only; never read by stage 2): the local-frame camera
+    position (3,), world-to-camera pose, and the edge it lies on (None when unknown)."""
+
+    position: np.ndarray
+    pose: Pose | None = None
+    edge: int | None = None
+
+
+@dataclass(frozen=True)
+class Query:
+    """One street-level image to localise.
+
+    Attributes:
+        image: RGB uint8 (H, W, 3) array or a path to an image file.
+        camera: its pinhole intrinsics; None means "unknown", and the pipeline's ``default_hfov_deg`` is assumed.
+        heading_deg: compass heading of the optical axis (clockwise from north), or None without a compass.
+        heading_sigma_deg: 1-sigma error of that heading.
+        gnss: a degraded GNSS fix, or None.
+        id: a name for reports.
+        truth: ground truth for evaluation (the ``oracle`` back end and the error metrics read it; nothing else does).
+    """
+
+    image: ImageInput
+    camera: Camera | None = None
+    heading_deg: float | None = None
+    heading_sigma_deg: float = 5.0
+    gnss: GnssFix | None = None
+    id: str = "query"
+    truth: Truth | None = None
+
+    def __post_init__(self) -> None:
+        if self.heading_deg is not None:
+            if not isinstance(self.heading_deg, (int, float)) or not math.isfinite(self.heading_deg):
+                raise QueryError(f"query {self.id}: heading_deg must be a finite number or None, got "
+                                 f"{self.heading_deg!r}")
+            object.__setattr__(self, "heading_deg", float(self.heading_deg) % 360.0)
+        if not isinstance(self.heading_sigma_deg, (int, float)) or not self.heading_sigma_deg >= 0:
+            raise QueryError(f"query {self.id}: heading_sigma_deg must be >= 0, got {self.heading_sigma_deg!r}")
+        if self.camera is not None and not isinstance(self.camera, Camera):
+            raise QueryError(f"query {self.id}: camera must be a solvers.Camera or None")
+        if not isinstance(self.image, (np.ndarray, str, os.PathLike)):
+            raise QueryError(f"query {self.id}: image must be an array or a path, got {type(self.image).__name__}")
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A stage-1 candidate primary node: its graph index, raw score and min-max scaled confidence in [0, 1]."""
+
+    node: int
+    score: float
+    confidence: float
+
+
+@dataclass(frozen=True)
+class EdgeEstimate:
+    """Stage 2 on one candidate edge.
+
+    ``pose`` (world-to-camera, local frame) is None when ``success`` is False, and ``reason`` says why.
+    ``references`` names the reference views used for the refinement; ``coarse_node`` the best-ranked reference node
+    of the coarse step; ``rotation_error_deg`` the paper's weighted rotational score against the expected rotation;
+    ``confidence`` the stage-2 confidence in [0, 1] and ``fused_confidence`` its fusion with stage 1.
+    """
+
+    edge: int
+    success: bool
+    pose: Pose | None = None
+    reason: str = ""
+    num_inliers: int = 0
+    rotation_error_deg: float = math.inf
+    confidence: float = 0.0
+    fused_confidence: float = 0.0
+    coarse_node: int | None = None
+    coarse_position: np.ndarray | None = None
+    references: tuple[str, ...] = ()
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def position(self) -> np.ndarray | None:
+        """Camera centre (3,) in the local frame, or None."""
+        return None if self.pose is None else self.pose.center
+
+
+@dataclass(frozen=True)
+class Localisation:
+    """The answer for one query. Every query gets one; ``success`` False means no fix, and ``reason`` says why.
+
+    Attributes:
+        position: camera centre (3,) in the local frame (metres), or None.
+        lat, lon: the same position in WGS84 (NaN without a fix).
+        yaw_deg: heading of the optical axis (clockwise from north), NaN without a fix.
+        pose: world-to-camera pose in the local frame, or None.
+        confidence: fused confidence of both stages in [0, 1].
+        edge: the edge the fix was made on (None without one).
+        candidates: the stage-1 candidates, best first.
+        estimates: the stage-2 estimate of every edge tried, in the order tried.
+        timings: seconds per stage: ``extract_s``, ``stage1_s``, ``stage2_s``, ``total_s``.
+    """
+
+    query_id: str
+    success: bool
+    reason: str = ""
+    position: np.ndarray | None = None
+    lat: float = math.nan
+    lon: float = math.nan
+    yaw_deg: float = math.nan
+    pose: Pose | None = None
+    confidence: float = 0.0
+    edge: int | None = None
+    candidates: tuple[Candidate, ...] = ()
+    estimates: tuple[EdgeEstimate, ...] = ()
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready summary (no arrays larger than a pose)."""
+        return {"query_id": self.query_id, "success": self.success, "reason": self.reason,
+                "position": None if self.position is None else [float(v) for v in self.position],
+                "lat": None if math.isnan(self.lat) else self.lat, "lon": None if math.isnan(self.lon) else self.lon,
+                "yaw_deg": None if math.isnan(self.yaw_deg) else self.yaw_deg,
+                "pose": None if self.pose is None else self.pose.to_dict(), "confidence": self.confidence,
+                "edge": self.edge,
+                "candidates": [{"node": c.node, "score": c.score, "confidence": c.confidence}
+                               for c in self.candidates],
+                "estimates": [{"edge": e.edge, "success": e.success, "reason": e.reason,
+                               "num_inliers": e.num_inliers,
+                               "rotation_error_deg": None if math.isinf(e.rotation_error_deg)
+                               else e.rotation_error_deg, "confidence": e.confidence,
+                               "fused_confidence": e.fused_confidence, "references": list(e.references)}
+                              for e in self.estimates],
+                "timings": dict(self.timings)}
+
+
+def failed(query_id: str, reason: str, **extra: Any) -> Localisation:
+    """A failed localisation with its reason."""
+    return Localisation(query_id=query_id, success=False, reason=reason, **extra)
+
+
+__all__ = ["GnssFix", "Truth", "Query", "QueryError", "Candidate", "EdgeEstimate", "Localisation", "failed",
+           "ImageInput"]

@@ -1,0 +1,87 @@
+"""The pipeline's configuration: plain data, every knob of both stages in one place (JSON round trip)."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+from peng_geo.errors import PengGeoError
+
+
+class ConfigError(PengGeoError, ValueError):
+    """A pipeline option has a bad value; the message names it."""
+
+
+MODES = ("graph", "hloc")
+STAGE2 = ("none", "coarse", "refine")
+REFINE = ("pnp", "relative")
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """How PEnG localises a query.
+
+    Stage 1: ``retrieval`` back end (+ ``retrieval_config``), the top ``top_k`` junctions with min-max confidence above
+    ``min_confidence`` (the paper's k and theta_c). Compass: edges within ``heading_tolerance_deg`` (theta_psi) of the
+    heading, either way; at most ``max_edges`` edges tried. Stage 2: ``stage2`` = "refine" (default), "coarse" (the
+    best reference's position: the paper's "1 Pose") or "none" (the top junction: "CVGL only"); ``refine`` = "pnp"
+    (2D-3D against the metric points of the two references around the best, ``absolute_method`` from the solver
+    registry) or "relative" (the paper's variant: relative pose to each, position between them, clamped to the edge);
+    ``use_priors`` False triangulates online from the raw metadata poses instead of the precomputed pose priors
+    ("2 Pose"). The estimate of an edge is accepted (and the search stops) when its weighted rotational error is at
+    most ``max_rotation_error_deg`` (theta, 3 degrees) plus twice the compass sigma, and it has ``accept_inliers``.
+    ``mode`` = "hloc" skips the graph: retrieval over every view, top ``hloc_top_k`` verified, PnP.
+    """
+
+    mode: str = "graph"
+    retrieval: str = "sameview"
+    retrieval_config: dict = field(default_factory=dict)
+    top_k: int = 5
+    min_confidence: float = 0.5
+    heading_tolerance_deg: float = 45.0
+    max_edges: int = 6
+    stage2: str = "refine"
+    refine: str = "pnp"
+    use_priors: bool = True
+    coarse_verify: int = 2
+    verify_max_error_px: float = 2.0
+    verify_iterations: int = 2000
+    min_verified_inliers: int = 15
+    absolute_method: str = "pycolmap"
+    relative_method: str = "opencv-magsac"
+    pnp_max_error_px: float = 4.0
+    min_inliers: int = 12
+    max_rotation_error_deg: float = 3.0
+    no_compass_yaw_allowance_deg: float = 20.0
+    accept_inliers: int = 30
+    max_height_diff_m: float = 3.0
+    max_edge_distance_m: float = 25.0
+    default_hfov_deg: float = 90.0
+    hloc_top_k: int = 5
+    hloc_use_heading: bool = False
+    hloc_neighbour_m: float = 25.0
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("mode", MODES), ("stage2", STAGE2), ("refine", REFINE)):
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        for name in ("top_k", "max_edges", "coarse_verify", "verify_iterations", "min_verified_inliers",
+                     "min_inliers", "accept_inliers", "hloc_top_k"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+        for name in ("heading_tolerance_deg", "verify_max_error_px", "pnp_max_error_px", "max_rotation_error_deg",
+                     "max_height_diff_m", "max_edge_distance_m", "default_hfov_deg", "hloc_neighbour_m"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise ConfigError(f"{name} must be a positive number, got {value!r}")
+        if not 0.0 <= self.min_confidence <= 1.0:
+            raise ConfigError(f"min_confidence must be in [0, 1], got {self.min_confidence!r}")
+
+    def replace(self, **changes: Any) -> "PipelineConfig":
+        unknown = sorted(set(changes) - {f.name for f in fields(self)})
+        if unknown:
+            raise ConfigError(f"unknown pipeline option(s) {unknown}")
+        return PipelineConfig(**{**asdict(self), **changes})
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

@@ -1,0 +1,237 @@
+"""Stage 2 on one candidate edge: coarse position along it, then refinement against the two references around it.
+
+(a) Coarse: the edge's references facing the query's way are ranked by VLAD similarity to the query (no geometry),
+    and the best ``coarse_verify`` of them are verified by matching and an essential-matrix RANSAC: the most inliers
+    wins. Full geometry never runs against every reference.
+(b) Refinement against the best reference and its better neighbour along the edge:
+    "pnp": the query's matches to both are lifted to the metric 3D points the precompute triangulated between them
+    (or, with ``use_priors`` False, that are triangulated now from the raw metadata poses), and PnP gives the pose;
+    "relative": the paper's variant: the relative pose to each reference gives a ray from each towards the query; the
+    position is where they meet (regularised towards the coarse position, since on a straight road both rays run along
+    it), clamped to the edge's limits.
+(c) Scoring: the paper's weighted rotational error of the estimate against the expected rotation: the edge's median
+    rotation, turned to the compass heading when there is one.
+
+Sanity gates, which a spurious PnP on a wrong edge rarely passes: the camera within ``max_height_diff_m`` of the
+references' height and within ``max_edge_distance_m`` of the edge.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from peng_geo.geo import angle_diff_deg
+from peng_geo.graph.model import interpolate_polyline, polyline_lengths
+from peng_geo.imagery import camera_rotation
+from peng_geo.localisation import EdgeEstimate, Query
+from peng_geo.localise.config import PipelineConfig
+from peng_geo.references.store import EdgePrior, ReferenceStore
+from peng_geo.references.views import View
+from peng_geo.retrieval.base import QueryFeatures
+from solvers import Camera, Pose, estimate_absolute_pose, estimate_relative_pose, triangulate
+from solvers import weighted_rotation_error_deg
+
+
+@dataclass
+class QueryContext:
+    """Everything stage 2 needs about one query, and its per-view match cache (a view matched once per query)."""
+
+    query: Query
+    camera: Camera
+    features: QueryFeatures
+    store: ReferenceStore
+    matcher: Any
+    config: PipelineConfig
+    _matches: dict[str, tuple[Any, int]] = field(default_factory=dict)
+
+    def match(self, view: View) -> tuple[Any, int]:
+        """(matches query -> view, verified inlier count) -- cached."""
+        hit = self._matches.get(view.name)
+        if hit is None:
+            m = self.matcher.match_features(self.features.features, self.store.features(view))
+            hit = (m, verified_inliers(m, self.camera, view.camera, self.config))
+            self._matches[view.name] = hit
+        return hit
+
+
+def verified_inliers(matches: Any, cam0: Camera, cam1: Camera, config: PipelineConfig) -> int:
+    """Inliers of a fast essential-matrix RANSAC on the matches (0 when it fails)."""
+    if len(matches) < config.min_verified_inliers:
+        return 0
+    rel = estimate_relative_pose(matches.keypoints0, matches.keypoints1, cam0, cam1, method="opencv-magsac",
+                                 max_error_px=config.verify_max_error_px, max_iterations=config.verify_iterations,
+                                 min_inliers=config.min_verified_inliers, seed=0, refine=False)
+    return rel.num_inliers if rel.success else 0
+
+
+def direction_for(store: ReferenceStore, edge: int, heading_deg: float) -> str:
+    """"forward" when the query faces from u towards v, else "backward"."""
+    e = store.graph.edges[edge]
+    return "forward" if float(angle_diff_deg(heading_deg, e.bearing_u_deg)) <= 90.0 else "backward"
+
+
+def expected_rotation(prior: EdgePrior, direction: str, heading_deg: float | None) -> np.ndarray | None:
+    """The rotation a correct estimate should have: the edge's median rotation, turned to the compass heading."""
+    if heading_deg is not None:
+        return camera_rotation(heading_deg)
+    return prior.median_rotation.get(direction)
+
+
+def localise_on_edge(ctx: QueryContext, edge: int, direction: str) -> EdgeEstimate:
+    """Stage 2 on ``edge`` for a query facing ``direction`` (see the module docstring). Never raises for a bad
+    match: a failure is an estimate with ``success`` False and its reason."""
+    t0 = time.perf_counter()
+    cfg, store = ctx.config, ctx.store
+    prior = store.edge_prior(edge)
+    names = [] if prior is None else prior.chain_views[direction]
+    if len(names) < 2:
+        return EdgeEstimate(edge, False, reason=f"edge {edge} has {len(names)} reference view(s) facing {direction} "
+                            "(2 are needed)")
+    views = [store.view(n) for n in names]
+    sims = store.index.similarity(ctx.features.vlad, names)
+    sims = np.nan_to_num(sims, nan=-1.0)
+    ranked = list(np.argsort(-sims, kind="stable")[:cfg.coarse_verify])
+    inliers = {int(k): ctx.match(views[k])[1] for k in ranked}
+    best = max(ranked, key=lambda k: (inliers[int(k)], sims[k]))
+    best = int(best)
+    t_coarse = time.perf_counter() - t0
+    base = dict(coarse_node=views[best].node, timings={"coarse_s": t_coarse})
+    if inliers[best] < cfg.min_verified_inliers:
+        return EdgeEstimate(edge, False, reason=f"no reference of edge {edge} matches the query (best "
+                            f"{inliers[best]} verified inliers, {cfg.min_verified_inliers} needed)",
+                            num_inliers=inliers[best], **base)
+    poses = prior.poses if cfg.use_priors else {v.name: v.pose for v in views}
+    coarse_c = poses[names[best]].center
+    base["coarse_position"] = coarse_c
+    if cfg.stage2 == "coarse":
+        heading = ctx.query.heading_deg if ctx.query.heading_deg is not None else views[best].heading_deg
+        pose = Pose.from_center(camera_rotation(heading), coarse_c)
+        return _scored(ctx, edge, direction, prior, pose, inliers[best], (names[best],), base, t0)
+    neighbours = [k for k in (best - 1, best + 1) if 0 <= k < len(views)]
+    nb = max(neighbours, key=lambda k: (inliers.get(k, -1), sims[k]))
+    a, b = min(best, nb), max(best, nb)
+    t1 = time.perf_counter()
+    if cfg.refine == "pnp":
+        pose, n_in, reason = _refine_pnp(ctx, prior, direction, views, poses, a, b)
+    else:
+        pose, n_in, reason = _refine_relative(ctx, edge, views, poses, a, b, coarse_c)
+    base["timings"]["refine_s"] = time.perf_counter() - t1
+    if pose is None:
+        return EdgeEstimate(edge, False, reason=reason, num_inliers=n_in, references=(names[a], names[b]), **base)
+    gate = _gate(store, edge, pose, poses[names[a]].center[2], cfg)
+    if gate:
+        return EdgeEstimate(edge, False, reason=gate, num_inliers=n_in, references=(names[a], names[b]), **base)
+    return _scored(ctx, edge, direction, prior, pose, n_in, (names[a], names[b]), base, t0)
+
+
+def _scored(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, pose: Pose, n_inliers: int,
+            refs: tuple[str, ...], base: dict, t0: float) -> EdgeEstimate:
+    R_exp = expected_rotation(prior, direction, ctx.query.heading_deg)
+    rot_err = weighted_rotation_error_deg(pose.R, R_exp) if R_exp is not None else math.inf
+    theta = stop_threshold_deg(ctx.config, ctx.query)
+    confidence = n_inliers / (n_inliers + ctx.config.accept_inliers) * math.exp(-0.5 * (rot_err / theta) ** 2)
+    base["timings"]["stage2_s"] = time.perf_counter() - t0
+    return EdgeEstimate(edge, True, pose=pose, num_inliers=int(n_inliers), rotation_error_deg=float(rot_err),
+                        confidence=float(confidence), references=refs, **base)
+
+
+def stop_threshold_deg(config: PipelineConfig, query: Query) -> float:
+    """theta of the stop rule: the paper's 3 degrees assume an exact heading; a compass with sigma adds 2 sigma to the
+    yaw term, and without a compass the query may look off the road's direction by up to the allowance."""
+    if query.heading_deg is not None:
+        return config.max_rotation_error_deg + 2.0 * query.heading_sigma_deg
+    return config.max_rotation_error_deg + config.no_compass_yaw_allowance_deg
+
+
+def _gate(store: ReferenceStore, edge: int, pose: Pose, ref_height: float, cfg: PipelineConfig) -> str:
+    c = pose.center
+    if abs(c[2] - ref_height) > cfg.max_height_diff_m:
+        return (f"pose rejected: camera {c[2] - ref_height:+.1f} m above the references' height (more than "
+                f"{cfg.max_height_diff_m} m: not a camera on this road)")
+    shape = store.graph.edges[edge].shape_xy
+    d = _distance_to_polyline(shape, c[:2])
+    if d > cfg.max_edge_distance_m:
+        return f"pose rejected: {d:.1f} m from edge {edge} (more than {cfg.max_edge_distance_m} m)"
+    return ""
+
+
+def _distance_to_polyline(shape: np.ndarray, p: np.ndarray) -> float:
+    a, b = shape[:-1], shape[1:]
+    d = b - a
+    s = np.clip(((p - a) * d).sum(1) / np.maximum((d * d).sum(1), 1e-12), 0, 1)
+    return float(np.min(np.linalg.norm(a + s[:, None] * d - p, axis=1)))
+
+
+def _pair_points(ctx: QueryContext, prior: EdgePrior, direction: str, views: list[View], poses: dict[str, Pose],
+                 a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Metric points between views a and b (M, 3) and the keypoint index of each in a's and b's features."""
+    if ctx.config.use_priors:
+        p = prior.pairs[direction][a]
+        return p.points3D, p.index_a, p.index_b
+    va, vb = views[a], views[b]
+    m = ctx.matcher.match_features(ctx.store.features(va), ctx.store.features(vb))
+    X, valid = triangulate(m.keypoints0, m.keypoints1, va.camera, poses[va.name], vb.camera, poses[vb.name],
+                           max_reprojection_error_px=4.0, min_triangulation_angle_deg=1.0, min_depth=0.5)
+    return X[valid], m.indices[valid, 0], m.indices[valid, 1]
+
+
+def _refine_pnp(ctx: QueryContext, prior: EdgePrior, direction: str, views: list[View], poses: dict[str, Pose],
+                a: int, b: int) -> tuple[Pose | None, int, str]:
+    X, idx_a, idx_b = _pair_points(ctx, prior, direction, views, poses, a, b)
+    p2d, p3d, seen = [], [], set()
+    for view, idx in ((views[a], idx_a), (views[b], idx_b)):
+        row = {int(k): r for r, k in enumerate(idx)}
+        m, _ = ctx.match(view)
+        for (iq, iv), kp in zip(m.indices, m.keypoints0):
+            r = row.get(int(iv))
+            if r is not None and int(iq) not in seen:
+                seen.add(int(iq))
+                p2d.append(kp)
+                p3d.append(X[r])
+    if len(p2d) < ctx.config.min_inliers:
+        return None, len(p2d), (f"{len(p2d)} 2D-3D correspondences with references {views[a].name}, {views[b].name} "
+                                f"({ctx.config.min_inliers} needed)")
+    res = estimate_absolute_pose(np.array(p2d), np.array(p3d), ctx.camera, method=ctx.config.absolute_method,
+                                 max_error_px=ctx.config.pnp_max_error_px, min_inliers=ctx.config.min_inliers, seed=0)
+    if not res.success:
+        return None, res.num_inliers, f"PnP failed: {res.reason}"
+    return res.pose, res.num_inliers, ""
+
+
+def _refine_relative(ctx: QueryContext, edge: int, views: list[View], poses: dict[str, Pose], a: int, b: int,
+                     coarse_c: np.ndarray) -> tuple[Pose | None, int, str]:
+    rays, rotations, total = [], [], 0
+    for k in (a, b):
+        m, _ = ctx.match(views[k])
+        rel = estimate_relative_pose(m.keypoints1, m.keypoints0, views[k].camera, ctx.camera,
+                                     method=ctx.config.relative_method, max_error_px=1.0, seed=0)
+        if not rel.success:
+            continue
+        ref = poses[views[k].name]
+        R_q = rel.pose.R @ ref.R                       # world -> query camera
+        d_world = ref.R.T @ (-(rel.pose.R.T @ rel.pose.t))   # direction from the reference to the query
+        rays.append((ref.center, d_world))
+        rotations.append(R_q)
+        total += rel.num_inliers
+    if not rays:
+        return None, 0, f"relative pose to {views[a].name} and {views[b].name} failed"
+    # Least-squares meeting point of the rays (horizontal), regularised towards the coarse position.
+    A, rhs = [np.eye(2) * 1e-2], [1e-2 * coarse_c[:2]]
+    for C, d in rays:
+        d2 = d[:2] / max(np.linalg.norm(d[:2]), 1e-9)
+        P = np.eye(2) - np.outer(d2, d2)
+        A.append(P)
+        rhs.append(P @ C[:2])
+    xy = np.linalg.solve(np.sum(A, axis=0), np.sum(rhs, axis=0))
+    e = ctx.store.graph.edges[edge]
+    cum = polyline_lengths(e.shape_xy)
+    along = ctx.store.graph.edge_along(edge, *ctx.store.graph.frame.to_latlon(xy))
+    xy = interpolate_polyline(e.shape_xy, float(np.clip(along, 0.0, cum[-1])))   # the edge's limits, as the paper
+    C = np.array([xy[0], xy[1], coarse_c[2]])
+    from scipy.spatial.transform import Rotation
+    R = Rotation.from_matrix(np.array(rotations)).mean().as_matrix()
+    return Pose.from_center(R, C), total, ""

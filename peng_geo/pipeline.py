@@ -1,0 +1,304 @@
+"""PEnG end to end: ``PEnG(city).localise(image, heading=...) -> Localisation``.
+
+    query -> local features + VLAD (once)
+          -> stage 1: back end scores junctions -> top-k above theta_c (``retrieval``)
+          -> compass: edges at those junctions that agree with the heading, either way (``localise.compass``)
+          -> stage 2, edge by edge: coarse position, refinement, rotational score (``localise.edge``); stop at the first
+             accepted estimate, else keep the one with the best fused confidence
+          -> fusion: stage-1 confidence of the edge x stage-2 confidence -> the fix's confidence
+
+``mode="hloc"`` is the peer a user would pick instead, inside the same pipeline: retrieval over every reference view,
+the top few verified by matching, PnP against the best and its neighbour, no graph search.
+
+Every query gets a :class:`~peng_geo.localisation.Localisation`; anything that goes wrong with one query (an unreadable
+image, no matches, no candidate, a heading that matches no edge) is a failed result with its reason, never an
+exception that loses the rest of a batch.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+import numpy as np
+
+from peng_geo.errors import PengGeoError
+from peng_geo.geo import angle_diff_deg
+from peng_geo.imagery import load_image
+from peng_geo.localisation import (Candidate, EdgeEstimate, GnssFix, Localisation, Query, Truth, failed)
+from peng_geo.localise.compass import CandidateEdge, candidate_edges
+from peng_geo.localise.config import PipelineConfig
+from peng_geo.localise.edge import QueryContext, direction_for, localise_on_edge, stop_threshold_deg
+from peng_geo.references.store import ReferenceStore
+from peng_geo.retrieval import QueryFeatures, RetrievalError, get_backend, select_candidates
+from solvers import Camera, Pose, estimate_absolute_pose, triangulate
+from solvers.pose import rotation_to_pitch_roll_yaw_deg
+
+
+@dataclass
+class SharedCache:
+    """Work that several pipelines may share on the same queries (e.g. the demo's back ends): query features and
+    per-(query, edge, direction, stage-2 settings) estimates. Cached estimates keep the timings measured when they
+    were computed, so reported latencies are those of a single pipeline."""
+
+    features: dict[str, tuple[QueryFeatures, float]] = field(default_factory=dict)
+    estimates: dict[tuple, EdgeEstimate] = field(default_factory=dict)
+    contexts: dict[tuple, dict] = field(default_factory=dict)
+
+
+class PEnG:
+    """The PEnG localiser over one city's precomputed reference store.
+
+    >>> peng = PEnG("runs/demo")                                  # opens runs/demo/refstore (peng-geo precompute)
+    >>> fix = peng.localise("q.jpg", heading=87.0, camera=Camera.from_fov(90, 640, 480))
+    >>> fix.success, fix.lat, fix.lon, fix.yaw_deg, fix.confidence, fix.reason
+    """
+
+    def __init__(self, city: str | Path | ReferenceStore, config: PipelineConfig | None = None,
+                 store_dir: str | Path | None = None, cache: SharedCache | None = None) -> None:
+        self.store = city if isinstance(city, ReferenceStore) else ReferenceStore.open(city, store_dir)
+        self.config = config or PipelineConfig()
+        self.matcher = self.store.config.make_matcher()
+        self.cache = cache
+        self.backend = None
+        if self.config.mode == "graph":
+            self.backend = get_backend(self.config.retrieval, **self.config.retrieval_config)
+            self.backend.prepare(self.store)
+        self._stage2_key = tuple(sorted((k, str(v)) for k, v in self.config.to_dict().items()
+                                        if k not in ("retrieval", "retrieval_config", "top_k", "min_confidence",
+                                                     "max_edges", "mode")))
+
+    # ------------------------------------------------------------------ public API
+    def localise(self, image: Any, *, heading: float | None = None, heading_sigma_deg: float = 5.0,
+                 camera: Camera | None = None, gnss: GnssFix | None = None, query_id: str = "query",
+                 truth: Truth | None = None) -> Localisation:
+        """Localise one image (an RGB array or a path). See :class:`~peng_geo.localisation.Query` for the inputs."""
+        try:
+            query = Query(image=image, camera=camera, heading_deg=heading, heading_sigma_deg=heading_sigma_deg,
+                          gnss=gnss, id=query_id, truth=truth)
+        except PengGeoError as exc:
+            return failed(query_id, str(exc))
+        return self.localise_query(query)
+
+    def localise_batch(self, queries: Iterable[Query], progress: bool = False) -> Iterator[Localisation]:
+        """Localise many queries, yielding each result as it is ready; a bad query yields a failed result."""
+        from tqdm import tqdm
+        items = list(queries) if progress else queries
+        for q in tqdm(items, desc="localise", disable=not progress, unit="query"):
+            yield self.localise_query(q)
+
+    def localise_query(self, query: Query) -> Localisation:
+        start = time.perf_counter()
+        try:
+            ctx, extract_s = self._context(query)
+        except PengGeoError as exc:
+            return failed(query.id, f"query image: {exc}", timings={"total_s": time.perf_counter() - start})
+        try:
+            if self.config.mode == "hloc":
+                result = self._hloc(ctx)
+            else:
+                result = self._graph(ctx)
+        except (PengGeoError, ValueError) as exc:   # a malformed query or graph corner case, not a crash
+            return failed(query.id, f"{type(exc).__name__}: {exc}", timings={"total_s": time.perf_counter() - start})
+        timings = {"extract_s": extract_s, **result.timings}
+        timings["total_s"] = extract_s + timings.get("stage1_s", 0.0) + timings.get("stage2_s", 0.0)
+        return _with(result, timings=timings)
+
+    # ------------------------------------------------------------------ shared steps
+    def _context(self, query: Query) -> tuple[QueryContext, float]:
+        key = _query_key(query)
+        cached = self.cache.features.get(key) if self.cache is not None else None
+        if cached is None:
+            t = time.perf_counter()
+            rgb = load_image(query.image)
+            feats = self.matcher.extract(rgb)
+            qf = QueryFeatures(feats, self.store.index.encode(feats.descriptors.astype(np.float32)))
+            cached = (qf, time.perf_counter() - t, rgb.shape[1], rgb.shape[0])
+            if self.cache is not None:
+                self.cache.features[key] = cached
+        qf, extract_s, w, h = cached
+        camera = query.camera if query.camera is not None else Camera.from_fov(self.config.default_hfov_deg, w, h)
+        if camera.size != (w, h):
+            raise PengGeoError(f"query {query.id}: camera is {camera.size[0]}x{camera.size[1]} but the image is "
+                               f"{w}x{h}")
+        ctx = QueryContext(query, camera, qf, self.store, self.matcher, self.config)
+        if self.cache is not None:   # query-to-view matches are the same for every pipeline with these settings
+            verify = (self.config.verify_max_error_px, self.config.verify_iterations, self.config.min_verified_inliers)
+            ctx._matches = self.cache.contexts.setdefault((key, str(self.store.root), verify), {})
+        return ctx, extract_s
+
+    def _estimate(self, ctx: QueryContext, edge: int, direction: str) -> EdgeEstimate:
+        key = (_query_key(ctx.query), edge, direction, self._stage2_key)
+        if self.cache is not None and key in self.cache.estimates:
+            return self.cache.estimates[key]
+        est = localise_on_edge(ctx, edge, direction)
+        if self.cache is not None:
+            self.cache.estimates[key] = est
+        return est
+
+    # ------------------------------------------------------------------ graph mode (PEnG)
+    def _graph(self, ctx: QueryContext) -> Localisation:
+        cfg, query, g = self.config, ctx.query, self.store.graph
+        t1 = time.perf_counter()
+        try:
+            scores = self.backend.score(query, ctx.features)
+        except RetrievalError as exc:
+            return failed(query.id, str(exc), timings={"stage1_s": time.perf_counter() - t1})
+        candidates = tuple(select_candidates(scores, cfg.top_k, cfg.min_confidence))
+        edges = candidate_edges(g, list(candidates), query.heading_deg, cfg.heading_tolerance_deg,
+                                scores.edge_scores, cfg.max_edges)
+        stage1_s = time.perf_counter() - t1
+        timings = {"stage1_s": stage1_s}
+        if not candidates:
+            return failed(query.id, f"stage 1 ({cfg.retrieval}) gave no candidate junction", timings=timings)
+        if cfg.stage2 == "none":   # "CVGL only": the best junction is the answer
+            return self._fix(query, candidates, (), None, g.xy[candidates[0].node], candidates[0].confidence,
+                             query.heading_deg, timings)
+        if not edges:
+            return failed(query.id, f"no edge at the {len(candidates)} candidate junction(s) agrees with the heading "
+                          f"{query.heading_deg:.1f} deg within {cfg.heading_tolerance_deg} deg",
+                          candidates=candidates, timings=timings)
+        t2 = time.perf_counter()
+        tried: list[EdgeEstimate] = []
+        measured_s = 0.0
+        chosen = None
+        for ce in edges:
+            for direction in self._directions(ce.edge, query):
+                est = _fused(self._estimate(ctx, ce.edge, direction), ce)
+                measured_s += est.timings.get("stage2_s", est.timings.get("coarse_s", 0.0))
+                tried.append(est)
+                if _accepted(est, cfg, query):
+                    chosen = est
+                    break
+            if chosen is not None:
+                break
+        timings["stage2_s"] = measured_s if self.cache is not None else time.perf_counter() - t2
+        successes = [e for e in tried if e.success]
+        if chosen is None and successes:
+            chosen = max(successes, key=lambda e: e.fused_confidence)
+        if chosen is None:
+            reasons = "; ".join(f"edge {e.edge}: {e.reason}" for e in tried[:4])
+            return failed(query.id, f"stage 2 found no pose on {len(tried)} candidate edge(s): {reasons}",
+                          candidates=candidates, estimates=tuple(tried), timings=timings)
+        return self._fix(query, candidates, tuple(tried), chosen, chosen.pose.center, chosen.fused_confidence,
+                         None, timings, pose=chosen.pose)
+
+    def _directions(self, edge: int, query: Query) -> list[str]:
+        """The way(s) the query may face along ``edge``: the compass decides; without one, both are tried."""
+        if query.heading_deg is None:
+            return ["forward", "backward"]
+        return [direction_for(self.store, edge, query.heading_deg)]
+
+    def _fix(self, query: Query, candidates: tuple[Candidate, ...], estimates: tuple[EdgeEstimate, ...],
+             chosen: EdgeEstimate | None, position: np.ndarray, confidence: float, yaw: float | None,
+             timings: dict, pose: Pose | None = None) -> Localisation:
+        g = self.store.graph
+        xy = np.asarray(position, float)
+        lat, lon = g.frame.to_latlon(xy[:2])
+        if pose is not None:
+            forward = pose.R[2]
+            yaw = float(np.degrees(np.arctan2(forward[0], forward[1])) % 360.0)
+        pos3 = xy if xy.shape == (3,) else np.array([xy[0], xy[1], self.store.camera_height_m])
+        return Localisation(query.id, True, position=pos3, lat=float(lat), lon=float(lon),
+                            yaw_deg=math.nan if yaw is None else float(yaw), pose=pose, confidence=float(confidence),
+                            edge=None if chosen is None else chosen.edge, candidates=candidates, estimates=estimates,
+                            timings=timings)
+
+    # ------------------------------------------------------------------ hloc-style mode (the peer)
+    def _hloc(self, ctx: QueryContext) -> Localisation:
+        cfg, query, store = self.config, ctx.query, self.store
+        t1 = time.perf_counter()
+        index = store.index
+        sims = index.similarity(ctx.features.vlad)
+        if cfg.hloc_use_heading and query.heading_deg is not None:
+            headings = np.array([float(n.rsplit("@h", 1)[1]) / 10.0 for n in index.names])
+            sims = np.where(angle_diff_deg(headings, query.heading_deg) > 60.0, -np.inf, sims)
+        top = [index.names[i] for i in np.argsort(-sims)[:cfg.hloc_top_k]]
+        views = [store.view(n) for n in top]
+        verified = [(ctx.match(v)[1], k) for k, v in enumerate(views)]
+        timings = {"stage1_s": time.perf_counter() - t1}
+        t2 = time.perf_counter()
+        n_best, k_best = max(verified)
+        if n_best < cfg.min_verified_inliers:
+            return failed(query.id, f"hloc: no retrieved reference verifies (best {n_best} inliers)",
+                          timings={**timings, "stage2_s": time.perf_counter() - t2})
+        best = views[k_best]
+        partner = self._hloc_partner(ctx, best, views, verified)
+        if partner is None:
+            return failed(query.id, f"hloc: no neighbour of {best.name} within {cfg.hloc_neighbour_m} m to "
+                          "triangulate with", timings={**timings, "stage2_s": time.perf_counter() - t2})
+        m = self.matcher.match_features(store.features(best), store.features(partner))
+        X, valid = triangulate(m.keypoints0, m.keypoints1, best.camera, best.pose, partner.camera, partner.pose,
+                               max_reprojection_error_px=4.0, min_triangulation_angle_deg=1.0, min_depth=0.5)
+        p2d, p3d, seen = [], [], set()
+        for view, col in ((best, 0), (partner, 1)):
+            row = {int(k): r for r, k in enumerate(m.indices[valid, col])}
+            Xv = X[valid]
+            mq, _ = ctx.match(view)
+            for (iq, iv), kp in zip(mq.indices, mq.keypoints0):
+                r = row.get(int(iv))
+                if r is not None and int(iq) not in seen:
+                    seen.add(int(iq))
+                    p2d.append(kp)
+                    p3d.append(Xv[r])
+        timings["stage2_s"] = time.perf_counter() - t2
+        if len(p2d) < cfg.min_inliers:
+            return failed(query.id, f"hloc: {len(p2d)} 2D-3D correspondences", timings=timings)
+        res = estimate_absolute_pose(np.array(p2d), np.array(p3d), ctx.camera, method=cfg.absolute_method,
+                                     max_error_px=cfg.pnp_max_error_px, min_inliers=cfg.min_inliers, seed=0)
+        timings["stage2_s"] = time.perf_counter() - t2
+        if not res.success:
+            return failed(query.id, f"hloc: PnP failed: {res.reason}", timings=timings)
+        conf = res.num_inliers / (res.num_inliers + cfg.accept_inliers)
+        est = EdgeEstimate(-1, True, pose=res.pose, num_inliers=res.num_inliers, confidence=conf,
+                           fused_confidence=conf, references=(best.name, partner.name))
+        return self._fix(query, (), (est,), None, res.pose.center, conf, None, timings, pose=res.pose)
+
+    def _hloc_partner(self, ctx: QueryContext, best: Any, views: list, verified: list) -> Any:
+        """The best-verified other retrieved view within ``hloc_neighbour_m`` of the best, else the nearest view of
+        another node facing the same way."""
+        cfg = self.config
+        near = [(n, views[k]) for n, k in sorted(verified, reverse=True)
+                if views[k].node != best.node and np.linalg.norm(views[k].pose.center - best.pose.center)
+                <= cfg.hloc_neighbour_m and float(angle_diff_deg(views[k].heading_deg, best.heading_deg)) <= 30.0]
+        if near and near[0][0] >= cfg.min_verified_inliers:
+            return near[0][1]
+        g = self.store.graph
+        d = np.linalg.norm(g.xy - g.xy[best.node], axis=1)
+        for j in np.argsort(d)[1:8]:
+            if d[j] > cfg.hloc_neighbour_m:
+                break
+            for v in self.store.views_of(int(j)):
+                if float(angle_diff_deg(v.heading_deg, best.heading_deg)) <= 30.0:
+                    return v
+        return None
+
+
+def _accepted(est: EdgeEstimate, cfg: PipelineConfig, query: Query) -> bool:
+    if not est.success:
+        return False
+    if cfg.stage2 == "coarse":
+        return est.num_inliers >= cfg.accept_inliers
+    return est.num_inliers >= cfg.accept_inliers and est.rotation_error_deg <= stop_threshold_deg(cfg, query)
+
+
+def _fused(est: EdgeEstimate, ce: CandidateEdge) -> EdgeEstimate:
+    """Fusion of both stages' confidences: the product (both in [0, 1], read as independent evidence)."""
+    return _with(est, fused_confidence=float(est.confidence * ce.confidence))
+
+
+def _with(obj: Any, **changes: Any) -> Any:
+    import dataclasses
+    return dataclasses.replace(obj, **changes)
+
+
+def _query_key(query: Query) -> str:
+    img = query.image
+    if isinstance(img, np.ndarray):
+        return f"{query.id}#array{id(img)}"
+    return f"{query.id}#{Path(img)}"
+
+
+__all__ = ["PEnG", "PipelineConfig", "SharedCache"]

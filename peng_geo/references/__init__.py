@@ -1,0 +1,12 @@
+"""The reference store: views of every node, their features, per-edge pose priors and a visual-word index."""
+from peng_geo.references.store import (DIRECTIONS, EdgePrior, PairPrior, PriorOptions, ReferenceStore, StoreConfig)
+from peng_geo.references.views import ReferenceError, View, ViewOptions
+
+__all__ = ["DIRECTIONS", "EdgePrior", "PairPrior", "PriorOptions", "ReferenceStore", "StoreConfig", "ReferenceError",
+           "View", "ViewOptions", "precompute"]
+
+
+def precompute(*args, **kwargs):
+    """See :func:`peng_geo.references.precompute.precompute`."""
+    from peng_geo.references.precompute import precompute as run
+    return run(*args, **kwargs)

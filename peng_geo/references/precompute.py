@@ -1,0 +1,207 @@
+"""``peng-geo precompute CITY``: build the reference store (see :mod:`peng_geo.references.store`).
+
+Three phases, each a set of independent tasks whose output file is its "done" marker (so a rerun after a kill redoes
+only what is missing, and a half-written file is never trusted: every file is renamed into place once complete):
+
+1. per node: perspective crops at the canonical headings (or the photo itself), local features -> ``views/<node>.h5``
+2. per edge: pose priors (relative poses, adjustment, metric points, median rotation) -> ``edges/e<k>.h5``
+3. once: the visual-word vocabulary and every view's VLAD vector -> ``index.h5``; then ``report.json``.
+
+Phases 1 and 2 run on ``workers`` local processes, or on a ``dask.distributed`` cluster (``scheduler="local"`` starts a
+LocalCluster, any other string is a scheduler address; the store folder must then be on a file system every worker
+sees). A task that fails (a corrupt panorama, say) is reported in ``report.json`` and retried by the next run; it does
+not stop the others.
+"""
+from __future__ import annotations
+
+import os
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+import numpy as np
+
+from matchers import FeatureStore
+from peng_geo.fileio import atomic_write_json
+from peng_geo.imagery import load_image, perspective_crop, save_image
+from peng_geo.references.store import ReferenceStore, StoreConfig, view_key
+from peng_geo.references.views import ReferenceError, ViewOptions, views_of_node
+
+
+# ---------------------------------------------------------------------------------------------------- tasks
+@lru_cache(maxsize=4)
+def _worker_store(city: str, root: str) -> tuple[ReferenceStore, Any]:
+    """One store handle and matcher per worker process (tasks only carry paths and indices)."""
+    store = ReferenceStore.open(city, root, require_complete=False)
+    return store, store.config.make_matcher()
+
+
+def node_task(city: str, root: str, node: int) -> tuple[str, int, float, str]:
+    """Crops and features of one node. Returns ("node", node, seconds, error message or '')."""
+    start = time.perf_counter()
+    try:
+        store, matcher = _worker_store(city, root)
+        compute_node(store, matcher, node)
+        return "node", node, time.perf_counter() - start, ""
+    except Exception as exc:  # one bad image must not stop the city
+        return "node", node, time.perf_counter() - start, f"{type(exc).__name__}: {exc}"
+
+
+def edge_task(city: str, root: str, edge: int) -> tuple[str, int, float, str]:
+    """Pose priors of one edge. Returns ("edge", edge, seconds, error message or '')."""
+    from peng_geo.references.priors import compute_edge_prior, write_edge_prior
+
+    start = time.perf_counter()
+    try:
+        store, matcher = _worker_store(city, root)
+        write_edge_prior(store.edge_file(edge), compute_edge_prior(store, matcher, edge))
+        return "edge", edge, time.perf_counter() - start, ""
+    except Exception as exc:
+        detail = traceback.format_exc(limit=3).strip().splitlines()[-1]
+        return "edge", edge, time.perf_counter() - start, f"{type(exc).__name__}: {exc} ({detail})"
+
+
+def compute_node(store: ReferenceStore, matcher: Any, node: int) -> None:
+    """Write ``views/<node>.h5`` (and the crops) for one node."""
+    path = store.street_image_path(node)
+    if path is None:
+        raise ReferenceError(f"node {store.graph.node_ids[node]!r} has no street image")
+    image = load_image(path)
+    h, w = image.shape[:2]
+    opts: ViewOptions = store.config.views
+    entries, metas = {}, {}
+    for view in views_of_node(store.graph, node, opts, (w, h)):
+        if view.is_crop:
+            crop = perspective_crop(image, float(store.graph.yaw_deg[node]), opts.fov_deg, view.heading_deg,
+                                    size=opts.size).image
+        else:
+            crop = image
+        save_image(store.crop_file(view.name), crop, jpeg_quality=90)
+        entries[view_key(view)] = matcher.extract(crop)
+        metas[view_key(view)] = {"name": view.name, "heading_deg": view.heading_deg, "is_crop": view.is_crop,
+                                 "camera": view.camera.to_dict(), "pose": view.pose.to_dict()}
+    # One file per node, written in one atomic replace: present means complete.
+    tmp = store.node_file(node).with_name(f".{store.node_file(node).name}.partial")
+    tmp.unlink(missing_ok=True)
+    fs = FeatureStore(tmp)
+    for key, feats in entries.items():
+        fs.put(key, feats, meta={"matcher": matcher.name, "config": {"matcher": matcher.config, "view": metas[key]}})
+    os.replace(tmp, store.node_file(node))
+
+
+# ---------------------------------------------------------------------------------------------------- running
+def run_tasks(fn: Callable[..., tuple], args: list[tuple], workers: int = 1, scheduler: str | None = None,
+              progress: bool = True, desc: str = "") -> Iterator[tuple]:
+    """Run ``fn(*a)`` for every ``a`` in ``args``, yielding results as they finish (order not kept)."""
+    bar = _bar(len(args), desc, progress)
+    try:
+        if not args:
+            return
+        if scheduler is not None:
+            yield from _with_bar(_run_dask(fn, args, scheduler, workers), bar)
+        elif workers <= 1:
+            yield from _with_bar((fn(*a) for a in args), bar)
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                futures = [pool.submit(fn, *a) for a in args]
+                yield from _with_bar((f.result() for f in as_completed(futures)), bar)
+    finally:
+        bar.close()
+
+
+def _run_dask(fn: Callable[..., tuple], args: list[tuple], scheduler: str, workers: int) -> Iterator[tuple]:
+    try:
+        from distributed import Client, LocalCluster
+        from distributed import as_completed as dask_completed
+    except ImportError:
+        raise ReferenceError("--scheduler needs dask.distributed: pip install -e '.[dask]'") from None
+    cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
+                           dashboard_address=None) if scheduler == "local" else None
+    client = Client(cluster if cluster is not None else scheduler)
+    try:
+        futures = [client.submit(fn, *a, pure=False) for a in args]
+        for future in dask_completed(futures):
+            yield future.result()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _bar(total: int, desc: str, progress: bool):
+    from tqdm import tqdm
+    return tqdm(total=total, desc=desc, disable=not progress, unit="task", leave=False)
+
+
+def _with_bar(results: Iterable[tuple], bar) -> Iterator[tuple]:
+    for r in results:
+        bar.update(1)
+        yield r
+
+
+# ---------------------------------------------------------------------------------------------------- the job
+def precompute(city: str | Path, store_dir: str | Path | None = None, config: StoreConfig | None = None,
+               workers: int = 1, scheduler: str | None = None, progress: bool = True) -> dict[str, Any]:
+    """Build (or finish) the reference store of ``city``; returns the report also written to ``report.json``."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ReferenceError(f"workers must be a positive integer, got {workers!r}")
+    t0 = time.perf_counter()
+    store = ReferenceStore.create(city, store_dir, config)
+    store.report_file.unlink(missing_ok=True)
+    city_s, root_s = str(store.city), str(store.root)
+    g = store.graph
+    report: dict[str, Any] = {"nodes": g.num_nodes, "edges": len(g.edges), "failures": {}, "timings": {}}
+
+    todo_nodes = [(city_s, root_s, i) for i in range(g.num_nodes) if not store.node_file(i).is_file()]
+    report["failures"]["nodes"] = _phase(node_task, todo_nodes, workers, scheduler, progress, "views", report)
+    todo_edges = [(city_s, root_s, k) for k in range(len(g.edges)) if not store.edge_file(k).is_file()]
+    report["failures"]["edges"] = _phase(edge_task, todo_edges, workers, scheduler, progress, "edge priors", report)
+
+    t = time.perf_counter()
+    store = ReferenceStore.open(city, store.root, require_complete=False)
+    views = store.all_views()
+    if not store.index_file.is_file():
+        build_index(store, views)
+    report["timings"]["index_s"] = time.perf_counter() - t
+    report["views"] = len(views)
+    report["computed"] = {"nodes": len(todo_nodes), "edges": len(todo_edges)}
+    report["timings"]["total_s"] = time.perf_counter() - t0
+    if not views:
+        raise ReferenceError(f"no reference view could be made for {city}: {report['failures']}")
+    atomic_write_json(store.report_file, report, indent=1)
+    return report
+
+
+def _phase(fn: Callable[..., tuple], args: list[tuple], workers: int, scheduler: str | None, progress: bool,
+           desc: str, report: dict) -> dict[str, str]:
+    t = time.perf_counter()
+    failures, seconds = {}, []
+    for _, index, secs, error in run_tasks(fn, args, workers, scheduler, progress, desc):
+        seconds.append(secs)
+        if error:
+            failures[str(index)] = error
+    report["timings"][f"{desc.replace(' ', '_')}_s"] = time.perf_counter() - t
+    report["timings"][f"{desc.replace(' ', '_')}_per_task_s"] = float(np.median(seconds)) if seconds else 0.0
+    return failures
+
+
+def build_index(store: ReferenceStore, views: list) -> None:
+    """Train the vocabulary on a sample of every view's descriptors and write every view's VLAD vector."""
+    from peng_geo.references.vlad import VladIndex, train_vocabulary, vlad
+
+    cfg = store.config
+    rng = np.random.default_rng(0)
+    per_view = max(1, cfg.vocabulary_samples // max(1, len(views)))
+    sample = []
+    for v in views:
+        d = store.features(v).descriptors
+        if len(d):
+            sample.append(d[rng.choice(len(d), size=min(per_view, len(d)), replace=False)])
+    if not sample:
+        raise ReferenceError("the reference views have no features: cannot train a vocabulary")
+    vocabulary = train_vocabulary(np.concatenate(sample).astype(np.float32), cfg.vocabulary_words)
+    vectors = np.stack([vlad(store.features(v).descriptors.astype(np.float32), vocabulary) for v in views])
+    VladIndex(vocabulary, [v.name for v in views], vectors).save(store.index_file)

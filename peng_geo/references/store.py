@@ -1,0 +1,318 @@
+"""The reference store: everything stage 2 needs about the references, computed once (``peng-geo precompute``).
+
+Layout of a store folder (default ``CITY/refstore``)::
+
+    store.json              the configuration and the sha256 of the graph it was made for (a rerun with another
+                            configuration or graph is refused, so a cache is never mixed)
+    views/<node>.h5         one file per node: the local features of each of its views, in hloc's layout
+                            (matchers.FeatureStore; entries named by heading, e.g. ``h0903``), each entry carrying
+                            the view's camera and metadata pose as attributes
+    crops/<view>.jpg        the perspective crops themselves (for dense matchers and for looking at)
+    edges/e<k>.h5           per edge: the pose priors (relative poses of consecutive references, adjusted reference
+                            poses, metric 3D points with the keypoint indices that see them, median rotations)
+    index.h5                the visual-word vocabulary and the VLAD vector of every view (stage-1 ``sameview``,
+                            the coarse step of stage 2, and the hloc-style mode)
+    report.json             written last by a complete precompute: counts, failures, timings
+
+Every file is written atomically and a task's file is its "done" marker, so a killed precompute resumes where it
+stopped and never leaves a corrupt entry.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import matchers
+from matchers import FeatureStore, Features
+from peng_geo.fileio import atomic_write_json
+from peng_geo.graph.io import load_graph
+from peng_geo.graph.model import CityGraph
+from peng_geo.references.views import ReferenceError, View, ViewOptions
+from solvers import Camera, Pose
+
+FORMAT = "peng-geo/refstore"
+VERSION = 1
+DIRECTIONS = ("forward", "backward")   # facing u -> v along an edge, and v -> u
+
+
+@dataclass(frozen=True)
+class PriorOptions:
+    """How the pose priors of each edge are estimated offline (more RANSAC iterations than online)."""
+
+    relative_method: str = "opencv-magsac"
+    max_error_px: float = 1.0
+    max_iterations: int = 50000
+    min_inliers: int = 15
+    triangulation_max_error_px: float = 2.0
+    min_triangulation_angle_deg: float = 1.0
+    adjust: bool = True              # adjust the edge's reference poses to the relative poses (robust least squares)
+    gnss_sigma_m: float = 1.5        # prior sigma of metadata positions (graph metadata "gnss_sigma_m" overrides)
+    yaw_sigma_deg: float = 2.0       # prior sigma of metadata yaws (graph metadata "yaw_sigma_deg" overrides)
+    relative_rotation_sigma_deg: float = 0.3
+    relative_direction_sigma_deg: float = 1.5
+
+
+@dataclass(frozen=True)
+class StoreConfig:
+    """Everything that decides a store's content. Two stores with equal configs and graphs are interchangeable."""
+
+    views: ViewOptions = field(default_factory=ViewOptions)
+    matcher: str = "rootsift"
+    matcher_config: dict = field(default_factory=lambda: {"max_keypoints": 4000})
+    priors: PriorOptions = field(default_factory=PriorOptions)
+    vocabulary_words: int = 64
+    vocabulary_samples: int = 100_000
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"views": self.views.to_dict(), "matcher": self.matcher, "matcher_config": dict(self.matcher_config),
+                "priors": asdict(self.priors), "vocabulary_words": self.vocabulary_words,
+                "vocabulary_samples": self.vocabulary_samples}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "StoreConfig":
+        v = dict(d["views"])
+        v["size"] = tuple(v["size"])
+        return cls(views=ViewOptions(**v), matcher=d["matcher"], matcher_config=dict(d["matcher_config"]),
+                   priors=PriorOptions(**d["priors"]), vocabulary_words=int(d["vocabulary_words"]),
+                   vocabulary_samples=int(d["vocabulary_samples"]))
+
+    def make_matcher(self) -> matchers.FeatureMatcher:
+        m = matchers.get_matcher(self.matcher, **self.matcher_config)
+        if not isinstance(m, matchers.FeatureMatcher):
+            raise ReferenceError(f"matcher {self.matcher!r} does not separate extraction from matching; the "
+                                 "reference store caches features, so it needs a feature matcher (sift, rootsift, "
+                                 "orb, akaze, disk_lightglue)")
+        return m
+
+
+def safe_name(name: str) -> str:
+    """A file name for ``name``: unsafe characters replaced, plus a short hash when anything was replaced (so two
+    ids differing only in such characters never share a file)."""
+    safe = re.sub(r"[^A-Za-z0-9_.@-]", "_", name)
+    if safe != name:
+        safe += "-" + hashlib.sha1(name.encode("utf-8")).hexdigest()[:8]
+    return safe
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@dataclass(frozen=True)
+class PairPrior:
+    """Geometry between two consecutive references of an edge, facing one way.
+
+    ``relative``: cam_b-from-cam_a (unit translation) from RANSAC, None when it failed; ``num_inliers`` its support.
+    ``points3D`` (M, 3): metric points (local frame) triangulated with the adjusted poses; ``index_a``/``index_b``
+    (M,): the keypoint index of each point in view a's and view b's features.
+    """
+
+    view_a: str
+    view_b: str
+    relative: Pose | None
+    num_inliers: int
+    points3D: np.ndarray
+    index_a: np.ndarray
+    index_b: np.ndarray
+
+
+@dataclass(frozen=True)
+class EdgePrior:
+    """The pose priors of one edge: per direction, the views along it in chain order (u to v), their adjusted poses,
+    the pairs of consecutive views, and the median rotation (the paper's zeta_r^E)."""
+
+    edge: int
+    chain_views: dict[str, list[str]]
+    poses: dict[str, Pose]
+    pairs: dict[str, list[PairPrior]]
+    median_rotation: dict[str, np.ndarray | None]
+    adjustment: dict[str, Any]
+
+
+class ReferenceStore:
+    """Read access to a precomputed store (``open``), and the paths the precompute writes (``create``)."""
+
+    def __init__(self, root: Path, city: Path, graph: CityGraph, config: StoreConfig, meta: dict) -> None:
+        self.root = Path(root)
+        self.city = Path(city)
+        self.graph = graph
+        self.config = config
+        self.meta = meta
+        self._features: OrderedDict[str, Features] = OrderedDict()
+        self._views: dict[int, list[View]] = {}
+        self._edges: OrderedDict[int, EdgePrior | None] = OrderedDict()
+
+    # ------------------------------------------------------------------ opening
+    @staticmethod
+    def default_root(city: Path) -> Path:
+        return Path(city) / "refstore"
+
+    @classmethod
+    def create(cls, city: str | Path, root: str | Path | None = None, config: StoreConfig | None = None) -> \
+            "ReferenceStore":
+        """Open the store for writing: make it, or check that the one there was made for the same graph and config."""
+        city = _check_city(city)
+        root = Path(root) if root is not None else cls.default_root(city)
+        config = config or StoreConfig()
+        config.make_matcher()  # fail now, with the registry's message, rather than in every worker
+        graph_path = city / "graph.json"
+        graph = load_graph(graph_path)
+        meta = {"format": FORMAT, "version": VERSION, "city": str(city.resolve()),
+                "graph_sha256": file_sha256(graph_path), "config": config.to_dict()}
+        path = root / "store.json"
+        if root.exists() and not root.is_dir():
+            raise ReferenceError(f"store path {root} exists and is not a folder")
+        if path.is_file():
+            old = _read_json(path)
+            if old.get("graph_sha256") != meta["graph_sha256"]:
+                raise ReferenceError(f"{root} was precomputed for another graph.json (sha256 differs); use another "
+                                     "--store folder or delete this one")
+            if old.get("config") != json.loads(json.dumps(meta["config"])):
+                raise ReferenceError(f"{root} was precomputed with another configuration ({old.get('config')}); "
+                                     "use another --store folder or delete this one")
+        elif root.is_dir() and any(root.iterdir()):
+            raise ReferenceError(f"{root} is not empty and holds no store.json: refusing to write a store there")
+        else:
+            atomic_write_json(path, meta, indent=1)
+        return cls(root, city, graph, config, meta)
+
+    @classmethod
+    def open(cls, city: str | Path, root: str | Path | None = None, require_complete: bool = True) -> \
+            "ReferenceStore":
+        """Open a precomputed store. Raises ReferenceError when it is missing, stale or (by default) incomplete."""
+        city = _check_city(city)
+        root = Path(root) if root is not None else cls.default_root(city)
+        path = root / "store.json"
+        if not path.is_file():
+            raise ReferenceError(f"no reference store at {root}: run `peng-geo precompute {city}` first")
+        meta = _read_json(path)
+        if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+            raise ReferenceError(f"{path}: not a peng-geo reference store of version {VERSION}")
+        graph_path = city / "graph.json"
+        if file_sha256(graph_path) != meta.get("graph_sha256"):
+            raise ReferenceError(f"{root} was precomputed for another version of {graph_path}: rerun "
+                                 f"`peng-geo precompute {city}` with a new --store folder")
+        if require_complete and not (root / "report.json").is_file():
+            raise ReferenceError(f"the reference store {root} is incomplete (a precompute was interrupted?): rerun "
+                                 f"`peng-geo precompute {city}` to finish it")
+        return cls(root, city, load_graph(graph_path), StoreConfig.from_dict(meta["config"]), meta)
+
+    # ------------------------------------------------------------------ paths
+    def node_file(self, node: int) -> Path:
+        return self.root / "views" / f"{safe_name(self.graph.node_ids[node])}.h5"
+
+    def crop_file(self, view_name: str) -> Path:
+        return self.root / "crops" / f"{safe_name(view_name)}.jpg"
+
+    def edge_file(self, edge: int) -> Path:
+        return self.root / "edges" / f"e{int(edge)}.h5"
+
+    @property
+    def index_file(self) -> Path:
+        return self.root / "index.h5"
+
+    @property
+    def report_file(self) -> Path:
+        return self.root / "report.json"
+
+    def street_image_path(self, node: int) -> Path | None:
+        ref = self.graph.street_images[node]
+        if ref is None:
+            return None
+        p = Path(ref)
+        return p if p.is_absolute() else self.city / p
+
+    @cached_property
+    def camera_height_m(self) -> float:
+        return float(self.graph.metadata.get("camera_height_m", self.config.views.camera_height_m))
+
+    # ------------------------------------------------------------------ views and features
+    def views_of(self, node: int) -> list[View]:
+        """The views of ``node`` as precomputed (empty when the node has none: no image, or it failed)."""
+        if node not in self._views:
+            self._views[node] = self._read_views(node)
+        return self._views[node]
+
+    def _read_views(self, node: int) -> list[View]:
+        path = self.node_file(node)
+        if not path.is_file():
+            return []
+        store = FeatureStore(path)
+        out = []
+        for key, meta in store.metadata_many(store.names()).items():
+            info = meta["config"]["view"]
+            out.append(View(info["name"], node, float(info["heading_deg"]), Camera.from_dict(info["camera"]),
+                            Pose.from_dict(info["pose"]), bool(info["is_crop"])))
+        return sorted(out, key=lambda v: v.heading_deg)
+
+    def all_views(self) -> list[View]:
+        return [v for i in range(self.graph.num_nodes) for v in self.views_of(i)]
+
+    def view(self, name: str) -> View:
+        node = self.graph.index_of(name.rsplit("@", 1)[0])
+        for v in self.views_of(node):
+            if v.name == name:
+                return v
+        raise ReferenceError(f"no view {name!r} in the reference store {self.root}")
+
+    def features(self, view: View, cache_size: int = 256) -> Features:
+        """Local features of ``view`` (cached in memory, least recently used dropped first)."""
+        hit = self._features.get(view.name)
+        if hit is not None:
+            self._features.move_to_end(view.name)
+            return hit
+        feats = FeatureStore(self.node_file(view.node)).get(view_key(view))
+        self._features[view.name] = feats
+        if len(self._features) > cache_size:
+            self._features.popitem(last=False)
+        return feats
+
+    # ------------------------------------------------------------------ edge priors
+    def edge_prior(self, edge: int, cache_size: int = 64) -> EdgePrior | None:
+        """The pose priors of ``edge`` (None when the edge has fewer than two usable views)."""
+        if edge in self._edges:
+            self._edges.move_to_end(edge)
+            return self._edges[edge]
+        from peng_geo.references.priors import read_edge_prior
+        prior = read_edge_prior(self.edge_file(edge), edge)
+        self._edges[edge] = prior
+        if len(self._edges) > cache_size:
+            self._edges.popitem(last=False)
+        return prior
+
+    # ------------------------------------------------------------------ index
+    @cached_property
+    def index(self):
+        from peng_geo.references.vlad import VladIndex
+        return VladIndex.load(self.index_file)
+
+
+def view_key(view: View) -> str:
+    """The entry name of a view inside its node's feature file."""
+    return view.name.rsplit("@", 1)[1]
+
+
+def _check_city(city: str | Path) -> Path:
+    city = Path(city)
+    if not (city / "graph.json").is_file():
+        raise ReferenceError(f"{city} is not a city folder: it holds no graph.json (a city is a folder with "
+                             "graph.json and the images it references, e.g. one made by `peng-geo synth`)")
+    return city
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ReferenceError(f"{path} is unreadable ({exc}); delete the store folder and precompute again") from None
+    if not isinstance(doc, dict):
+        raise ReferenceError(f"{path} does not hold a JSON object; delete the store folder and precompute again")
+    return doc

@@ -1,0 +1,53 @@
+"""``sameview``: stage 1 against the street-level reference views themselves (no learned weights).
+
+Every view's VLAD vector (``references.vlad``) is compared with the query's; views facing away from the query's
+compass heading (more than ``heading_window_deg``) are ignored when a heading is given. An edge scores the best
+similarity of the views along it, a junction the best of its edges."""
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+
+from peng_geo.geo import angle_diff_deg
+from peng_geo.localisation import Query
+from peng_geo.retrieval.base import NodeScores, QueryFeatures, RetrievalBackend, nodes_from_edges
+from peng_geo.retrieval.registry import register_backend
+
+
+@register_backend("sameview")
+class SameViewRetrieval(RetrievalBackend):
+    default_config: ClassVar[dict[str, Any]] = {"heading_window_deg": 60.0}
+
+    def prepare(self, store: Any) -> None:
+        super().prepare(store)
+        index, g = store.index, store.graph
+        node_of = np.array([g.index_of(n.rsplit("@", 1)[0]) for n in index.names], dtype=int)
+        self.view_heading = np.array([float(n.rsplit("@h", 1)[1]) / 10.0 for n in index.names])
+        rows, edges = [], []
+        edges_of_node: dict[int, list[int]] = {}
+        for e in g.edges:
+            for n in (e.u, *e.secondary, e.v):
+                edges_of_node.setdefault(n, []).append(e.index)
+        for r, n in enumerate(node_of):
+            for k in edges_of_node.get(int(n), []):
+                rows.append(r)
+                edges.append(k)
+        self.pair_rows, self.pair_edges = np.array(rows, dtype=int), np.array(edges, dtype=int)
+
+    def view_similarities(self, query: Query, features: QueryFeatures) -> np.ndarray:
+        """(V,) cosine similarity of the query with every view, -inf for views facing away from its heading."""
+        sims = self.store.index.similarity(features.vlad)
+        if query.heading_deg is not None:
+            away = angle_diff_deg(self.view_heading, query.heading_deg) > self.config["heading_window_deg"]
+            sims = np.where(away, -np.inf, sims)
+        return sims
+
+    def score(self, query: Query, features: QueryFeatures) -> NodeScores:
+        sims = self.view_similarities(query, features)
+        g = self.store.graph
+        edge_best = np.full(len(g.edges), -np.inf)
+        np.maximum.at(edge_best, self.pair_edges, sims[self.pair_rows])
+        node_scores = nodes_from_edges(g, edge_best)
+        return NodeScores(self._primaries(), node_scores, ~np.isfinite(node_scores),
+                          {int(k): float(s) for k, s in enumerate(edge_best) if np.isfinite(s)})
