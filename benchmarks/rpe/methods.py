@@ -1,0 +1,324 @@
+"""Methods of the relative pose benchmark: matchers (with their caches) x solver paths.
+
+Paths (every one runs on the same cached matches of its matcher):
+
+* ``tri2``: triangulate the matches of the two neighbouring references (``solvers.triangulate``, its default
+  reprojection / angle / cheirality filters) with their poses, chain the query's matches to BOTH references onto
+  those 3D points, then PnP with an absolute solver.
+* ``tri4``: as ``tri2`` plus the outer pairs (refs[2], refs[0]) and (refs[1], refs[3]); a query keypoint takes its
+  point from the nearest pair that has one (farther pairs triangulate worse, so they only fill in: never pooled on an
+  equal footing).
+* ``rel``: relative pose from each neighbouring reference to the query with a relative solver; each gives the
+  query's rotation and the bearing of its centre from that reference; the centre is the least-squares intersection
+  of the two bearing rays (the relative poses scaled between the references' known positions), the rotation the
+  chordal mean. With one reference (Strecha pairs) only the relative pose is evaluated.
+* ``baseline`` (matcher ``baseline`` = OpenCV SIFT, brute force, 0.8 ratio, no mutual check):
+  ``cv2.triangulatePoints`` from the two references, no filtering, pycolmap absolute pose at its defaults.
+
+Timing per query: ``match_s`` = the query's feature extraction + every match the path uses (query-reference and
+reference-reference; reference features are precomputed offline and not counted); ``solve_s`` = triangulation,
+chaining and PnP, or the relative poses and the positioning.
+"""
+from __future__ import annotations
+
+import importlib.util
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.rpe.cache import MatchCache, PairMatches
+from benchmarks.rpe.datasets import Item, View
+from benchmarks.rpe.metrics import FAILED, PoseErrors, relative_pose_errors
+from solvers import (ABSOLUTE_METHODS, RELATIVE_METHODS, Camera, Pose, estimate_absolute_pose,
+                     estimate_relative_pose, rotation_error_deg, triangulate)
+
+PATHS = ("tri2", "tri4", "rel")
+PNP_THRESHOLDS_PX = (1.0, 2.0, 4.0, 8.0)
+RELATIVE_THRESHOLDS_PX = (0.5, 1.0, 2.0, 4.0)
+SOLVER_PACKAGES = {"pycolmap": "pycolmap", "poselib": "poselib"}
+
+
+# ---------------------------------------------------------------------------------------------------- matchers
+@dataclass(frozen=True)
+class MatcherSpec:
+    """A row label, the registry name and its config (plain values)."""
+
+    label: str
+    name: str
+    config: tuple[tuple[str, Any], ...] = ()
+
+    def create(self) -> Any:
+        import matchers
+        return matchers.get_matcher(self.name, **dict(self.config))
+
+
+BASELINE = MatcherSpec("baseline", "sift", (("matcher", "bf"), ("ratio", 0.8), ("mutual", False)))
+CANDIDATE_MATCHERS = ("sift", "rootsift", "orb", "akaze", "loftr", "disk_lightglue")
+
+
+def matcher_availability() -> tuple[list[MatcherSpec], dict[str, str]]:
+    """(available specs, {unavailable name: reason}) over the candidate matchers and the pointmap adapter."""
+    import matchers
+    status = matchers.available()
+    ok, missing = [], {}
+    for name in CANDIDATE_MATCHERS:
+        answer = status.get(name, "not registered")
+        if answer is True:
+            ok.append(MatcherSpec(name, name))
+        else:
+            missing[name] = str(answer)
+    if status.get("mast3r", "not registered") is not True:
+        missing["mast3r"] = f"learned pointmap path (MASt3R + PnP) unavailable: {status.get('mast3r')}"
+    else:  # its matches (with points3D unused) run through the same geometric paths
+        ok.append(MatcherSpec("mast3r", "mast3r"))
+    return ok, missing
+
+
+def solver_availability() -> tuple[dict[str, list[str]], dict[str, str]]:
+    """({"absolute": [...], "relative": [...]} usable methods, {unusable method: reason})."""
+    usable: dict[str, list[str]] = {"absolute": [], "relative": []}
+    missing = {}
+    for kind, names in (("absolute", ABSOLUTE_METHODS), ("relative", RELATIVE_METHODS)):
+        for name in names:
+            package = next((p for prefix, p in SOLVER_PACKAGES.items() if name.startswith(prefix)), None)
+            if package and importlib.util.find_spec(package) is None:
+                missing[f"{kind}:{name}"] = f"package {package!r} is not installed (pip install {package})"
+            else:
+                usable[kind].append(name)
+    return usable, missing
+
+
+# ---------------------------------------------------------------------------------------------------- matching
+class MatchProvider:
+    """Features (FeatureStore) and matches (MatchCache) of one matcher for one data set, computed once."""
+
+    def __init__(self, spec: MatcherSpec, cache_dir: Path) -> None:
+        from matchers import FeatureMatcher, FeatureStore
+        self.spec = spec
+        self.matcher = spec.create()
+        self.feature_based = isinstance(self.matcher, FeatureMatcher)
+        self.store = FeatureStore(cache_dir / f"{spec.label}-features.h5")
+        self.cache = MatchCache(cache_dir / f"{spec.label}-matches.h5")
+
+    def prepare(self, views: dict[str, View], pairs: list[tuple[str, str]], commit_every: int = 64) -> None:
+        """Extract every missing image and match every missing pair (name0, name1); persists both caches."""
+        todo = [p for p in dict.fromkeys(pairs) if p not in self.cache]
+        if self.feature_based:
+            self._extract([n for n in dict.fromkeys(x for p in todo for x in p)], views, commit_every)
+        for k, (a, b) in enumerate(todo):
+            self.cache.put(a, b, self._match(a, b, views))
+            if (k + 1) % 256 == 0:
+                self.cache.save()
+        self.cache.save()
+
+    def _extract(self, names: list[str], views: dict[str, View], commit_every: int) -> None:
+        present = set(self.store.names())
+        meta = {"matcher": self.matcher.name or self.spec.name, "config": self.matcher.config}
+        pending = {}
+        for name in names:
+            if name in present and name in self.cache.extract_s:
+                continue
+            start = time.perf_counter()
+            pending[name] = self.matcher.extract(views[name].load())
+            self.cache.put_extract_time(name, time.perf_counter() - start)
+            if len(pending) >= commit_every:
+                self.store.put_many(pending, overwrite=True, meta=meta)
+                pending = {}
+        if pending:
+            self.store.put_many(pending, overwrite=True, meta=meta)
+
+    def _match(self, a: str, b: str, views: dict[str, View]) -> PairMatches:
+        if self.feature_based:
+            f = self.store.get_many([a, b])
+            m = self.matcher.match_features(f[a], f[b])
+        else:
+            m = self.matcher.match(views[a].load(), views[b].load())
+        return PairMatches(m.keypoints0, m.keypoints1, m.scores, m.indices, float(m.timings.get("total_s", m.timings.get("match_s", 0.0))))
+
+    def get(self, a: str, b: str) -> PairMatches:
+        return self.cache.pairs[(a, b)]
+
+    def extract_s(self, name: str) -> float:
+        return self.cache.extract_s.get(name, 0.0)
+
+
+def tri_pairs(item: Item, path: str) -> list[tuple[int, int]]:
+    """Reference pairs (indices into item.refs) a triangulation path uses, nearest first."""
+    pairs = [(0, 1)]
+    if path == "tri4":
+        n = len(item.refs)
+        pairs += [(2, 0)] if n > 2 else []
+        pairs += [(1, 3)] if n > 3 else []
+    return pairs
+
+
+def applies(item: Item, path: str) -> bool:
+    """Whether ``path`` can run on ``item`` (tri paths need two references; tri4 at least three)."""
+    if path in ("tri2", "baseline"):
+        return len(item.refs) >= 2
+    if path == "tri4":
+        return len(item.refs) >= 3
+    return len(item.refs) >= 1
+
+
+def needed_pairs(item: Item, path: str) -> list[tuple[str, str]]:
+    """Image-name pairs (query first for query pairs; reference pairs as (refs[a], refs[b])) a path matches."""
+    q = item.query.name
+    if path == "rel":
+        return [(q, r.name) for r in item.refs[:2]]
+    pairs = tri_pairs(item, path)
+    used = sorted({i for p in pairs for i in p})
+    return [(q, item.refs[i].name) for i in used] + [(item.refs[a].name, item.refs[b].name) for a, b in pairs]
+
+
+# ---------------------------------------------------------------------------------------------------- solving
+@dataclass
+class Estimate:
+    """A method's answer for one item: query pose (world-to-camera, the method's world; None if failed or not
+    estimated), its pose relative to refs[0] (cam_q_from_cam_ref0), the reason for a failure, seconds spent."""
+
+    pose: Pose | None
+    rel_to_ref0: Pose | None
+    reason: str
+    solve_s: float
+    match_s: float
+    num_points: int = 0
+
+
+def triangulate_plain(kp0: np.ndarray, kp1: np.ndarray, cam0: Camera, pose0: Pose, cam1: Camera,
+                      pose1: Pose) -> np.ndarray:
+    """``cv2.triangulatePoints`` with P = K [R | t], no filtering of any kind: (N, 3) (non-finite where w = 0)."""
+    import cv2
+    P0 = cam0.K @ np.column_stack([pose0.R, pose0.t])
+    P1 = cam1.K @ np.column_stack([pose1.R, pose1.t])
+    if len(kp0) == 0:
+        return np.zeros((0, 3))
+    Xh = cv2.triangulatePoints(P0, P1, np.ascontiguousarray(kp0.T), np.ascontiguousarray(kp1.T))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return (Xh[:3] / Xh[3]).T
+
+
+def _ref_lookup(m_ref_pair: PairMatches, X: np.ndarray, valid: np.ndarray, side: int) -> dict:
+    """{feature index (or rounded pixel) of one side of a reference pair: its 3D point} over valid points."""
+    keys = m_ref_pair.indices[:, side] if m_ref_pair.indices is not None else \
+        [tuple(np.round(k, 1)) for k in (m_ref_pair.keypoints0 if side == 0 else m_ref_pair.keypoints1)]
+    return {(int(k) if not isinstance(k, tuple) else k): X[i] for i, k in enumerate(keys) if valid[i]}
+
+
+def chain_points(item: Item, prov: MatchProvider, path: str, plain: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """2D query points (M, 2) and their 3D points (M, 3) from the path's reference pairs, nearest pair first; a
+    query keypoint gets at most one point (the first found)."""
+    q = item.query.name
+    p2d, p3d, taken = [], [], set()
+    for a, b in tri_pairs(item, path):
+        ra, rb = item.refs[a], item.refs[b]
+        m = prov.get(ra.name, rb.name)
+        if plain:
+            X = triangulate_plain(m.keypoints0, m.keypoints1, ra.camera, ra.pose, rb.camera, rb.pose)
+            valid = np.all(np.isfinite(X), axis=1)
+        else:
+            X, valid = triangulate(m.keypoints0, m.keypoints1, ra.camera, ra.pose, rb.camera, rb.pose)
+        for ref, side in ((ra, 0), (rb, 1)):
+            lookup = _ref_lookup(m, X, valid, side)
+            mq = prov.get(q, ref.name)
+            ref_keys = mq.indices[:, 1] if mq.indices is not None else [tuple(np.round(k, 1)) for k in mq.keypoints1]
+            q_keys = mq.indices[:, 0] if mq.indices is not None else [tuple(np.round(k, 1)) for k in mq.keypoints0]
+            for j, (rk, qk) in enumerate(zip(ref_keys, q_keys)):
+                rk = int(rk) if not isinstance(rk, tuple) else rk
+                qk = int(qk) if not isinstance(qk, tuple) else qk
+                if rk in lookup and qk not in taken:
+                    taken.add(qk)
+                    p2d.append(mq.keypoints0[j])
+                    p3d.append(lookup[rk])
+    return np.array(p2d, float).reshape(-1, 2), np.array(p3d, float).reshape(-1, 3)
+
+
+def match_seconds(item: Item, prov: MatchProvider, path: str) -> float:
+    """The query's extraction plus every match the path uses."""
+    return prov.extract_s(item.query.name) + sum(prov.get(a, b).match_s for a, b in needed_pairs(item, path))
+
+
+def solve_tri(item: Item, prov: MatchProvider, path: str, solver: str, max_error_px: float | None) -> Estimate:
+    """Triangulate + PnP (``path`` tri2 / tri4 / baseline); ``max_error_px`` None = the solver's default."""
+    start = time.perf_counter()
+    plain = path == "baseline"
+    p2d, p3d = chain_points(item, prov, "tri2" if plain else path, plain=plain)
+    opts = {"seed": 0} if max_error_px is None else {"seed": 0, "max_error_px": max_error_px}
+    res = estimate_absolute_pose(p2d, p3d, item.query.camera, solver, **opts)
+    solve_s = time.perf_counter() - start
+    match_s = match_seconds(item, prov, "tri2" if plain else path)
+    if not res.success:
+        return Estimate(None, None, res.reason, solve_s, match_s, len(p2d))
+    return Estimate(res.pose, res.pose @ item.refs[0].pose.inverse(), "", solve_s, match_s, len(p2d))
+
+
+def intersect_rays(centres: np.ndarray, directions: np.ndarray, damping: float = 1e-9) -> np.ndarray:
+    """Least-squares point nearest to rays (centres (K, 3), unit directions (K, 3)); a tiny pull towards the
+    centres' mean keeps (near-)parallel rays solvable. Returns (3,)."""
+    A = damping * np.eye(3)
+    b = damping * centres.mean(axis=0)
+    for c, d in zip(centres, directions):
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ c
+    return np.linalg.solve(A, b)
+
+
+def chordal_mean(rotations: list[np.ndarray]) -> np.ndarray:
+    """The rotation nearest (Frobenius) to the mean of rotations (3, 3) each."""
+    u, _, vt = np.linalg.svd(np.mean(rotations, axis=0))
+    R = u @ vt
+    if np.linalg.det(R) < 0:
+        R = u @ np.diag([1, 1, -1]) @ vt
+    return R
+
+
+def solve_rel(item: Item, prov: MatchProvider, solver: str, max_error_px: float | None) -> Estimate:
+    """Relative pose to refs[0] (and refs[1]) -> query rotation and centre by bearing-ray intersection."""
+    start = time.perf_counter()
+    q = item.query
+    opts = {"seed": 0} if max_error_px is None else {"seed": 0, "max_error_px": max_error_px}
+    rels, Rs, centres, dirs, reason = [], [], [], [], ""
+    for ref in item.refs[:2]:
+        m = prov.get(q.name, ref.name)
+        res = estimate_relative_pose(m.keypoints1, m.keypoints0, ref.camera, q.camera, solver, **opts)
+        if not res.success:
+            reason = res.reason
+            break
+        rel = res.pose                                    # cam_q_from_cam_ref, |t| = 1
+        R_q = rel.R @ ref.pose.R
+        rels.append(rel)
+        Rs.append(R_q)
+        centres.append(ref.pose.center)
+        dirs.append(-ref.pose.R.T @ rel.R.T @ rel.t)      # world direction from the reference to the query
+    match_s = match_seconds(item, prov, "rel")
+    if reason:
+        return Estimate(None, None, reason, time.perf_counter() - start, match_s)
+    if len(rels) < 2:  # one reference: relative pose only
+        return Estimate(None, rels[0], "", time.perf_counter() - start, match_s)
+    R = chordal_mean(Rs)
+    C = intersect_rays(np.array(centres), np.array(dirs))
+    return Estimate(Pose.from_center(R, C), rels[0], "", time.perf_counter() - start, match_s)
+
+
+def errors_of(item: Item, est: Estimate) -> PoseErrors:
+    """Position (m), rotation (deg) and relative-pose direction error of an estimate against ground truth."""
+    true_rel = item.query.true_pose @ item.refs[0].true_pose.inverse()
+    if est.rel_to_ref0 is None:
+        return FAILED
+    rot_rel, dir_err = relative_pose_errors(est.rel_to_ref0, true_rel)
+    if est.pose is None:  # relative pose only
+        return PoseErrors(math.inf, rot_rel, dir_err)
+    pos = float(np.linalg.norm(est.pose.center - item.query.true_pose.center))
+    return PoseErrors(pos, rotation_error_deg(est.pose.R, item.query.true_pose.R), dir_err)
+
+
+def solve(item: Item, prov: MatchProvider, path: str, solver: str, max_error_px: float | None) -> Estimate:
+    """Dispatch one (path, solver) on one item."""
+    if path == "rel":
+        return solve_rel(item, prov, solver, max_error_px)
+    return solve_tri(item, prov, path, solver, max_error_px)

@@ -1,0 +1,95 @@
+"""Run every method on one data set: match once per matcher (cached), choose each solver's threshold on the
+validation split, evaluate on the test split, summarise into rows."""
+from __future__ import annotations
+
+import math
+import re
+import statistics
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from benchmarks.rpe.datasets import Dataset, Item
+from benchmarks.rpe.methods import (BASELINE, PNP_THRESHOLDS_PX, RELATIVE_THRESHOLDS_PX, Estimate, MatchProvider,
+                                    MatcherSpec, applies, errors_of, needed_pairs, solve)
+from benchmarks.rpe.metrics import PoseErrors, pose_auc, robust_quantile, summarise
+
+
+@dataclass
+class RowResult:
+    """One (data set, matcher, path, solver) row: the summary metrics and the per-item test errors."""
+
+    row: dict
+    errors: list[PoseErrors] = field(default_factory=list)
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+
+
+def has_position(items: list[Item]) -> bool:
+    """Positions are estimated only where every item has two references."""
+    return all(len(it.refs) >= 2 for it in items)
+
+
+def score(errors: list[PoseErrors], position: bool) -> tuple[float, float]:
+    """Lower is better: (median position error, -success) with positions, else (-AUC@10, -success)."""
+    success = sum(math.isfinite(e.rotation_deg) for e in errors) / max(1, len(errors))
+    if position:
+        return robust_quantile([e.position_m for e in errors], 0.5), -success
+    return -pose_auc([e.auc_error_deg for e in errors], (10.0,))[0], -success
+
+
+def evaluate(items: list[Item], prov: MatchProvider, path: str, solver: str,
+             threshold: float | None) -> tuple[list[Estimate], list[PoseErrors]]:
+    """Solve every item; failures are kept (as infinite errors)."""
+    ests = [solve(it, prov, path, solver, threshold) for it in items]
+    return ests, [errors_of(it, e) for it, e in zip(items, ests)]
+
+
+def choose_threshold(val: list[Item], prov: MatchProvider, path: str, solver: str) -> float | None:
+    """The grid value with the best :func:`score` on the validation items (None = solver default when empty)."""
+    if not val:
+        return None
+    grid = RELATIVE_THRESHOLDS_PX if path == "rel" else PNP_THRESHOLDS_PX
+    position = has_position(val)
+    scored = [(score(evaluate(val, prov, path, solver, t)[1], position), t) for t in grid]
+    return min(scored)[1]
+
+
+def _median(values: list[float]) -> float:
+    return float(statistics.median(values)) if values else math.nan
+
+
+def run_dataset(ds: Dataset, specs: list[MatcherSpec], solvers: dict[str, list[str]], paths: tuple[str, ...],
+                cache_root: Path, log: Callable[[str], None] = print) -> list[RowResult]:
+    """Every matcher (baseline first) x path x solver on ``ds``; returns its rows."""
+    views = {v.name: v for it in ds.items for v in (it.query, *it.refs)}
+    cache_dir = cache_root / _safe(ds.notes.get("cache", ds.name))
+    test_items = ds.split("test")
+    position = has_position(ds.items)
+    results = []
+    for spec in [BASELINE, *specs]:
+        combos = [("baseline", "pycolmap")] if spec is BASELINE else \
+            [(p, s) for p in paths for s in solvers["relative" if p == "rel" else "absolute"]]
+        combos = [(p, s) for p, s in combos if any(applies(it, p) for it in ds.items)]
+        if not combos:
+            continue
+        start = time.perf_counter()
+        prov = MatchProvider(spec, cache_dir)
+        pairs = [pr for it in ds.items for p, _ in combos if applies(it, p) for pr in needed_pairs(it, p)]
+        prov.prepare(views, pairs)
+        log(f"  [{ds.name}] {spec.label}: {len(set(pairs))} pairs ready in {time.perf_counter() - start:.1f} s")
+        for path, solver in combos:
+            val = [it for it in ds.split("val") if applies(it, path)]
+            test = [it for it in test_items if applies(it, path)]
+            threshold = None if spec is BASELINE else choose_threshold(val, prov, path, solver)
+            ests, errs = evaluate(test, prov, path, solver, threshold)
+            row = {"dataset": ds.name, "matcher": spec.label, "solver": solver, "path": path,
+                   **summarise(errs, position),
+                   "median_match_s": _median([e.match_s for e in ests]),
+                   "median_solve_s": _median([e.solve_s for e in ests]),
+                   "threshold_px": threshold, "n_val": len(val)}
+            results.append(RowResult(row, errs))
+    return results
