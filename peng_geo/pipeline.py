@@ -34,7 +34,6 @@ from peng_geo.localise.edge import QueryContext, direction_for, localise_on_edge
 from peng_geo.references.store import ReferenceStore
 from peng_geo.retrieval import QueryFeatures, RetrievalError, get_backend, select_candidates
 from solvers import Camera, Pose, estimate_absolute_pose, triangulate
-from solvers.pose import rotation_to_pitch_roll_yaw_deg
 
 
 @dataclass
@@ -88,6 +87,14 @@ class PEnG:
         items = list(queries) if progress else queries
         for q in tqdm(items, desc="localise", disable=not progress, unit="query"):
             yield self.localise_query(q)
+
+    def stage1(self, query: Query) -> tuple[Any, list[Candidate]]:
+        """Stage 1 alone: the back end's NodeScores and the selected candidates (for recall@k evaluations)."""
+        if self.backend is None:
+            raise RetrievalError("stage 1 needs mode='graph'")
+        ctx, _ = self._context(query)
+        scores = self.backend.score(query, ctx.features)
+        return scores, select_candidates(scores, self.config.top_k, self.config.min_confidence)
 
     def localise_query(self, query: Query) -> Localisation:
         start = time.perf_counter()

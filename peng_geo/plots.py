@@ -51,3 +51,57 @@ def plot_graph(graph: CityGraph, out: str | Path, *, title: str | None = None, d
     fig.savefig(buf, format=out.suffix.lstrip(".").lower() or "png")
     plt.close(fig)
     return atomic_write_bytes(out, buf.getvalue())
+
+
+def plot_fix(graph: CityGraph, fix, out: str | Path, *, truth_xy: np.ndarray | None = None,
+             radius_m: float = 90.0, title: str | None = None, dpi: int = 120) -> Path:
+    """One localisation on its map: roads and nodes within ``radius_m`` of the fix (or of the truth when the fix
+    failed), the stage-1 candidate junctions (red rings), the edges stage 2 tried (thick, green for the chosen one),
+    the estimate (a blue arrow along its yaw) and, when known, the truth (a black cross). Returns the PNG path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    out = Path(out)
+    centre = fix.position[:2] if fix.success else (truth_xy if truth_xy is not None else graph.xy.mean(axis=0))
+    lo, hi = centre - radius_m, centre + radius_m
+    fig, ax = plt.subplots(figsize=(6.0, 6.0), dpi=dpi)
+    ax.add_collection(LineCollection([e.shape_xy for e in graph.edges], colors="0.7", linewidths=0.8, zorder=1))
+    tried = [e.edge for e in fix.estimates if e.edge >= 0]
+    if tried:
+        ax.add_collection(LineCollection([graph.edges[k].shape_xy for k in tried], colors="tab:olive",
+                                         linewidths=3, alpha=0.5, zorder=2, label="edges tried"))
+    if fix.edge is not None:
+        ax.plot(*graph.edges[fix.edge].shape_xy.T, color="tab:green", lw=3.5, zorder=3, label="chosen edge")
+    xy = graph.xy
+    inside = np.all((xy >= lo) & (xy <= hi), axis=1)
+    ax.scatter(*xy[inside & ~graph.is_primary].T, s=6, c="tab:blue", linewidths=0, zorder=4)
+    ax.scatter(*xy[inside & graph.is_primary].T, s=24, c="tab:orange", linewidths=0, zorder=4)
+    if fix.candidates:
+        cxy = xy[[c.node for c in fix.candidates]]
+        ax.scatter(*cxy.T, s=160, facecolors="none", edgecolors="tab:red", linewidths=1.5, zorder=5,
+                   label=f"stage-1 candidates ({len(fix.candidates)})")
+    if fix.success:
+        yaw = np.radians(fix.yaw_deg) if np.isfinite(fix.yaw_deg) else 0.0
+        ax.annotate("", xy=centre + 12 * np.array([np.sin(yaw), np.cos(yaw)]), xytext=centre,
+                    arrowprops=dict(arrowstyle="->", color="tab:blue", lw=2), zorder=7)
+        ax.scatter(*centre, s=40, c="tab:blue", zorder=7, label=f"estimate (conf {fix.confidence:.2f})")
+    if truth_xy is not None:
+        ax.scatter(*truth_xy[:2], marker="x", s=70, c="k", zorder=8, label="truth")
+    ax.set_aspect("equal")
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    err = f", error {np.linalg.norm(fix.position[:2] - truth_xy[:2]):.2f} m" if fix.success and truth_xy is not None \
+        else ""
+    ax.set_title(title or (f"{fix.query_id}: " + ("fix" + err if fix.success else f"failed: {fix.reason[:60]}")),
+                 fontsize=9)
+    ax.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return atomic_write_bytes(out, buf.getvalue())

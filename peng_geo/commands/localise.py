@@ -1,0 +1,119 @@
+"""``peng-geo localise CITY IMAGE...``: fixes for street-level images, as GeoJSON (and a PNG map per fix)."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from peng_geo.cliutil import float_type, input_folder, output_file, output_folder
+from peng_geo.errors import UsageError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("localise", help="localise street-level images in a precomputed city",
+                              description="Localise each IMAGE against CITY's reference store (run `peng-geo "
+                              "precompute CITY` first) and write a GeoJSON FeatureCollection of fixes. A bad image is "
+                              "a failed fix with its reason; the others go on.")
+    p.add_argument("city", type=Path, help="city folder (graph.json + images + refstore)")
+    p.add_argument("images", type=Path, nargs="+", help="query images")
+    p.add_argument("--store", type=Path, default=None, help="reference store (default CITY/refstore)")
+    p.add_argument("--heading", type=float_type(), nargs="+", default=None,
+                   help="compass heading(s) in degrees clockwise from north: one for all images, or one per image")
+    p.add_argument("--heading-sigma", type=float_type(0.0), default=5.0, help="compass sigma (deg)")
+    p.add_argument("--fov", type=float_type(10.0), default=None,
+                   help="horizontal FOV of the images in degrees (default: the pipeline's 90)")
+    p.add_argument("--gnss", type=float_type(), nargs=3, default=None, metavar=("LAT", "LON", "SIGMA_M"),
+                   help="a degraded GNSS fix for the gnss back end")
+    p.add_argument("--backend", default="sameview", help="stage-1 back end (sameview, gnss, oracle, plug-ins)")
+    p.add_argument("--mode", choices=["graph", "hloc"], default="graph",
+                   help="graph: PEnG (stage 1, compass, stage 2); hloc: retrieval over every view, no graph search")
+    p.add_argument("--out", type=Path, default=Path("fixes.geojson"), help="GeoJSON output (default fixes.geojson)")
+    p.add_argument("--plots", type=Path, default=None, help="folder for one PNG map per fix")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from peng_geo.localise.config import PipelineConfig
+    from peng_geo.localisation import GnssFix
+    from peng_geo.pipeline import PEnG
+    from solvers import Camera
+
+    input_folder(args.city, "CITY", "city folder")
+    output_file(args.out, "--out", suffixes={".geojson", ".json"}, example="fixes.geojson")
+    if args.plots is not None:
+        output_folder(args.plots, "--plots")
+    headings = args.heading or [None]
+    if len(headings) not in (1, len(args.images)):
+        raise UsageError(f"{{name}} takes one heading or one per image ({len(args.images)}), got {len(headings)}",
+                         flag="--heading", argument="heading")
+    if len(headings) == 1:
+        headings = headings * len(args.images)
+    gnss = None
+    if args.gnss is not None:
+        try:
+            gnss = GnssFix(*args.gnss)
+        except ValueError as exc:
+            raise UsageError(f"{{name}}: {exc}", flag="--gnss", argument="gnss") from None
+    peng = PEnG(args.city, PipelineConfig(retrieval=args.backend, mode=args.mode), store_dir=args.store)
+    truth = _synth_truth(args.city)
+    features, failures = [], 0
+    for image, heading in zip(args.images, headings):
+        camera = None
+        if args.fov is not None:
+            camera = _camera_for(image, args.fov, Camera)
+        fix = peng.localise(image, heading=heading, heading_sigma_deg=args.heading_sigma, camera=camera, gnss=gnss,
+                            query_id=str(image))
+        failures += not fix.success
+        features.append(_feature(fix, image, truth.get(Path(image).resolve())))
+        if args.plots is not None:
+            from peng_geo.plots import plot_fix
+            t = truth.get(Path(image).resolve())
+            plot_fix(peng.store.graph, fix, args.plots / f"{Path(image).stem}.png", truth_xy=t)
+        print(_line(fix, image))
+    from peng_geo.fileio import atomic_write_json
+    atomic_write_json(args.out, {"type": "FeatureCollection", "features": features}, indent=1)
+    print(f"wrote {args.out}: {len(features) - failures} fixes, {failures} failed")
+    return 0
+
+
+def _camera_for(image: Path, fov: float, Camera):
+    """The pinhole camera of ``image`` at ``fov``; None for an unreadable image (its fix then fails with the reason)."""
+    from peng_geo.errors import ImageError
+    from peng_geo.imagery import load_image
+    try:
+        h, w = load_image(image).shape[:2]
+    except ImageError:
+        return None
+    return Camera.from_fov(fov, w, h)
+
+
+def _synth_truth(city: Path) -> dict:
+    """Query image path -> true local position, when CITY is a synthetic city (for the plots and error column)."""
+    manifest = city / "manifest.json"
+    if not manifest.is_file():
+        return {}
+    try:
+        import numpy as np
+        doc = json.loads(manifest.read_text(encoding="utf-8"))
+        return {(city / q["image"]).resolve(): np.array(q["xyz"]) for q in doc.get("queries", [])}
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+
+
+def _feature(fix, image: Path, truth_xyz) -> dict:
+    props = {"image": str(image), "success": fix.success, "reason": fix.reason, "confidence": fix.confidence,
+             "yaw_deg": None if math.isnan(fix.yaw_deg) else fix.yaw_deg, "edge": fix.edge,
+             "timings": fix.timings}
+    if fix.success and truth_xyz is not None:
+        import numpy as np
+        props["error_m"] = float(np.linalg.norm(fix.position[:2] - truth_xyz[:2]))
+    geometry = {"type": "Point", "coordinates": [fix.lon, fix.lat]} if fix.success else None
+    return {"type": "Feature", "geometry": geometry, "properties": props}
+
+
+def _line(fix, image: Path) -> str:
+    if not fix.success:
+        return f"{image}: failed: {fix.reason}"
+    return (f"{image}: {fix.lat:.7f}, {fix.lon:.7f}, yaw {fix.yaw_deg:.1f} deg, confidence {fix.confidence:.2f}, "
+            f"{fix.timings.get('total_s', 0.0):.2f} s")

@@ -1,0 +1,53 @@
+"""``peng-geo precompute CITY``: build the reference store (views, features, pose priors, visual-word index)."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+from peng_geo.cliutil import float_type, input_folder, int_type, output_folder
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("precompute", help="precompute the reference store of a city (stage 2's priors)",
+                              description="Crop every node's panorama at its canonical headings, extract local "
+                              "features, estimate each edge's pose priors (relative poses, adjusted reference poses, "
+                              "metric 3D points, median rotation) and train the visual-word index. Resumable: rerun "
+                              "the same command after an interruption.")
+    p.add_argument("city", type=Path, help="city folder holding graph.json and the images it references")
+    p.add_argument("--store", type=Path, default=None, help="store folder (default CITY/refstore)")
+    p.add_argument("--workers", type=int_type(minimum=1), default=os.cpu_count() or 1,
+                   help="local processes (default: all cores)")
+    p.add_argument("--scheduler", default=None,
+                   help="run the tasks on dask.distributed: 'local' (a LocalCluster of --workers processes) or a "
+                        "scheduler address such as tcp://10.0.0.5:8786 (the store must be on a shared file system)")
+    p.add_argument("--matcher", default="rootsift", help="feature matcher of the registry (default rootsift)")
+    p.add_argument("--max-keypoints", type=int_type(minimum=16), default=4000, help="features per view")
+    p.add_argument("--fov", type=float_type(10.0), default=90.0, help="horizontal FOV of the crops, degrees")
+    p.add_argument("--size", type=int_type(minimum=32), nargs=2, default=[640, 480], metavar=("W", "H"),
+                   help="crop size in pixels")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from peng_geo.references.precompute import precompute
+    from peng_geo.references.store import StoreConfig
+    from peng_geo.references.views import ViewOptions
+
+    input_folder(args.city, "CITY", "city folder")
+    if args.store is not None:
+        output_folder(args.store, "--store")
+    config = StoreConfig(views=ViewOptions(fov_deg=args.fov, size=tuple(args.size)), matcher=args.matcher,
+                         matcher_config={"max_keypoints": args.max_keypoints})
+    report = precompute(args.city, args.store, config, workers=args.workers, scheduler=args.scheduler,
+                        progress=not args.quiet)
+    t = report["timings"]
+    failures = {k: len(v) for k, v in report["failures"].items() if v}
+    print(f"reference store ready: {report['views']} views of {report['nodes']} nodes, {report['edges']} edge "
+          f"priors; computed now {report['computed']['nodes']} nodes and {report['computed']['edges']} edges in "
+          f"{t['total_s']:.1f} s (views {t['views_s']:.1f} s, edges {t['edge_priors_s']:.1f} s, index "
+          f"{t['index_s']:.1f} s)" + (f"; failed: {json.dumps(failures)} (see report.json; rerun to retry)"
+                                      if failures else ""))
+    return 0

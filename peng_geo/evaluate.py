@@ -1,0 +1,239 @@
+"""Evaluation against ground truth: per-query records (JSON lines, resumable), summaries, tables and CDF plots.
+
+A record per query: ``{"query_id", "success", "reason", "error_m", "rotation_error_deg", "yaw_error_deg",
+"confidence", "edge", "true_edge", "timings": {...}}``. A failed query has ``error_m`` None and counts as an infinite
+error: it is never within a Top-K and pushes the median up, as it would for a user.
+
+Records are appended to the results file one line at a time, flushed and fsynced; a rerun reads what is there
+(skipping a last line cut short by a kill) and localises only the queries not yet done.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from peng_geo.localisation import GnssFix, Localisation, Query, Truth
+from solvers import rotation_error_deg
+
+TOP_K_M = (1.0, 5.0, 25.0)
+
+
+# ---------------------------------------------------------------------------------------------------- queries
+def synth_queries(city: Any, heading_sigma_deg: float = 5.0, gnss_sigma_m: float = 30.0, seed: int = 0,
+                  limit: int | None = None) -> list[Query]:
+    """The queries of a synthetic city with a simulated compass (Gaussian, ``heading_sigma_deg``) and a degraded
+    GNSS fix (Gaussian per axis, ``gnss_sigma_m``), deterministic in ``seed`` and the query's index."""
+    out = []
+    for k, q in enumerate(city.queries[:limit]):
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed), 70, k]))
+        heading = (q.yaw_deg + rng.normal(0.0, heading_sigma_deg)) % 360.0
+        xy = q.pose.center[:2] + rng.normal(0.0, gnss_sigma_m, 2)
+        lat, lon = city.graph.frame.to_latlon(xy)
+        out.append(Query(image=q.image, camera=q.camera, heading_deg=float(heading),
+                         heading_sigma_deg=heading_sigma_deg, gnss=GnssFix(float(lat), float(lon), gnss_sigma_m),
+                         id=q.id, truth=Truth(position=q.pose.center, pose=q.pose, edge=q.edge)))
+    return out
+
+
+def reference_position_errors(city: Any) -> np.ndarray:
+    """(N,) metres between each node's stored (graph.json) and true position."""
+    g = city.graph
+    true_xy = g.frame.to_xy(np.array([n.lat for n in city.nodes]), np.array([n.lon for n in city.nodes]))
+    return np.linalg.norm(g.xy - true_xy, axis=1)
+
+
+# ---------------------------------------------------------------------------------------------------- records
+def record(result: Localisation, query: Query) -> dict[str, Any]:
+    """The evaluation record of one localisation against the query's truth."""
+    rec: dict[str, Any] = {"query_id": query.id, "success": result.success, "reason": result.reason,
+                           "error_m": None, "rotation_error_deg": None, "yaw_error_deg": None,
+                           "confidence": result.confidence, "edge": result.edge,
+                           "true_edge": None if query.truth is None else query.truth.edge,
+                           "lat": None if math.isnan(result.lat) else result.lat,
+                           "lon": None if math.isnan(result.lon) else result.lon,
+                           "yaw_deg": None if math.isnan(result.yaw_deg) else result.yaw_deg,
+                           "timings": dict(result.timings)}
+    if result.success and query.truth is not None:
+        rec["error_m"] = float(np.linalg.norm(result.position[:2] - query.truth.position[:2]))
+        if result.pose is not None and query.truth.pose is not None:
+            rec["rotation_error_deg"] = rotation_error_deg(result.pose.R, query.truth.pose.R)
+        if not math.isnan(result.yaw_deg) and query.truth.pose is not None:
+            f = query.truth.pose.R[2]
+            true_yaw = math.degrees(math.atan2(f[0], f[1]))
+            rec["yaw_error_deg"] = abs((result.yaw_deg - true_yaw + 180.0) % 360.0 - 180.0)
+    return rec
+
+
+def read_records(path: Path) -> list[dict[str, Any]]:
+    """Records already in a results file; a last line cut short by a kill is dropped (and truncated away)."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    data = path.read_bytes()
+    good_end, out = 0, []
+    for line in data.splitlines(keepends=True):
+        if not line.endswith(b"\n"):
+            break
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+        good_end += len(line)
+    if good_end != len(data):
+        with open(path, "r+b") as fh:
+            fh.truncate(good_end)
+    return out
+
+
+def evaluate_queries(pipeline: Any, queries: list[Query], results_file: Path, progress: bool = False,
+                     desc: str = "evaluate") -> list[dict[str, Any]]:
+    """Localise every query not yet in ``results_file`` and append its record; returns all records in query order."""
+    from tqdm import tqdm
+
+    results_file = Path(results_file)
+    results_file.parent.mkdir(parents=True, exist_ok=True)
+    done = {r["query_id"]: r for r in read_records(results_file)}
+    todo = [q for q in queries if q.id not in done]
+    with open(results_file, "a", encoding="utf-8") as fh:
+        for q in tqdm(todo, desc=desc, disable=not progress, unit="query", leave=False):
+            rec = record(pipeline.localise_query(q), q)
+            fh.write(json.dumps(rec) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+            done[q.id] = rec
+    return [done[q.id] for q in queries if q.id in done]
+
+
+# ---------------------------------------------------------------------------------------------------- summaries
+def summarise(records: Iterable[dict[str, Any]]) -> dict[str, Any]:
+    """Median / p90 error (m), Top-1/5/25 m (percent), median rotation error (deg), failures, per-stage median s."""
+    recs = list(records)
+    err = np.array([r["error_m"] if r["error_m"] is not None else np.inf for r in recs], float)
+    rot = np.array([r["rotation_error_deg"] for r in recs if r["rotation_error_deg"] is not None], float)
+    out: dict[str, Any] = {"n_queries": len(recs)}
+    finite = lambda v: None if not np.isfinite(v) else float(v)  # noqa: E731
+    out["median_m"] = finite(np.median(err)) if len(err) else None
+    out["p90_m"] = finite(np.percentile(err, 90)) if len(err) else None
+    for k in TOP_K_M:
+        out[f"top{int(k)}m"] = float(100.0 * np.mean(err <= k)) if len(err) else 0.0
+    out["median_rot_deg"] = float(np.median(rot)) if len(rot) else None
+    out["failures"] = int(sum(not r["success"] for r in recs))
+    for stage in ("extract_s", "stage1_s", "stage2_s", "total_s"):
+        vals = [r["timings"].get(stage) for r in recs if r["timings"].get(stage) is not None]
+        out[f"median_{stage}"] = float(np.median(vals)) if vals else None
+    out["median_query_s"] = out.pop("median_total_s")
+    return out
+
+
+def markdown_table(rows: list[dict[str, Any]], columns: list[tuple[str, str, str]]) -> str:
+    """A Markdown table; ``columns`` are (header, key, format) with format like ``{:.2f}`` ('-' for None)."""
+    def cell(value: Any, fmt: str) -> str:
+        if value is None:
+            return "-"
+        return fmt.format(value) if fmt else str(value)
+    lines = ["| " + " | ".join(h for h, _, _ in columns) + " |", "|" + "---|" * len(columns)]
+    for r in rows:
+        lines.append("| " + " | ".join(cell(r.get(k), f) for _, k, f in columns) + " |")
+    return "\n".join(lines)
+
+
+RUN_COLUMNS = [("back end", "backend", ""), ("mode", "label", ""), ("n", "n_queries", ""),
+               ("median m", "median_m", "{:.2f}"), ("p90 m", "p90_m", "{:.2f}"), ("Top-1m %", "top1m", "{:.1f}"),
+               ("Top-5m %", "top5m", "{:.1f}"), ("Top-25m %", "top25m", "{:.1f}"),
+               ("rot deg", "median_rot_deg", "{:.2f}"), ("fails", "failures", ""),
+               ("s/query", "median_query_s", "{:.3f}")]
+
+
+def plot_cdf(curves: dict[str, list[dict[str, Any]]], out: Path, title: str = "", max_m: float = 50.0) -> Path:
+    """Cumulative distribution of position error per run (log-scaled metres), written as PNG atomically."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from peng_geo.fileio import atomic_write_bytes
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.8), dpi=120)
+    for label, recs in curves.items():
+        err = np.sort([r["error_m"] if r["error_m"] is not None else np.inf for r in recs])
+        if not len(err):
+            continue
+        y = np.arange(1, len(err) + 1) / len(err) * 100.0
+        ax.step(np.clip(err, 1e-3, 1e9), y, where="post", label=label)
+    for k in TOP_K_M:
+        ax.axvline(k, color="0.8", lw=0.8, zorder=0)
+    ax.set_xscale("log")
+    ax.set_xlim(0.01, max_m)
+    ax.set_ylim(0, 100)
+    ax.set_xlabel("position error (m, log scale)")
+    ax.set_ylabel("queries within (%)")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    import io
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return atomic_write_bytes(out, buf.getvalue())
+
+
+# ---------------------------------------------------------------------------------------------------- runs
+#: The paper's ablation, with our ``sameview`` back end standing in for its CVGL, plus the paper's RPE variant.
+ABLATION_RUNS: tuple[tuple[str, dict[str, Any]], ...] = (
+    ("CVGL only", {"stage2": "none"}),
+    ("1 Pose", {"stage2": "coarse"}),
+    ("2 Pose", {"use_priors": False}),
+    ("Pose Priors", {}),
+    ("Pose Priors, paper's relative RPE", {"refine": "relative"}),
+)
+
+
+def evaluate_runs(city_dir: Path, runs: list[tuple[str, str, dict[str, Any]]], queries: list[Query], out: Path,
+                  store_dir: Path | None = None, cache: Any = None, progress: bool = False) -> tuple[list, dict]:
+    """Localise ``queries`` with each (name, label, pipeline settings) run; records go to ``out/<name>.jsonl``.
+    Returns (summary rows, {name: records})."""
+    from peng_geo.localise.config import PipelineConfig
+    from peng_geo.pipeline import PEnG, SharedCache
+
+    cache = cache if cache is not None else SharedCache()
+    rows, curves = [], {}
+    for name, label, settings in runs:
+        cfg = PipelineConfig(**settings)
+        pipeline = PEnG(city_dir, cfg, store_dir=store_dir, cache=cache)
+        records = evaluate_queries(pipeline, queries, Path(out) / f"{_file_name(name)}.jsonl", progress=progress,
+                                   desc=name)
+        rows.append({"run": name, "label": label, "backend": "hloc" if cfg.mode == "hloc" else cfg.retrieval,
+                     **summarise(records)})
+        curves[name] = records
+    return rows, curves
+
+
+def stage1_recall(pipeline: Any, queries: list[Query], ks: tuple[int, ...] = (1, 5, 10)) -> dict[str, float]:
+    """Recall@k (percent) of stage 1 alone: a query counts when an end of its true edge is among the k best-scored
+    valid junctions. Also the chance level of recall@1 (2 / number of junctions)."""
+    hits = {k: 0 for k in ks}
+    n = 0
+    for q in queries:
+        if q.truth is None or q.truth.edge is None:
+            continue
+        scores, _ = pipeline.stage1(q)
+        e = pipeline.store.graph.edges[q.truth.edge]
+        valid = np.flatnonzero(~scores.invalid)
+        order = scores.nodes[valid[np.argsort(-scores.scores[valid], kind="stable")]]
+        for k in ks:
+            hits[k] += bool(np.isin(order[:k], [e.u, e.v]).any())
+        n += 1
+    out = {f"recall@{k}": 100.0 * hits[k] / max(n, 1) for k in ks}
+    out["n_queries"] = n
+    out["chance@1"] = 100.0 * 2.0 / max(len(pipeline.store.graph.primary_indices()), 1)
+    return out
+
+
+def _file_name(name: str) -> str:
+    import re
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-").lower()

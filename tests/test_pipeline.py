@@ -1,0 +1,138 @@
+"""PEnG end to end on the tiny synthetic city, against its exact ground truth; and every way a query can fail
+giving a failed result with its reason while the rest of the batch completes."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from peng_geo.evaluate import evaluate_queries, reference_position_errors, summarise, synth_queries
+from peng_geo.localisation import GnssFix, Query
+from peng_geo.localise.config import ConfigError, PipelineConfig
+from peng_geo.pipeline import PEnG, SharedCache
+from peng_geo.synth import load_synth_city
+from pipeline_fixtures import easy_store, tiny_store  # noqa: F401  (pytest fixtures)
+from synth_fixtures import tiny_dir  # noqa: F401
+
+
+def _errors(peng: PEnG, queries: list[Query]) -> np.ndarray:
+    out = []
+    for q in queries:
+        fix = peng.localise_query(q)
+        out.append(np.linalg.norm(fix.position[:2] - q.truth.position[:2]) if fix.success else np.inf)
+    return np.array(out)
+
+
+@pytest.mark.slow
+def test_exact_metadata_gives_centimetre_fixes(easy_store):
+    """With exact reference metadata the geometry alone decides: every query of the easy city within a few cm."""
+    city_dir, store = easy_store
+    city = load_synth_city(city_dir)
+    assert np.max(reference_position_errors(city)) < 1e-6      # the precondition: exact metadata
+    queries = synth_queries(city)
+    for backend in ("oracle", "sameview"):
+        err = _errors(PEnG(city_dir, PipelineConfig(retrieval=backend), store_dir=store), queries)
+        assert np.median(err) < 0.05, (backend, err)
+        assert np.mean(err < 0.25) >= 0.9, (backend, err)
+
+
+@pytest.mark.slow
+def test_stored_metadata_fixes_are_as_good_as_the_references(tiny_store):
+    """With noisy stored metadata the references' own error is the floor: the fixes stay within 1.2x of it."""
+    city_dir, store, _ = tiny_store
+    city = load_synth_city(city_dir)
+    floor = float(np.median(reference_position_errors(city)))
+    queries = synth_queries(city)
+    cache = SharedCache()
+    for settings in ({"retrieval": "oracle"}, {"retrieval": "sameview"}, {"retrieval": "gnss"}, {"mode": "hloc"}):
+        err = _errors(PEnG(city_dir, PipelineConfig(**settings), store_dir=store, cache=cache), queries)
+        assert np.median(err) <= 1.2 * floor + 0.1, (settings, np.median(err), floor)
+        assert np.mean(err < 5.0) >= 0.9, (settings, err)
+
+
+@pytest.mark.slow
+def test_ablation_improves_in_the_papers_order(tiny_store):
+    """CVGL only (the retrieved junction) >> 1 Pose (the best reference) > 2 Pose (online geometry) >= Pose Priors."""
+    city_dir, store, _ = tiny_store
+    city = load_synth_city(city_dir)
+    queries = synth_queries(city)
+    cache = SharedCache()
+    med = {}
+    for name, settings in (("cvgl", {"stage2": "none"}), ("1pose", {"stage2": "coarse"}),
+                           ("2pose", {"use_priors": False}), ("priors", {})):
+        med[name] = float(np.median(_errors(PEnG(city_dir, PipelineConfig(**settings), store_dir=store,
+                                                 cache=cache), queries)))
+    assert med["cvgl"] > 10.0 > med["1pose"] > med["2pose"] * 1.05, med
+    assert med["priors"] <= med["2pose"] * 1.02, med
+
+
+def test_a_bad_query_fails_with_its_reason_and_the_batch_goes_on(tiny_store, tmp_path):
+    city_dir, store, _ = tiny_store
+    city = load_synth_city(city_dir)
+    good = synth_queries(city, limit=2)
+    corrupt = tmp_path / "corrupt.jpg"
+    corrupt.write_bytes(good[0].image.read_bytes()[:300])          # a JPEG cut short
+    blank = np.full((480, 640, 3), 128, np.uint8)                  # nothing to match
+    q0 = good[0]
+    far = GnssFix(*[float(v) for v in city.graph.frame.to_latlon(np.array([5000.0, 5000.0]))], 20.0)
+    batch = [Query(corrupt, camera=q0.camera, heading_deg=q0.heading_deg, id="corrupt"),
+             Query(blank, camera=q0.camera, heading_deg=q0.heading_deg, id="blank"),
+             good[0],
+             Query(q0.image, camera=q0.camera, heading_deg=q0.heading_deg, gnss=far, id="far-gnss"),
+             good[1]]
+    peng = PEnG(city_dir, PipelineConfig(retrieval="sameview"), store_dir=store)
+    fixes = {f.query_id: f for f in peng.localise_batch(batch)}
+    assert set(fixes) == {"corrupt", "blank", q0.id, "far-gnss", good[1].id}
+    assert not fixes["corrupt"].success and "corrupt" in fixes["corrupt"].reason
+    assert not fixes["blank"].success and fixes["blank"].reason
+    assert fixes[q0.id].success and fixes[good[1].id].success
+    # the far fix only matters to the gnss back end: no junction within 5 sigma is an empty candidate set
+    gnss = PEnG(city_dir, PipelineConfig(retrieval="gnss"), store_dir=store)
+    far_fix = gnss.localise_query(batch[3])
+    assert not far_fix.success and "no candidate" in far_fix.reason
+    no_fix = gnss.localise_query(Query(good[1].image, camera=q0.camera, heading_deg=10.0, id="nofix"))
+    assert not no_fix.success and "GNSS fix" in no_fix.reason
+
+
+def test_a_heading_that_matches_no_edge_is_a_failed_result(tiny_store):
+    """The tiny grid's roads run at 29 / 119 deg: a heading of 74 deg with a 20 deg compass tolerance matches none."""
+    city_dir, store, _ = tiny_store
+    q = synth_queries(load_synth_city(city_dir), limit=1)[0]
+    peng = PEnG(city_dir, PipelineConfig(retrieval="oracle", heading_tolerance_deg=20.0), store_dir=store)
+    fix = peng.localise_query(Query(q.image, camera=q.camera, heading_deg=74.0, id="diag", truth=q.truth))
+    assert not fix.success and "agrees with the heading" in fix.reason and fix.candidates
+
+
+def test_camera_size_must_match_the_image(tiny_store):
+    city_dir, store, _ = tiny_store
+    q = synth_queries(load_synth_city(city_dir), limit=1)[0]
+    from solvers import Camera
+    fix = PEnG(city_dir, store_dir=store).localise(q.image, heading=q.heading_deg, camera=Camera.from_fov(90, 320, 240))
+    assert not fix.success and "320x240" in fix.reason
+
+
+def test_config_is_validated():
+    with pytest.raises(ConfigError, match="stage2"):
+        PipelineConfig(stage2="everything")
+    with pytest.raises(ConfigError, match="top_k"):
+        PipelineConfig(top_k=0)
+    with pytest.raises(ConfigError, match="unknown"):
+        PipelineConfig().replace(nonsense=1)
+
+
+def test_evaluation_resumes_after_a_kill(tiny_store, tmp_path):
+    """Records are appended line by line; a line cut short by a kill is dropped and only missing queries rerun."""
+    city_dir, store, _ = tiny_store
+    queries = synth_queries(load_synth_city(city_dir), limit=3)
+    peng = PEnG(city_dir, PipelineConfig(retrieval="oracle"), store_dir=store)
+    out = tmp_path / "oracle.jsonl"
+    first = evaluate_queries(peng, queries[:2], out)
+    text = out.read_text()
+    out.write_text(text + text.splitlines()[0][:25])               # a half-written third line
+    again = evaluate_queries(peng, queries, out)
+    lines = out.read_text().splitlines()
+    assert len(lines) == 3 and [json.loads(x)["query_id"] for x in lines] == [q.id for q in queries]
+    assert again[:2] == first
+    s = summarise(again)
+    assert s["n_queries"] == 3 and s["failures"] == 0

@@ -1,0 +1,132 @@
+"""The reference store: canonical views, pose priors against the synthetic city's exact truth, resumability after
+SIGKILL, and the dask path giving the same store as local processes."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from matchers import FeatureStore
+from peng_geo.graph.model import CityGraph
+from peng_geo.imagery import camera_rotation
+from peng_geo.references.precompute import precompute
+from peng_geo.references.store import ReferenceStore, StoreConfig
+from peng_geo.references.views import ReferenceError, canonical_headings
+from peng_geo.synth import load_synth_city
+from pipeline_fixtures import tiny_store  # noqa: F401  (pytest fixtures)
+from solvers import Pose, rotation_error_deg, translation_direction_error_deg
+from synth_fixtures import tiny_dir  # noqa: F401
+
+
+def _cross() -> CityGraph:
+    """A junction with four roads leaving north, east, south and west, each through two secondary nodes."""
+    lat0, lon0 = 40.0, -74.0
+    dlat, dlon = 10.0 / 111_000.0, 10.0 / (111_000.0 * np.cos(np.radians(lat0)))
+    coords = [(0, 0)] + [(k * dy, k * dx) for dy, dx in ((1, 0), (0, 1), (-1, 0), (0, -1)) for k in (1, 2, 3)]
+    lat = np.array([lat0 + a * dlat for a, _ in coords])
+    lon = np.array([lon0 + b * dlon for _, b in coords])
+    chains = [[0, 1 + 3 * r, 2 + 3 * r, 3 + 3 * r] for r in range(4)]
+    return CityGraph.from_chains(node_ids=[f"n{i}" for i in range(len(coords))], lat=lat, lon=lon, chains=chains)
+
+
+def test_canonical_headings_face_along_every_road_both_ways():
+    g = _cross()
+    centre = int(np.flatnonzero([len(g.edges_at(i)) == 4 if g.is_primary[i] else False
+                                 for i in range(g.num_nodes)])[0])
+    h = np.array(canonical_headings(g, centre, merge_deg=20.0))
+    assert len(h) == 4 and np.allclose(np.sort(h), [0, 90, 180, 270], atol=0.05)   # N/S and E/W merge pairwise
+    secondary = int(g.secondary_indices()[0])
+    hs = canonical_headings(g, secondary, merge_deg=20.0)
+    assert len(hs) == 2 and abs(((hs[1] - hs[0]) % 360) - 180) < 1e-6
+
+
+@pytest.mark.slow
+def test_store_views_and_priors_match_the_truth(tiny_store):
+    city_dir, root, report = tiny_store
+    city = load_synth_city(city_dir)
+    store = ReferenceStore.open(city_dir, root)
+    assert report["failures"] == {"nodes": {}, "edges": {}} and report["views"] == len(store.all_views())
+    true_pose = {n.index: n for n in city.nodes}
+    rot_err, dir_err, yaw_before, yaw_after = [], [], [], []
+    for k in range(len(store.graph.edges)):
+        prior = store.edge_prior(k)
+        for d in ("forward", "backward"):
+            for p in prior.pairs[d]:
+                va, vb = store.view(p.view_a), store.view(p.view_b)
+                # the true poses of the two crops: the node's true centre, the crop heading corrected by the
+                # node's true yaw error (crops are cut relative to the stored panorama yaw)
+                ta, tb = (Pose.from_center(camera_rotation(v.heading_deg + true_pose[v.node].yaw_deg
+                                                           - true_pose[v.node].stored_yaw_deg),
+                                           true_pose[v.node].pose.center) for v in (va, vb))
+                true_rel = tb @ ta.inverse()
+                if p.relative is None:
+                    continue
+                rot_err.append(rotation_error_deg(p.relative.R, true_rel.R))
+                dir_err.append(translation_direction_error_deg(p.relative.t, true_rel.t))
+                # the per-edge adjustment makes the pair's relative yaw agree better with the truth
+                adj = prior.poses[p.view_b] @ prior.poses[p.view_a].inverse()
+                yaw_before.append(rotation_error_deg((vb.pose @ va.pose.inverse()).R, true_rel.R))
+                yaw_after.append(rotation_error_deg(adj.R, true_rel.R))
+                assert len(p.points3D) == len(p.index_a) == len(p.index_b)
+    assert len(rot_err) >= 100
+    assert np.median(rot_err) < 0.3 and np.percentile(rot_err, 90) < 1.0, np.median(rot_err)
+    assert np.median(dir_err) < 3.0, np.median(dir_err)
+    assert np.median(yaw_after) < 0.7 * np.median(yaw_before), (np.median(yaw_before), np.median(yaw_after))
+
+
+@pytest.mark.slow
+def test_precompute_resumes_after_sigkill_without_recomputing(tiny_dir, tmp_path):
+    store = tmp_path / "store"
+    code = ("from peng_geo.references.precompute import precompute; "
+            f"precompute({str(tiny_dir)!r}, {str(store)!r}, workers=1, progress=False)")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((store / "views").glob("*.h5"))) < 8:
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = {p: p.stat().st_mtime_ns for p in (store / "views").glob("*.h5")}
+    assert 8 <= len(done) < 69 and not (store / "report.json").exists()
+    for p in done:                                    # whatever is there is whole
+        assert FeatureStore(p).names()
+    with pytest.raises(ReferenceError, match="incomplete"):
+        ReferenceStore.open(tiny_dir, store)
+    report = precompute(tiny_dir, store, workers=1, progress=False)
+    assert report["computed"]["nodes"] == 69 - len(done)
+    assert all(p.stat().st_mtime_ns == t for p, t in done.items())   # nothing done was redone
+    assert not list((store / "views").glob(".*"))                    # no stray partial files
+    assert ReferenceStore.open(tiny_dir, store).index.vectors.shape[0] == report["views"]
+
+
+@pytest.mark.slow
+def test_dask_gives_the_same_store_as_local_processes(tiny_store, tmp_path):
+    pytest.importorskip("distributed", reason="dask.distributed is the [dask] extra (in [dev])")
+    city_dir, local_root, _ = tiny_store
+    dask_root = tmp_path / "dask-store"
+    precompute(city_dir, dask_root, workers=2, scheduler="local", progress=False)
+    a, b = ReferenceStore.open(city_dir, local_root), ReferenceStore.open(city_dir, dask_root)
+    assert [v.name for v in a.all_views()] == [v.name for v in b.all_views()]
+    for va in a.all_views()[::7]:
+        np.testing.assert_array_equal(a.features(va).keypoints, b.features(b.view(va.name)).keypoints)
+    for k in range(len(a.graph.edges)):
+        pa, pb = a.edge_prior(k), b.edge_prior(k)
+        for d in ("forward", "backward"):
+            assert [len(p.points3D) for p in pa.pairs[d]] == [len(p.points3D) for p in pb.pairs[d]]
+            for p, q in zip(pa.pairs[d], pb.pairs[d]):
+                np.testing.assert_allclose(p.points3D, q.points3D, atol=1e-9)
+    np.testing.assert_allclose(a.index.vectors, b.index.vectors, atol=1e-6)
+
+
+def test_store_refuses_another_graph_or_config(tiny_store, tmp_path):
+    city_dir, root, _ = tiny_store
+    with pytest.raises(ReferenceError, match="another configuration"):
+        ReferenceStore.create(city_dir, root, StoreConfig(vocabulary_words=32))
+    with pytest.raises(ReferenceError, match="precompute"):
+        ReferenceStore.open(city_dir, tmp_path / "nothing-here")
+    with pytest.raises(ReferenceError, match="graph.json"):
+        ReferenceStore.create(tmp_path, tmp_path / "s")
