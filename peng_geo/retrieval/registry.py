@@ -10,7 +10,8 @@ from peng_geo.retrieval.base import RetrievalBackend, RetrievalError
 
 ENTRY_POINT_GROUP = "peng_geo.retrieval"
 _BUILTIN_MODULES = {"sameview": "peng_geo.retrieval.sameview", "gnss": "peng_geo.retrieval.gnss",
-                    "oracle": "peng_geo.retrieval.oracle"}
+                    "oracle": "peng_geo.retrieval.oracle",
+                    "crossview": "peng_geo.retrieval.crossview"}
 _registry: dict[str, type[RetrievalBackend]] = {}
 B = TypeVar("B", bound=type)
 
