@@ -37,7 +37,7 @@ from peng_geo import __version__
 from peng_geo.errors import MatcherError, MatcherUnavailable, PengGeoError, SolverInputError
 
 # Sub-command modules, in the order ``peng-geo --help`` lists them.
-COMMANDS = ("demo", "precompute", "localise", "evaluate", "graph", "synth", "train_crossview")
+COMMANDS = ("demo", "precompute", "localise", "evaluate", "refine", "graph", "synth", "train_crossview")
 
 EXIT_USAGE, EXIT_INTERNAL, EXIT_INTERRUPTED = 2, 1, 130
 _EXPECTED = (PengGeoError, SolverInputError, MatcherError, MatcherUnavailable)

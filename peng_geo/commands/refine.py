@@ -1,0 +1,65 @@
+"""``peng-geo refine CITY``: correct the references' stored positions and yaws (satellite tiles, relative poses, one
+robust adjustment over the city) into a refined city folder, with a report and a COLMAP model."""
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from peng_geo.cliutil import float_type, input_folder, int_type, output_folder
+from peng_geo.errors import UsageError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("refine", help="refine reference positions and yaws (satellite + relative poses)",
+                              description="Register every panorama's ground plane to its satellite tile, gather "
+                              "relative poses along edges (from the precompute store) and across junctions, and "
+                              "adjust all reference positions and yaws jointly. Writes a refined city folder "
+                              "(graph.json, refine_report.json, colmap/). Rerunning resumes.")
+    p.add_argument("city", type=Path, help="city folder (graph.json and its images; precomputed store)")
+    p.add_argument("--out", type=Path, default=None, help="output city folder (default CITY/refined)")
+    p.add_argument("--store", type=Path, default=None, help="precompute store folder (default CITY/refstore)")
+    p.add_argument("--workers", type=int_type(minimum=1), default=os.cpu_count() or 1,
+                   help="processes for the per-node and per-junction tasks (default: all cores)")
+    p.add_argument("--scheduler", default=None,
+                   help="run the tasks on dask.distributed: 'local' or a scheduler address")
+    p.add_argument("--camera-height", type=float_type(minimum=0, exclusive=True), default=None,
+                   help="camera height above the road, metres (default: graph metadata, else 2.5)")
+    p.add_argument("--gnss-sigma", type=float_type(minimum=0, exclusive=True), default=None,
+                   help="prior sigma of the stored positions, metres (default: graph metadata, else 1.5)")
+    p.add_argument("--yaw-sigma", type=float_type(minimum=0, exclusive=True), default=None,
+                   help="prior sigma of the stored yaws, degrees (default: graph metadata, else 2)")
+    p.add_argument("--no-junctions", action="store_true", help="skip the relative poses across junctions")
+    p.add_argument("--no-relative", action="store_true",
+                   help="no relative poses at all (satellite and priors only; no store needed with --no-colmap)")
+    p.add_argument("--no-colmap", action="store_true", help="do not write the COLMAP model")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from peng_geo.refine import AdjustOptions, RefineOptions, refine_city
+
+    city = input_folder(args.city, "CITY", "city folder")
+    if not (city / "graph.json").is_file():
+        raise UsageError(f"{{name}} {city} holds no graph.json: give a city folder (e.g. one made by "
+                         "`peng-geo synth`)", flag="CITY", argument="city")
+    out = output_folder(args.out if args.out is not None else city / "refined", "--out")
+    if out.resolve() == city.resolve():
+        raise UsageError(f"{{name}} {out} is the city folder itself; give another folder", flag="--out",
+                         argument="out_dir")
+    if args.store is not None:
+        input_folder(args.store, "--store", "store folder")
+    opts = RefineOptions(adjust=AdjustOptions(gnss_sigma_m=args.gnss_sigma, yaw_sigma_deg=args.yaw_sigma,
+                                              use_relative=not args.no_relative),
+                         camera_height_m=args.camera_height, junctions=not args.no_junctions,
+                         colmap=not args.no_colmap)
+    r = refine_city(city, out, opts, store_dir=args.store, workers=args.workers, scheduler=args.scheduler,
+                    progress=not args.quiet)
+    s = r["satellite"]
+    print(f"wrote {out}: {r['nodes_total']} nodes refined in {r['timings']['total_s']:.1f} s; satellite used "
+          f"{s['used']}, rejected {s['rejected']}, outliers {s['outlier']}, missing {s['missing']}; relative poses "
+          f"{r['relative']['edge']} along edges + {r['relative']['junction']} across junctions; shift median "
+          f"{r['shift_m']['median']:.2f} m; sigma median {r['sigma_xy_m']['median']:.3f} m / "
+          f"{r['sigma_yaw_deg']['median']:.3f} deg")
+    return 0

@@ -1,0 +1,293 @@
+"""The joint adjustment over the whole city: one robust least-squares problem (``scipy.optimize.least_squares``).
+
+Unknowns: per node, the correction (dx, dy metres east/north, dyaw degrees) of its stored position and yaw. Residuals,
+each in units of its own standard deviation:
+
+* **GNSS prior** (quadratic): the corrections of the secondary nodes along an edge form one drive, whose GNSS error
+  is a Gauss-Markov process (correlation length ``gnss_correlation_m``): the exact whitening of that prior is the first
+  node's correction over sigma and every next node's innovation ``(d_k - rho d_(k-1)) / (sigma sqrt(1 - rho^2))``
+  with ``rho = exp(-step / correlation)``. Junction nodes get independent priors. ``gnss_correlation_m = 0`` makes every
+  node independent.
+* **Compass prior** (quadratic): dyaw / sigma_yaw per node.
+* **Satellite** (robust): the registered camera position (whitened with its 2 x 2 covariance) and, where measured,
+  its yaw correction.
+* **Relative poses** (robust): per observation, the rotation error of the predicted relative rotation (3 components,
+  degrees) and the difference of the predicted and measured unit directions (3 components); sigmas grow as
+  ``sqrt(reference_inliers / inliers)`` when fewer inliers support a pose.
+
+The robust rows use a Cauchy loss with scale ``robust_scale`` (in sigmas): an outlier's pull fades instead of growing,
+so a wrong tile or a wrong relative pose loses to the rest; the priors stay quadratic. The Cauchy loss is not convex,
+and from the stored positions every good satellite fix (metres away, centimetres sigma) would look like an outlier, so
+the solve is graduated: passes with the satellite sigmas floored at ``graduated_floors`` (metres; twice that in degrees
+for yaw), each starting from the last, the final one with the measured sigmas. Per-node standard deviations
+come from the inverse of J^T J at the solution (the Jacobian of the loss-weighted residuals), marginal 3 x 3 blocks.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from scipy import sparse
+
+from peng_geo.graph.model import CityGraph
+from peng_geo.refine.relative import RelativeObservation
+from peng_geo.refine.satellite import RefineError, RegistrationResult
+
+
+@dataclass(frozen=True)
+class AdjustOptions:
+    """Sigmas and the robust loss of the joint adjustment. ``None`` sigmas come from the graph's metadata
+    (``gnss_sigma_m``, ``yaw_sigma_deg``) or else 1.5 m / 2 deg."""
+
+    gnss_sigma_m: float | None = None
+    yaw_sigma_deg: float | None = None
+    gnss_correlation_m: float = 60.0
+    relative_rotation_sigma_deg: float = 0.15
+    relative_direction_sigma_deg: float = 0.4
+    reference_inliers: int = 100
+    robust_scale: float = 2.0
+    use_satellite: bool = True
+    use_relative: bool = True
+    use_satellite_yaw: bool = True
+    graduated_floors: tuple[float, ...] = (0.6, 0.2, 0.0)   # satellite sigma floors (m; x 2 in deg for yaw) per pass
+
+    def __post_init__(self) -> None:
+        if not self.graduated_floors or self.graduated_floors[-1] != 0.0 or min(self.graduated_floors) < 0:
+            raise RefineError(f"graduated_floors must be >= 0 and end with 0, got {self.graduated_floors!r}")
+        for name in ("relative_rotation_sigma_deg", "relative_direction_sigma_deg", "robust_scale"):
+            if not float(getattr(self, name)) > 0:
+                raise RefineError(f"adjust option {name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("gnss_sigma_m", "yaw_sigma_deg"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise RefineError(f"adjust option {name} must be a number > 0 (or None), got {v!r}")
+        if not self.gnss_correlation_m >= 0 or self.reference_inliers < 1:
+            raise RefineError("gnss_correlation_m must be >= 0 and reference_inliers >= 1")
+
+    def sigmas(self, graph: CityGraph) -> tuple[float, float]:
+        """(GNSS sigma metres, compass sigma degrees) for ``graph``."""
+        meta = graph.metadata
+        s_xy = self.gnss_sigma_m if self.gnss_sigma_m is not None else float(meta.get("gnss_sigma_m", 1.5))
+        s_yaw = self.yaw_sigma_deg if self.yaw_sigma_deg is not None else float(meta.get("yaw_sigma_deg", 2.0))
+        return s_xy, s_yaw
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class Solution:
+    """Per node (N,): corrections ``dxy`` (N, 2) metres and ``dyaw`` (N,) degrees, standard deviations ``sigma_xy``
+    (N,) metres (the larger semi-axis of the 2 x 2 covariance) and ``sigma_yaw`` (N,) degrees; per observation the
+    robust weight in [0, 1] (``satellite_weight`` (N,), NaN where none was used; ``relative_weight`` (K,)); and
+    solver information."""
+
+    dxy: np.ndarray
+    dyaw: np.ndarray
+    sigma_xy: np.ndarray
+    sigma_yaw: np.ndarray
+    satellite_weight: np.ndarray
+    relative_weight: np.ndarray
+    info: dict[str, Any]
+
+
+def _rotations(yaw_deg: np.ndarray) -> np.ndarray:
+    """camera_rotation(yaw) for many yaws at once (level cameras): (K, 3, 3)."""
+    y = np.radians(yaw_deg)
+    c, s = np.cos(y), np.sin(y)
+    R = np.zeros((len(y), 3, 3))
+    R[:, 0, 0], R[:, 0, 1] = c, -s
+    R[:, 1, 2] = -1.0
+    R[:, 2, 0], R[:, 2, 1] = s, c
+    return R
+
+
+def gnss_prior_operator(graph: CityGraph, correlation_m: float) -> sparse.csr_matrix:
+    """The whitening (N, N) of the GNSS prior (times sigma): rows r with ``r @ d / sigma`` standard normal."""
+    n = graph.num_nodes
+    rows, cols, vals = list(range(n)), list(range(n)), [1.0] * n
+    if correlation_m > 0:
+        for e in graph.edges:
+            sec = list(e.secondary)
+            for k in range(1, len(sec)):
+                rho = math.exp(-max(e.offsets_m[k] - e.offsets_m[k - 1], 0.0) / correlation_m)
+                scale = 1.0 / math.sqrt(max(1.0 - rho * rho, 1e-6))
+                vals[sec[k]] = scale
+                rows.append(sec[k])
+                cols.append(sec[k - 1])
+                vals.append(-rho * scale)
+    return sparse.csr_matrix((vals, (rows, cols)), shape=(n, n))
+
+
+class Problem:
+    """The adjustment problem of one city (see the module docstring). ``tile_xy`` (N, 2): the local position each
+    node's tile is centred on; ``registrations``: node -> accepted RegistrationResult."""
+
+    def __init__(self, graph: CityGraph, tile_xy: np.ndarray, registrations: dict[int, RegistrationResult],
+                 observations: list[RelativeObservation], camera_height_m: float, opts: AdjustOptions) -> None:
+        self.graph, self.opts, self.h = graph, opts, float(camera_height_m)
+        self.n = graph.num_nodes
+        self.xy = graph.xy.copy()
+        self.s_xy, self.s_yaw = opts.sigmas(graph)
+        self.W = gnss_prior_operator(graph, opts.gnss_correlation_m) / self.s_xy
+        self.sat_nodes = np.array(sorted(registrations) if opts.use_satellite else [], dtype=int)
+        regs = [registrations[i] for i in self.sat_nodes]
+        self.sat_target = np.array([tile_xy[i] + r.offset_m for i, r in zip(self.sat_nodes, regs)]).reshape(-1, 2)
+        # Whitening L^T with L L^T = inverse covariance, so that |L^T e|^2 is the Mahalanobis distance.
+        self.sat_cov = np.array([r.cov_m2 for r in regs]).reshape(-1, 2, 2)
+        self.sat_white = self._whitening(0.0)
+        yaw_ok = [opts.use_satellite_yaw and math.isfinite(r.sigma_yaw_deg) for r in regs]
+        self.yaw_nodes = self.sat_nodes[np.array(yaw_ok, bool)] if len(regs) else np.zeros(0, int)
+        self.yaw_target = np.array([r.dyaw_deg for r, ok in zip(regs, yaw_ok) if ok])
+        self.yaw_sigma0 = np.array([r.sigma_yaw_deg for r, ok in zip(regs, yaw_ok) if ok])
+        self.yaw_sigma = self.yaw_sigma0.copy()
+        obs = observations if opts.use_relative else []
+        self.obs = obs
+        self.a = np.array([o.node_a for o in obs], int)
+        self.b = np.array([o.node_b for o in obs], int)
+        self.ha = np.array([o.heading_a for o in obs], float)
+        self.hb = np.array([o.heading_b for o in obs], float)
+        self.Rm = np.array([o.R for o in obs]).reshape(-1, 3, 3)
+        self.dm = np.array([o.direction for o in obs]).reshape(-1, 3)
+        inl = np.array([max(o.inliers, 1) for o in obs], float)
+        factor = np.sqrt(np.maximum(1.0, opts.reference_inliers / inl)) if len(obs) else np.zeros(0)
+        self.rot_sigma = opts.relative_rotation_sigma_deg * factor
+        self.dir_sigma = math.radians(opts.relative_direction_sigma_deg) * factor
+        self.n_prior = 3 * self.n
+        self.max_nfev, self.verbose = 100, 0
+
+    def _whitening(self, floor_m: float) -> np.ndarray:
+        """L^T (K, 2, 2) with L L^T = (cov + floor^2 I)^-1, so that |L^T e|^2 is the Mahalanobis distance."""
+        cov = self.sat_cov + np.eye(2) * floor_m ** 2
+        return np.array([np.linalg.cholesky(np.linalg.inv(c)).T for c in cov]).reshape(-1, 2, 2)
+
+    def set_floor(self, floor_m: float) -> None:
+        """Floor the satellite sigmas (one pass of the graduated solve)."""
+        self.sat_white = self._whitening(floor_m)
+        self.yaw_sigma = np.hypot(self.yaw_sigma0, 2.0 * floor_m)
+
+    # ------------------------------------------------------------------ residuals
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        """All residuals (M,) for the stacked corrections x (3 N,) = [dx, dy, dyaw] per node; the first
+        ``n_prior`` rows are the quadratic priors."""
+        c = x.reshape(-1, 3)
+        parts = [self.W @ c[:, 0], self.W @ c[:, 1], c[:, 2] / self.s_yaw]
+        if len(self.sat_nodes):
+            e = self.xy[self.sat_nodes] + c[self.sat_nodes, :2] - self.sat_target
+            parts.append(np.einsum("kij,kj->ki", self.sat_white, e).ravel())
+        if len(self.yaw_nodes):
+            parts.append((c[self.yaw_nodes, 2] - self.yaw_target) / self.yaw_sigma)
+        if len(self.obs):
+            parts.append(self._relative(c).ravel())
+        return np.concatenate(parts)
+
+    def _relative(self, c: np.ndarray) -> np.ndarray:
+        """(K, 6): rotation error (degrees / sigma) and direction difference (/ sigma) per observation."""
+        Ra, Rb = _rotations(self.ha + c[self.a, 2]), _rotations(self.hb + c[self.b, 2])
+        pred = np.einsum("kij,klj->kil", Rb, Ra)                 # R_b R_a^T
+        E = np.einsum("kij,klj->kil", self.Rm, pred)             # R_m pred^T: identity when they agree
+        rot = np.degrees(0.5 * np.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0],
+                                         E[:, 1, 0] - E[:, 0, 1]], axis=1)) / self.rot_sigma[:, None]
+        Ca = np.column_stack([self.xy[self.a] + c[self.a, :2], np.full(len(self.a), self.h)])
+        Cb = np.column_stack([self.xy[self.b] + c[self.b, :2], np.full(len(self.b), self.h)])
+        d = np.einsum("kij,kj->ki", Ra, Cb - Ca)
+        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+        return np.hstack([rot, (d - self.dm) / self.dir_sigma[:, None]])
+
+    def sparsity(self) -> sparse.csr_matrix:
+        """Which unknowns each residual row depends on (M, 3 N)."""
+        n, rows, cols = self.n, [], []
+        W = self.W.tocoo()
+        for comp in (0, 1):
+            rows += (W.row + comp * n).tolist()
+            cols += (3 * W.col + comp).tolist()
+        rows += list(range(2 * n, 3 * n))
+        cols += [3 * i + 2 for i in range(n)]
+        r = 3 * n
+        for i in self.sat_nodes:
+            for k in range(2):
+                rows += [r + k, r + k]
+                cols += [3 * i, 3 * i + 1]
+            r += 2
+        for i in self.yaw_nodes:
+            rows.append(r)
+            cols.append(3 * i + 2)
+            r += 1
+        for a, b in zip(self.a, self.b):
+            for k in range(6):
+                for node in (a, b):
+                    rows += [r + k] * 3
+                    cols += [3 * node, 3 * node + 1, 3 * node + 2]
+            r += 6
+        return sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(r, 3 * n))
+
+    def loss(self, z: np.ndarray) -> np.ndarray:
+        """scipy's callable loss (3, M) on z = residual^2: quadratic for the priors, Cauchy for the evidence."""
+        c2 = self.opts.robust_scale ** 2
+        out = np.empty((3, len(z)))
+        out[0], out[1], out[2] = z, 1.0, 0.0
+        e = z[self.n_prior:]
+        out[0, self.n_prior:] = c2 * np.log1p(e / c2)
+        out[1, self.n_prior:] = 1.0 / (1.0 + e / c2)
+        out[2, self.n_prior:] = -1.0 / (c2 * (1.0 + e / c2) ** 2)
+        return out
+
+    # ------------------------------------------------------------------ solving
+    def solve(self) -> Solution:
+        from scipy.optimize import least_squares
+
+        x0 = np.zeros(3 * self.n)
+        scale = np.tile([self.s_xy, self.s_xy, self.s_yaw], self.n)
+        x, nfev, sparsity = x0, 0, self.sparsity()
+        for floor in self.opts.graduated_floors:
+            self.set_floor(floor)
+            sol = least_squares(self.residuals, x, jac_sparsity=sparsity, loss=self.loss, x_scale=scale,
+                                method="trf", tr_solver="lsmr", tr_options={"atol": 1e-12, "btol": 1e-12},
+                                max_nfev=self.max_nfev, verbose=self.verbose)
+            x, nfev = sol.x, nfev + sol.nfev
+            if sol.status < 0:
+                break
+        c = sol.x.reshape(-1, 3)
+        r = self.residuals(sol.x)
+        weight = self.loss(r ** 2)[1]
+        sigma_xy, sigma_yaw = marginal_sigmas(sparse.csr_matrix(sol.jac), self.n)
+        sat_w = np.full(self.n, np.nan)
+        k0 = self.n_prior
+        if len(self.sat_nodes):
+            w = weight[k0: k0 + 2 * len(self.sat_nodes)].reshape(-1, 2).min(axis=1)
+            sat_w[self.sat_nodes] = w
+            k0 += 2 * len(self.sat_nodes)
+        k0 += len(self.yaw_nodes)
+        rel_w = weight[k0:].reshape(-1, 6).min(axis=1) if len(self.obs) else np.zeros(0)
+        info = {"success": bool(sol.success), "message": str(sol.message), "nfev": int(nfev),
+                "cost_before": float(0.5 * np.sum(self.loss(self.residuals(x0) ** 2)[0])),
+                "cost_after": float(sol.cost), "unknowns": int(3 * self.n), "residuals": int(len(r)),
+                "satellite_nodes": int(len(self.sat_nodes)), "relative_observations": int(len(self.obs))}
+        if sol.status < 0:
+            raise RefineError(f"the joint adjustment did not converge ({sol.message}); rerun with --no-relative or "
+                              "check the inputs")
+        return Solution(c[:, :2].copy(), c[:, 2].copy(), sigma_xy, sigma_yaw, sat_w, rel_w, info)
+
+
+def marginal_sigmas(J: sparse.csr_matrix, n: int, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Per node the position sigma (larger semi-axis, metres) and yaw sigma (degrees) from (J^T J)^-1, whose
+    diagonal 3 x 3 blocks are found by sparse LU solves in batches of columns. J: (M, 3 n)."""
+    from scipy.sparse.linalg import splu
+
+    H = (J.T @ J).tocsc()
+    H = H + sparse.identity(H.shape[0], format="csc") * 1e-12 * max(float(H.diagonal().max()), 1.0)
+    lu = splu(H)
+    s_xy, s_yaw = np.empty(n), np.empty(n)
+    for start in range(0, n, batch):
+        nodes = np.arange(start, min(start + batch, n))
+        cols = (3 * nodes[:, None] + np.arange(3)).ravel()
+        rhs = np.zeros((3 * n, len(cols)))
+        rhs[cols, np.arange(len(cols))] = 1.0
+        sol = lu.solve(rhs)
+        for k, node in enumerate(nodes):
+            block = sol[3 * node: 3 * node + 3, 3 * k: 3 * k + 3]
+            s_xy[node] = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (block[:2, :2] + block[:2, :2].T))[-1]), 0.0))
+            s_yaw[node] = math.sqrt(max(float(block[2, 2]), 0.0))
+    return s_xy, s_yaw

@@ -1,0 +1,376 @@
+"""``refine_city``: correct the references' stored positions and yaws from satellite tiles and relative poses.
+
+Phases (each task's cache file is its "done" marker, written atomically, so a killed run resumes):
+
+1. per node, :func:`~peng_geo.refine.satellite.register_to_tile` -> ``OUT/cache/satellite-<config>/<node>.json``;
+2. per junction, the crossing relative poses (:mod:`peng_geo.refine.relative`) -> ``OUT/cache/junctions-<config>/``;
+   the relative poses along edges are read from the precompute store;
+3. the joint adjustment (:mod:`peng_geo.refine.adjust`), then the outputs.
+
+The output folder is a complete city::
+
+    OUT/graph.json          the refined graph (same schema; positions and yaws replaced; image paths relative to OUT,
+                            pointing at the original images); metadata["refine"] holds per node sigma_xy_m,
+                            sigma_yaw_deg and the tile centres (tiles stay centred on the original positions);
+                            metadata gnss_sigma_m / yaw_sigma_deg become the refined medians
+    OUT/manifest.json       (synthetic cities only) the ground truth, image paths made relative to OUT, "stored"
+                            values replaced by the refined ones, so ``load_synth_city(OUT)`` works
+    OUT/colmap/             cameras.bin, images.bin, points3D.bin (see :mod:`peng_geo.refine.colmap_export`)
+    OUT/refine_report.json  per node: shift, sigmas, evidence used / rejected; written last (present = complete)
+    OUT/refine.json         the source city and configuration (a rerun with another source is refused)
+    OUT/cache/              per-task results of phases 1 and 2
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from peng_geo.fileio import atomic_write_json
+from peng_geo.graph.io import graph_to_dict, load_graph
+from peng_geo.graph.model import CityGraph
+from peng_geo.imagery import load_image
+from peng_geo.refine.adjust import AdjustOptions, Problem, Solution
+from peng_geo.refine.relative import RelativeObservation, edge_observations, junction_observations
+from peng_geo.refine.satellite import RefineError, RegistrationResult, SatelliteOptions, register_to_tile
+
+FORMAT = "peng-geo/refine"
+VERSION = 1
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """Everything ``refine_city`` can be told. ``camera_height_m`` None: the graph's metadata, else 2.5 m.
+    ``junctions``: estimate the crossing relative poses (phase 2); ``relative``: use relative poses at all (needs the
+    precompute store); ``colmap``: write the COLMAP model (needs the store)."""
+
+    satellite: SatelliteOptions = field(default_factory=SatelliteOptions)
+    adjust: AdjustOptions = field(default_factory=AdjustOptions)
+    camera_height_m: float | None = None
+    junctions: bool = True
+    colmap: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"satellite": self.satellite.to_dict(), "adjust": self.adjust.to_dict(),
+                "camera_height_m": self.camera_height_m, "junctions": self.junctions, "colmap": self.colmap}
+
+
+# ---------------------------------------------------------------------------------------------------- tasks
+def _digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def _safe(name: str) -> str:
+    from peng_geo.references.store import safe_name
+    return safe_name(name)
+
+
+def satellite_task(pano: str, tile: str, yaw_deg: float, height_m: float, opts: dict, cache: str,
+                   node: int) -> tuple[str, int, float, str]:
+    """Register one node and write its cache file. Returns ("satellite", node, seconds, error or '')."""
+    start = time.perf_counter()
+    try:
+        try:
+            tile_rgb = load_image(tile)
+        except Exception as exc:  # an unreadable tile is a rejected registration, not a failed task
+            result = RegistrationResult(np.zeros(2), np.eye(2) * 1e6, 0.0, float("nan"), 0.0, 0.0, False,
+                                        f"the satellite tile cannot be read ({type(exc).__name__}: {exc})")
+        else:
+            result = register_to_tile(load_image(pano), tile_rgb, yaw_deg, height_m, SatelliteOptions(**opts))
+        atomic_write_json(cache, result.to_dict())
+        return "satellite", node, time.perf_counter() - start, ""
+    except Exception as exc:
+        return "satellite", node, time.perf_counter() - start, f"{type(exc).__name__}: {exc}"
+
+
+@lru_cache(maxsize=2)
+def _worker_store(city: str, root: str):
+    from peng_geo.references.store import ReferenceStore
+    store = ReferenceStore.open(city, root)
+    return store, store.config.make_matcher()
+
+
+def junction_task(city: str, root: str, cache: str, junction: int) -> tuple[str, int, float, str]:
+    """Crossing relative poses of one junction -> its cache file. Returns ("junction", node, seconds, error)."""
+    start = time.perf_counter()
+    try:
+        store, matcher = _worker_store(city, root)
+        obs = junction_observations(store, matcher, junction)
+        atomic_write_json(cache, [o.to_dict() for o in obs])
+        return "junction", junction, time.perf_counter() - start, ""
+    except Exception as exc:
+        return "junction", junction, time.perf_counter() - start, f"{type(exc).__name__}: {exc}"
+
+
+# ---------------------------------------------------------------------------------------------------- inputs
+def tile_centres_xy(graph: CityGraph) -> np.ndarray:
+    """Where each node's satellite tile is centred (N, 2): the graph's positions, or those recorded by an earlier
+    refinement (tiles keep the positions they were fetched for)."""
+    meta = graph.metadata.get("refine") or {}
+    lat, lon = meta.get("tile_centre_lat"), meta.get("tile_centre_lon")
+    if isinstance(lat, list) and isinstance(lon, list) and len(lat) == len(lon) == graph.num_nodes:
+        return graph.frame.to_xy(np.array(lat, float), np.array(lon, float))
+    return graph.xy.copy()
+
+
+def _resolve(city: Path, ref: str | None) -> Path | None:
+    if ref is None:
+        return None
+    p = Path(ref)
+    return p if p.is_absolute() else city / p
+
+
+def _check_out(city: Path, out: Path, source: dict) -> None:
+    """Refuse to write into the city itself or into a folder holding something else."""
+    if out.resolve() == city.resolve():
+        raise RefineError(f"the output folder {out} is the city folder itself: give another --out (the original "
+                          "graph.json must stay as it is)", )
+    if out.exists() and not out.is_dir():
+        raise RefineError(f"the output path {out} is a file; give a folder")
+    marker = out / "refine.json"
+    if marker.is_file():
+        old = json.loads(marker.read_text(encoding="utf-8"))
+        if old.get("source_graph_sha256") != source["source_graph_sha256"]:
+            raise RefineError(f"{out} holds a refinement of another city or graph version; use another --out "
+                              "folder or delete this one")
+    elif out.is_dir() and any(out.iterdir()):
+        raise RefineError(f"{out} is not empty and holds no refine.json: refusing to write a refined city there")
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(marker, source, indent=1)
+
+
+def _read_registrations(paths: dict[int, Path]) -> dict[int, RegistrationResult]:
+    out = {}
+    for node, p in paths.items():
+        try:
+            out[node] = RegistrationResult.from_dict(json.loads(p.read_text(encoding="utf-8")))
+        except (OSError, ValueError, KeyError) as exc:
+            raise RefineError(f"cache file {p} is unreadable ({exc}); delete it and rerun") from None
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------- the job
+def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | None = None, *,
+                store_dir: str | Path | None = None, workers: int = 1, scheduler: str | None = None,
+                progress: bool = True) -> dict[str, Any]:
+    """Refine ``city``'s reference positions and yaws into the city folder ``out_dir`` (layout: module docstring).
+
+    ``store_dir``: the precompute store (default ``city/refstore``); needed for the relative poses and the COLMAP
+    export unless ``options.adjust.use_relative`` and ``options.colmap`` are False. ``workers`` local processes or a
+    dask ``scheduler`` ("local" or an address) run phases 1-2. Returns the summary written to refine_report.json.
+    """
+    from peng_geo.references.precompute import run_tasks
+
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise RefineError(f"workers must be a positive integer, got {workers!r}")
+    opts = options or RefineOptions()
+    t0 = time.perf_counter()
+    city, out = Path(city), Path(out_dir)
+    graph_path = city / "graph.json"
+    if not graph_path.is_file():
+        raise RefineError(f"{city} is not a city folder: it holds no graph.json")
+    graph = load_graph(graph_path)
+    store = _open_store(city, store_dir, opts)
+    height = float(opts.camera_height_m if opts.camera_height_m is not None
+                   else graph.metadata.get("camera_height_m", 2.5))
+    sha = hashlib.sha256(graph_path.read_bytes()).hexdigest()
+    _check_out(city, out, {"format": FORMAT, "version": VERSION, "source": str(city.resolve()),
+                           "source_graph_sha256": sha, "options": opts.to_dict()})
+    timings: dict[str, float] = {}
+
+    # Phase 1: satellite registration per node.
+    t = time.perf_counter()
+    sat_dir = out / "cache" / f"satellite-{_digest([sha, opts.satellite.to_dict(), height])}"
+    sat_dir.mkdir(parents=True, exist_ok=True)
+    sat_files, sat_args, missing = {}, [], {}
+    for i in range(graph.num_nodes):
+        pano, tile = _resolve(city, graph.street_images[i]), _resolve(city, graph.satellite_images[i])
+        if pano is None or tile is None:
+            missing[i] = "no panorama" if pano is None else "no satellite tile"
+            continue
+        sat_files[i] = sat_dir / f"{_safe(graph.node_ids[i])}.json"
+        if not sat_files[i].is_file():
+            sat_args.append((str(pano), str(tile), float(graph.yaw_deg[i]), height, opts.satellite.to_dict(),
+                             str(sat_files[i]), i))
+    failures = {"satellite": {}, "junctions": {}}
+    for _, node, _, err in run_tasks(satellite_task, sat_args, workers, scheduler, progress, "satellite"):
+        if err:
+            failures["satellite"][graph.node_ids[node]] = err
+    for nid in failures["satellite"]:
+        sat_files.pop(graph.index_of(nid), None)
+        missing[graph.index_of(nid)] = "registration failed: " + failures["satellite"][nid]
+    registrations = _read_registrations({i: p for i, p in sat_files.items() if p.is_file()})
+    timings["satellite_s"] = time.perf_counter() - t
+
+    # Phase 2: relative poses (edges from the store, junction crossings computed here).
+    t = time.perf_counter()
+    observations = _relative_evidence(store, out, opts, workers, scheduler, progress, failures)
+    timings["relative_s"] = time.perf_counter() - t
+
+    # Phase 3: the joint adjustment.
+    t = time.perf_counter()
+    tiles = tile_centres_xy(graph)
+    accepted = {i: r for i, r in registrations.items() if r.accepted}
+    problem = Problem(graph, tiles, accepted, observations, height, opts.adjust)
+    solution = problem.solve()
+    timings["adjust_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    refined = refined_graph(graph, solution, tiles, city, out)
+    from peng_geo.graph.io import save_graph
+    save_graph(refined, out / "graph.json")
+    if (city / "manifest.json").is_file():
+        _write_manifest(city, out, refined)
+    colmap = None
+    if opts.colmap and store is not None:
+        from peng_geo.refine.colmap_export import export_colmap
+        colmap = export_colmap(store, graph.xy + solution.dxy, solution.dyaw, height, out / "colmap")
+    timings["outputs_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t0
+    report = _report(graph, solution, registrations, missing, problem, observations, failures, colmap, timings,
+                     opts, height)
+    atomic_write_json(out / "refine_report.json", report, indent=1)
+    return report
+
+
+def _open_store(city: Path, store_dir: str | Path | None, opts: RefineOptions):
+    from peng_geo.references.store import ReferenceStore
+    if not opts.adjust.use_relative and not opts.colmap:
+        return None
+    try:
+        return ReferenceStore.open(city, store_dir)
+    except RefineError:
+        raise
+    except Exception as exc:
+        raise RefineError(f"{exc}", hint="or refine without relative poses and COLMAP export: "
+                          "RefineOptions(adjust=AdjustOptions(use_relative=False), colmap=False)",
+                          cli_hint="or pass --no-relative --no-colmap") from None
+
+
+def _relative_evidence(store, out: Path, opts: RefineOptions, workers: int, scheduler: str | None, progress: bool,
+                       failures: dict) -> list[RelativeObservation]:
+    from peng_geo.references.precompute import run_tasks
+
+    if store is None or not opts.adjust.use_relative:
+        return []
+    g = store.graph
+    obs = [o for e in range(len(g.edges)) for o in edge_observations(store, e)]
+    if not opts.junctions:
+        return obs
+    jdir = out / "cache" / f"junctions-{_digest([store.meta['graph_sha256'], store.meta['config']])}"
+    jdir.mkdir(parents=True, exist_ok=True)
+    files = {int(j): jdir / f"{_safe(g.node_ids[int(j)])}.json" for j in g.primary_indices()}
+    args = [(str(store.city), str(store.root), str(p), j) for j, p in files.items() if not p.is_file()]
+    for _, j, _, err in run_tasks(junction_task, args, workers, scheduler, progress, "junctions"):
+        if err:
+            failures["junctions"][g.node_ids[j]] = err
+    for p in files.values():
+        if p.is_file():
+            obs += [RelativeObservation.from_dict(d) for d in json.loads(p.read_text(encoding="utf-8"))]
+    return obs
+
+
+# ---------------------------------------------------------------------------------------------------- outputs
+def refined_graph(graph: CityGraph, sol: Solution, tiles: np.ndarray, city: Path, out: Path) -> CityGraph:
+    """The graph with refined positions and yaws, image paths relative to ``out``, per-node sigmas in metadata."""
+    xy = graph.xy + sol.dxy
+    lat, lon = graph.frame.to_latlon(xy)
+    tlat, tlon = graph.frame.to_latlon(tiles)
+
+    def rel(ref: str | None) -> str | None:
+        p = _resolve(city, ref)
+        return None if p is None else os.path.relpath(p.resolve(), out.resolve())
+
+    meta = dict(graph.metadata)
+    s_xy = float(np.median(sol.sigma_xy))
+    s_yaw = float(np.median(sol.sigma_yaw))
+    meta.update(gnss_sigma_m=max(round(s_xy, 4), 0.02), yaw_sigma_deg=max(round(s_yaw, 4), 0.02),
+                refine={"sigma_xy_m": np.round(sol.sigma_xy, 4).tolist(),
+                        "sigma_yaw_deg": np.round(sol.sigma_yaw, 4).tolist(),
+                        "tile_centre_lat": np.asarray(tlat).tolist(), "tile_centre_lon": np.asarray(tlon).tolist(),
+                        "prior_gnss_sigma_m": graph.metadata.get("gnss_sigma_m"),
+                        "prior_yaw_sigma_deg": graph.metadata.get("yaw_sigma_deg")})
+    chains = [[e.u, *e.secondary, e.v] for e in graph.edges] + [[i] for i in graph.isolated_primaries()]
+    shapes = [None if e.shape_xy.shape == (len(c), 2) and np.allclose(e.shape_xy, graph.xy[c], atol=1e-6)
+              else e.shape_xy for e, c in zip(graph.edges, chains)]
+    return CityGraph.from_chains(node_ids=graph.node_ids, lat=np.asarray(lat), lon=np.asarray(lon), chains=chains,
+                                 yaw_deg=(graph.yaw_deg + sol.dyaw) % 360.0,
+                                 street_images=[rel(r) for r in graph.street_images],
+                                 satellite_images=[rel(r) for r in graph.satellite_images],
+                                 shapes_xy=shapes if any(s is not None for s in shapes) else None,
+                                 frame=graph.frame, metadata=meta)
+
+
+def _write_manifest(city: Path, out: Path, refined: CityGraph) -> None:
+    man = json.loads((city / "manifest.json").read_text(encoding="utf-8"))
+
+    def rel(ref: str) -> str:
+        return os.path.relpath((city / ref).resolve(), out.resolve())
+
+    xy_true = None
+    for n in man.get("nodes", []):
+        i = n["index"]
+        n["panorama"], n["satellite"] = rel(n["panorama"]), rel(n["satellite"])
+        n["stored"] = {"lat": float(refined.lat[i]), "lon": float(refined.lon[i]),
+                       "yaw_deg": float(refined.yaw_deg[i])}
+        xy_true = refined.frame.to_xy(n["lat"], n["lon"])
+        n["error"] = {"east_m": float(refined.xy[i, 0] - xy_true[0]), "north_m": float(refined.xy[i, 1] - xy_true[1]),
+                      "yaw_deg": float((refined.yaw_deg[i] - n["yaw_deg"] + 180.0) % 360.0 - 180.0)}
+    for q in man.get("queries", []):
+        q["image"] = rel(q["image"])
+    man["refined_from"] = str(city.resolve())
+    atomic_write_json(out / "manifest.json", man)
+
+
+def _report(graph: CityGraph, sol: Solution, regs: dict[int, RegistrationResult], missing: dict[int, str],
+            problem: Problem, observations: list[RelativeObservation], failures: dict, colmap: dict | None,
+            timings: dict, opts: RefineOptions, height: float) -> dict[str, Any]:
+    n = graph.num_nodes
+    rel_count, rel_down = np.zeros(n, int), np.zeros(n, int)
+    for o, w in zip(problem.obs, sol.relative_weight):
+        for node in (o.node_a, o.node_b):
+            rel_count[node] += 1
+            rel_down[node] += int(w < 0.25)
+    nodes = []
+    for i in range(n):
+        r = regs.get(i)
+        if r is None:
+            sat = {"status": "missing", "reason": missing.get(i, "no registration")}
+        elif not r.accepted:
+            sat = {"status": "rejected", "reason": r.reason, "peak": r.peak, "ratio": r.ratio}
+        else:
+            w = float(sol.satellite_weight[i])
+            sat = {"status": "used" if w >= 0.25 else "outlier", "weight": round(w, 4), "peak": r.peak,
+                   "ratio": r.ratio, "sigma_m": float(math.sqrt(np.linalg.eigvalsh(r.cov_m2)[-1])),
+                   "dyaw_deg": r.dyaw_deg}
+            if sat["status"] == "outlier":
+                sat["reason"] = "disagrees with the other evidence (down-weighted by the robust loss)"
+        used = sat["status"] == "used"
+        nodes.append({"id": graph.node_ids[i], "dx_m": float(sol.dxy[i, 0]), "dy_m": float(sol.dxy[i, 1]),
+                      "shift_m": float(np.hypot(*sol.dxy[i])), "dyaw_deg": float(sol.dyaw[i]),
+                      "sigma_xy_m": float(sol.sigma_xy[i]), "sigma_yaw_deg": float(sol.sigma_yaw[i]),
+                      "satellite": sat, "relative": {"observations": int(rel_count[i]),
+                                                     "down_weighted": int(rel_down[i])},
+                      "prior_fallback": not used})
+    shift = np.hypot(sol.dxy[:, 0], sol.dxy[:, 1])
+    status = [nd["satellite"]["status"] for nd in nodes]
+    sources = [o.source for o in observations]
+    return {"format": FORMAT, "version": VERSION, "nodes_total": n, "camera_height_m": height,
+            "prior_sigmas": dict(zip(("gnss_sigma_m", "yaw_sigma_deg"), problem.opts.sigmas(graph))),
+            "satellite": {s: status.count(s) for s in ("used", "rejected", "outlier", "missing")},
+            "relative": {"edge": sources.count("edge"), "junction": sources.count("junction"),
+                         "down_weighted": int(np.sum(sol.relative_weight < 0.25))},
+            "shift_m": {"median": float(np.median(shift)), "p90": float(np.percentile(shift, 90)),
+                        "max": float(shift.max())},
+            "sigma_xy_m": {"median": float(np.median(sol.sigma_xy)), "p90": float(np.percentile(sol.sigma_xy, 90))},
+            "sigma_yaw_deg": {"median": float(np.median(sol.sigma_yaw))},
+            "adjustment": sol.info, "colmap": colmap, "failures": failures, "timings": timings,
+            "options": opts.to_dict(), "nodes": nodes}

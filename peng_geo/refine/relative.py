@@ -1,0 +1,118 @@
+"""Relative evidence: relative poses (rotation, translation direction) between reference views.
+
+* **Along each edge**: the consecutive pairs the precompute store already estimated (both directions of travel), see
+  :class:`peng_geo.references.store.PairPrior`. Each edge's chain includes its two junction nodes, so every edge is
+  linked to the junctions at its ends.
+* **Across each junction**: where two edges leave a junction in opposite directions (a straight crossing), the
+  secondary node before the junction and the one after it are matched facing along the crossing, both ways (the
+  registries' matcher and ``solvers.estimate_relative_pose``, with the store's prior options). This links the drives
+  of the two edges directly, not only through the junction node.
+
+An observation says: the centre of view b, seen from view a, lies along ``direction`` (unit, camera a's frame), and
+b's rotation is ``R`` times a's (``R_b = R R_a``); ``inliers`` weighs it.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from peng_geo.geo import angle_diff_deg
+from peng_geo.references.store import DIRECTIONS, ReferenceStore
+from peng_geo.references.views import View, closest_view
+from solvers import estimate_relative_pose
+
+
+@dataclass(frozen=True)
+class RelativeObservation:
+    """One measured relative pose between views ``view_a`` and ``view_b`` (names), of nodes ``node_a``/``node_b``
+    facing ``heading_a``/``heading_b`` (degrees, the store's labels). ``R`` (3, 3) cam_b-from-cam_a; ``direction``
+    (3,) unit centre of b in a's frame; ``source`` "edge" or "junction"."""
+
+    view_a: str
+    view_b: str
+    node_a: int
+    node_b: int
+    heading_a: float
+    heading_b: float
+    R: np.ndarray
+    direction: np.ndarray
+    inliers: int
+    source: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"view_a": self.view_a, "view_b": self.view_b, "node_a": self.node_a, "node_b": self.node_b,
+                "heading_a": self.heading_a, "heading_b": self.heading_b, "R": self.R.tolist(),
+                "direction": self.direction.tolist(), "inliers": self.inliers, "source": self.source}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "RelativeObservation":
+        return cls(str(d["view_a"]), str(d["view_b"]), int(d["node_a"]), int(d["node_b"]), float(d["heading_a"]),
+                   float(d["heading_b"]), np.array(d["R"], float), np.array(d["direction"], float),
+                   int(d["inliers"]), str(d["source"]))
+
+
+def edge_observations(store: ReferenceStore, edge: int) -> list[RelativeObservation]:
+    """The store's relative poses along ``edge`` (pairs whose RANSAC failed are left out)."""
+    prior = store.edge_prior(edge)
+    if prior is None:
+        return []
+    out = []
+    for d in DIRECTIONS:
+        for p in prior.pairs[d]:
+            if p.relative is None:
+                continue
+            va, vb = store.view(p.view_a), store.view(p.view_b)
+            out.append(_observation(va, vb, p.relative.R, p.relative.t, p.num_inliers, "edge"))
+    return out
+
+
+def _observation(va: View, vb: View, R: np.ndarray, t: np.ndarray, inliers: int, source: str) -> RelativeObservation:
+    direction = -(np.asarray(R).T @ np.asarray(t))
+    direction = direction / max(float(np.linalg.norm(direction)), 1e-12)
+    return RelativeObservation(va.name, vb.name, va.node, vb.node, va.heading_deg, vb.heading_deg,
+                               np.asarray(R, float), direction, int(inliers), source)
+
+
+def crossing_pairs(store: ReferenceStore, junction: int, straight_tol_deg: float = 25.0) -> list[tuple[View, View]]:
+    """View pairs across ``junction``: for each two edges leaving it in opposite directions, the node before and the
+    node after it, both facing along the crossing (both ways)."""
+    g = store.graph
+    legs = []
+    for e in g.edges_at(junction):
+        if e.u == e.v:
+            continue
+        b = e.bearing_leaving(junction)
+        if not math.isfinite(b):
+            continue
+        chain = [e.u, *e.secondary, e.v]
+        near = chain[1] if e.u == junction else chain[-2]
+        legs.append((b, near))
+    pairs = []
+    for i in range(len(legs)):
+        for j in range(i + 1, len(legs)):
+            (b1, n1), (b2, n2) = legs[i], legs[j]
+            if float(angle_diff_deg(b1, b2 + 180.0)) > straight_tol_deg or n1 == n2:
+                continue
+            for before, after, heading in ((n1, n2, b2), (n2, n1, b1)):
+                va = closest_view(store.views_of(before), heading, max_diff_deg=45.0)
+                vb = closest_view(store.views_of(after), heading, max_diff_deg=45.0)
+                if va is not None and vb is not None:
+                    pairs.append((va, vb))
+    return pairs
+
+
+def junction_observations(store: ReferenceStore, matcher: Any, junction: int) -> list[RelativeObservation]:
+    """Match and solve the crossing pairs of one junction (see :func:`crossing_pairs`)."""
+    opts = store.config.priors
+    out = []
+    for va, vb in crossing_pairs(store, junction):
+        m = matcher.match_features(store.features(va), store.features(vb))
+        rel = estimate_relative_pose(m.keypoints0, m.keypoints1, va.camera, vb.camera, method=opts.relative_method,
+                                     max_error_px=opts.max_error_px, max_iterations=opts.max_iterations,
+                                     min_inliers=opts.min_inliers, seed=0)
+        if rel.success:
+            out.append(_observation(va, vb, rel.pose.R, rel.pose.t, int(rel.inliers.sum()), "junction"))
+    return out

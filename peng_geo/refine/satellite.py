@@ -1,0 +1,267 @@
+"""Absolute evidence per node: the panorama's ground plane registered to the node's satellite tile.
+
+The panorama is projected onto the ground plane (z = 0, the camera ``camera_height_m`` above it) as a north-up image
+with the tile's pixel size, centred on the camera; both images become gradient magnitudes, are windowed (an annulus
+of ``min_radius_m``-``max_radius_m`` around the camera for the ground, a Hann window for both) and phase-correlated.
+The correlation peak is the camera's offset from the tile centre. The search runs over the peak position (the whole
+tile, restricted to ``max_shift_m``) and over a small range of yaw corrections (the panorama re-projected for each);
+the yaw is the parabolic peak of the correlation strength over the finest yaw samples around the best.
+
+Quality (``RegistrationResult``): ``peak`` (the correlation peak height; 1 for identical images, ~0.01 for noise),
+``ratio`` (peak over the highest value outside ``exclusion_m`` of it: a peak no stronger than the next candidate is
+ambiguous) and a 2 x 2 position covariance from the correlation surface's shape around the peak (its second moments
+above half height, scaled up as the peak gets weaker; floored at ``min_sigma_m``). The rejection rule: a result is
+``accepted`` when ``peak >= min_peak`` and ``ratio >= min_ratio``, or (reason "weak", sigmas inflated) when
+``peak >= weak_peak`` and ``ratio >= weak_ratio``; and only when the shift lies within ``max_shift_m``.
+
+Pixel conventions (the tile's, see :func:`peng_geo.synth.render.render_satellite`): pixel (col j, row i) of an N x N
+image at ``m`` metres per pixel shows x = cx + (j - (N - 1) / 2) m, y = cy - (i - (N - 1) / 2) m.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from peng_geo.errors import PengGeoError
+
+
+class RefineError(PengGeoError, ValueError):
+    """The refinement cannot run: a bad option, a city without what it needs, a corrupt cache file."""
+
+
+@dataclass(frozen=True)
+class SatelliteOptions:
+    """How a panorama is registered to its satellite tile (see the module docstring)."""
+
+    m_per_px: float = 0.2
+    min_radius_m: float = 2.0
+    max_radius_m: float = 20.0
+    yaw_range_deg: float = 8.0        # search stored yaw +- this (steps of 2 x yaw_step_deg, then yaw_step_deg
+    yaw_step_deg: float = 1.0         # around the best; a range of 0: no yaw search)
+    max_shift_m: float = 10.0
+    exclusion_m: float = 1.5
+    min_peak: float = 0.05
+    min_ratio: float = 1.4
+    weak_peak: float = 0.025          # peaks in [weak_peak, min_peak) with ratio >= weak_ratio are kept as "weak":
+    weak_ratio: float = 1.15          # their sigmas are inflated by 2 max(min_peak / peak, min_ratio / ratio)
+    min_sigma_m: float = 0.05
+    min_sigma_yaw_deg: float = 0.1
+    yaw_sigma_scale: float = 0.2      # peak-width sigma -> precision (calibrated on the tiny city, checked on demo)
+
+    def __post_init__(self) -> None:
+        checks = {"m_per_px": self.m_per_px > 0, "max_radius_m": self.max_radius_m > self.min_radius_m >= 0,
+                  "yaw_step_deg": self.yaw_step_deg > 0, "yaw_range_deg": self.yaw_range_deg >= 0,
+                  "max_shift_m": self.max_shift_m > 0, "exclusion_m": self.exclusion_m > 0,
+                  "min_ratio": self.min_ratio >= 1.0, "min_sigma_m": self.min_sigma_m > 0,
+                  "min_sigma_yaw_deg": self.min_sigma_yaw_deg > 0, "yaw_sigma_scale": self.yaw_sigma_scale > 0}
+        for name, ok in checks.items():
+            if not ok or not math.isfinite(float(getattr(self, name))):
+                raise RefineError(f"satellite option {name} = {getattr(self, name)!r} is out of range "
+                                  "(see SatelliteOptions' docstring)")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class RegistrationResult:
+    """Where the camera stands relative to the tile centre. ``offset_m`` (2,) x east, y north (metres);
+    ``cov_m2`` (2, 2); ``dyaw_deg`` the yaw correction (true - stored) and ``sigma_yaw_deg`` (NaN without a yaw
+    search); ``peak``, ``ratio`` the quality; ``accepted`` the rejection rule's verdict and ``reason`` why not."""
+
+    offset_m: np.ndarray
+    cov_m2: np.ndarray
+    dyaw_deg: float
+    sigma_yaw_deg: float
+    peak: float
+    ratio: float
+    accepted: bool
+    reason: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"offset_m": [float(v) for v in self.offset_m], "cov_m2": np.asarray(self.cov_m2).tolist(),
+                "dyaw_deg": float(self.dyaw_deg), "sigma_yaw_deg": float(self.sigma_yaw_deg),
+                "peak": float(self.peak), "ratio": float(self.ratio), "accepted": bool(self.accepted),
+                "reason": self.reason}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "RegistrationResult":
+        return cls(np.array(d["offset_m"], float), np.array(d["cov_m2"], float), float(d["dyaw_deg"]),
+                   float(d["sigma_yaw_deg"]), float(d["peak"]), float(d["ratio"]), bool(d["accepted"]),
+                   str(d["reason"]))
+
+
+def grid_offsets_m(size_px: int, m_per_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """East and north offsets (size, size) of every pixel centre of a north-up grid from its centre, metres."""
+    c = (size_px - 1) / 2.0
+    j, i = np.meshgrid(np.arange(size_px, dtype=float), np.arange(size_px, dtype=float))
+    return (j - c) * m_per_px, -(i - c) * m_per_px
+
+
+def ground_projection(pano_gray: np.ndarray, pano_yaw_deg: float, camera_height_m: float, size_px: int,
+                      m_per_px: float) -> np.ndarray:
+    """The panorama (H, W) float32, W == 2 H, projected onto the ground plane: a north-up (size, size) float32 image
+    centred on the camera, at ``m_per_px``; the panorama's centre column faces ``pano_yaw_deg``."""
+    h, w = pano_gray.shape[:2]
+    dx, dy = grid_offsets_m(size_px, m_per_px)
+    r = np.maximum(np.hypot(dx, dy), 1e-3)
+    bearing = np.degrees(np.arctan2(dx, dy))
+    elevation = -np.degrees(np.arctan2(camera_height_m, r))
+    rel = (bearing - pano_yaw_deg + 180.0) % 360.0 - 180.0
+    u = ((rel / 360.0 + 0.5) * w - 0.5).astype(np.float32)
+    v = ((90.0 - elevation) / 180.0 * h - 0.5).astype(np.float32)
+    return cv2.remap(pano_gray, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+
+
+def _gradient(img: np.ndarray) -> np.ndarray:
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
+    return np.hypot(gx, gy)
+
+
+def _windows(size_px: int, opts: SatelliteOptions) -> tuple[np.ndarray, np.ndarray]:
+    """The Hann window (size, size) and the ground annulus (size, size) with 1 m soft edges."""
+    hann = cv2.createHanningWindow((size_px, size_px), cv2.CV_32F)
+    dx, dy = grid_offsets_m(size_px, opts.m_per_px)
+    r = np.hypot(dx, dy)
+    annulus = np.clip(r - opts.min_radius_m, 0, 1) * np.clip(opts.max_radius_m - r, 0, 1)
+    return hann, (annulus * hann).astype(np.float32)
+
+
+def correlation_surface(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Phase correlation of two (N, N) images: a real (N, N) surface, fft-shifted so that zero shift is at
+    (N // 2, N // 2); a peak at (N // 2 + sy, N // 2 + sx) means ``b`` is ``a`` moved by (sx, sy) pixels."""
+    fa, fb = np.fft.fft2(a), np.fft.fft2(b)
+    cross = fb * np.conj(fa)
+    cross /= np.maximum(np.abs(cross), 1e-12)
+    return np.fft.fftshift(np.real(np.fft.ifft2(cross)))
+
+
+def _peak(surface: np.ndarray, max_shift_px: float, exclusion_px: float) -> tuple[np.ndarray, float, float, np.ndarray]:
+    """Sub-pixel peak (sx, sy) in pixels from zero shift, its height, the ratio to the best value outside the
+    exclusion disc, and the covariance (2, 2) of the peak's shape (pixels^2)."""
+    n = surface.shape[0]
+    c = n // 2
+    yy, xx = np.mgrid[0:n, 0:n]
+    d = np.hypot(xx - c, yy - c)
+    s = np.where(d <= max_shift_px, surface, -np.inf)
+    iy, ix = np.unravel_index(int(np.argmax(s)), s.shape)
+    height = float(surface[iy, ix])
+    far = np.hypot(xx - ix, yy - iy) > exclusion_px
+    second = float(np.max(np.where(far & (d <= max_shift_px + exclusion_px), surface, -np.inf)))
+    ratio = height / second if second > 0 else float("inf")
+    # Weighted centroid and second moments of the surface above half the peak within +- 10 pixels: a ridge (a
+    # tile whose only structure is lane lines along the road) gives a covariance long along the ridge.
+    y0, y1, x0, x1 = max(iy - 10, 0), min(iy + 11, n), max(ix - 10, 0), min(ix + 11, n)
+    patch = surface[y0:y1, x0:x1]
+    wgt = np.clip(patch - 0.5 * height, 0, None)
+    py, px = np.mgrid[y0:y1, x0:x1]
+    total = max(float(wgt.sum()), 1e-12)
+    mx, my = float((wgt * px).sum() / total), float((wgt * py).sum() / total)
+    cxx = float((wgt * (px - mx) ** 2).sum() / total)
+    cyy = float((wgt * (py - my) ** 2).sum() / total)
+    cxy = float((wgt * (px - mx) * (py - my)).sum() / total)
+    return np.array([mx - c, my - c]), height, ratio, np.array([[cxx, cxy], [cxy, cyy]])
+
+
+def register_to_tile(pano_rgb: np.ndarray, tile_rgb: np.ndarray, pano_yaw_deg: float, camera_height_m: float,
+                     opts: SatelliteOptions) -> RegistrationResult:
+    """Register one panorama (H, W, 3) uint8 to its satellite tile (N, N, 3) uint8 (see the module docstring)."""
+    if tile_rgb.ndim != 3 or tile_rgb.shape[0] != tile_rgb.shape[1]:
+        return _rejected(f"the satellite tile is not square ({tile_rgb.shape[1]}x{tile_rgb.shape[0]})")
+    n = tile_rgb.shape[0]
+    pano = cv2.cvtColor(pano_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    tile = cv2.cvtColor(tile_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    hann, annulus = _windows(n, opts)
+    tile_g = _gradient(tile) * hann
+    if float(tile_g.std()) < 1e-3:
+        return _rejected("the satellite tile is blank (no gradients)")
+    tile_g -= tile_g.mean()
+    search = _YawSearch(pano, tile_g, annulus, pano_yaw_deg, camera_height_m, opts)
+    k, yaws, heights = search.run()
+    shift_px, height, ratio, shape_cov = max(search.found.values(), key=lambda f: f[1])
+    dyaw, sigma_yaw = _yaw_peak(yaws, heights, k, opts)
+    # Shift (sx, sy) in pixels of the tile relative to the ground image: x east, y south.
+    offset = np.array([shift_px[0], -shift_px[1]]) * opts.m_per_px
+    strength = max(height / 0.1, 0.25)          # a peak of 0.1 counts as "typical"; weaker peaks are looser
+    cov = np.diag([1.0, -1.0]) @ shape_cov @ np.diag([1.0, -1.0]) * opts.m_per_px ** 2 / strength
+    cov = cov + np.eye(2) * opts.min_sigma_m ** 2
+    reason, weak = "", False
+    if height < opts.weak_peak:
+        reason = f"weak correlation peak {height:.3f} < {opts.weak_peak}"
+    elif ratio < opts.weak_ratio:
+        reason = f"ambiguous peak (ratio {ratio:.2f} to the next < {opts.weak_ratio})"
+    elif float(np.hypot(*offset)) > opts.max_shift_m - opts.m_per_px:
+        reason = f"peak at the edge of the {opts.max_shift_m} m search radius"
+    elif height < opts.min_peak or ratio < opts.min_ratio:
+        weak = True
+        factor = 2.0 * max(opts.min_peak / height, opts.min_ratio / ratio)
+        cov = cov * factor ** 2
+        sigma_yaw = float(sigma_yaw * factor)
+    return RegistrationResult(offset, cov, dyaw, sigma_yaw, height, ratio, not reason,
+                              reason or ("weak" if weak else ""))
+
+
+class _YawSearch:
+    """Coarse-to-fine search over yaw corrections: steps of ``2 * yaw_step_deg`` over the range, then a climb at
+    ``yaw_step_deg`` from the best until the middle of three samples is the highest; every evaluation is remembered (yaw -> peak tuple)."""
+
+    def __init__(self, pano: np.ndarray, tile_g: np.ndarray, annulus: np.ndarray, pano_yaw_deg: float,
+                 camera_height_m: float, opts: SatelliteOptions) -> None:
+        self.pano, self.tile_g, self.annulus = pano, tile_g, annulus
+        self.yaw0, self.height, self.opts = pano_yaw_deg, camera_height_m, opts
+        self.found: dict[float, tuple] = {}
+
+    def evaluate(self, dyaw: float) -> float:
+        dyaw = float(round(dyaw, 6))
+        if dyaw not in self.found:
+            o, n = self.opts, self.tile_g.shape[0]
+            ground = _gradient(ground_projection(self.pano, self.yaw0 + dyaw, self.height, n, o.m_per_px))
+            ground = ground * self.annulus
+            ground -= ground.mean()
+            self.found[dyaw] = _peak(correlation_surface(ground, self.tile_g), o.max_shift_m / o.m_per_px,
+                                     o.exclusion_m / o.m_per_px)
+        return self.found[dyaw][1]
+
+    def run(self) -> tuple[int, np.ndarray, np.ndarray]:
+        """(index of the best, the fine yaw samples around it (3,) or (1,), their peak heights)."""
+        o = self.opts
+        if o.yaw_range_deg <= 0:
+            self.evaluate(0.0)
+            return 0, np.zeros(1), np.array([self.found[0.0][1]])
+        k = int(math.floor(o.yaw_range_deg / (2 * o.yaw_step_deg) + 1e-9))
+        coarse = np.arange(-k, k + 1) * 2 * o.yaw_step_deg
+        best = float(coarse[int(np.argmax([self.evaluate(y) for y in coarse]))])
+        for _ in range(4):  # climb at the fine step until the middle sample is the highest
+            fine = np.array([best - o.yaw_step_deg, best, best + o.yaw_step_deg])
+            heights = np.array([self.evaluate(y) for y in fine])
+            top = int(np.argmax(heights))
+            if top == 1 or abs(fine[top]) > o.yaw_range_deg + 1e-9:
+                break
+            best = float(fine[top])
+        if int(np.argmax(heights)) != 1:        # no peak inside the range: the yaw is not measured
+            return 1, fine, np.full(3, heights.max())
+        return 1, fine, heights
+
+
+def _yaw_peak(yaws: np.ndarray, heights: np.ndarray, k: int, opts: SatelliteOptions) -> tuple[float, float]:
+    """Parabolic peak of the correlation height over the yaw samples, and a sigma from its curvature (degrees)."""
+    if len(yaws) < 3:
+        return 0.0, float("nan")
+    a, b, c = heights[k - 1], heights[k], heights[k + 1]
+    curv = a - 2 * b + c
+    if curv >= 0:
+        return float(yaws[k]), float(opts.yaw_range_deg)
+    delta = 0.5 * (a - c) / curv
+    # Curvature relative to the peak: the yaw change that lowers the peak by a quarter is one sigma.
+    rel = -curv / max(b, 1e-9) / opts.yaw_step_deg ** 2
+    sigma = opts.yaw_sigma_scale * math.sqrt(0.5 / rel) if rel > 0 else opts.yaw_range_deg
+    return float(yaws[k] + delta * opts.yaw_step_deg), float(max(sigma, opts.min_sigma_yaw_deg))
+
+
+def _rejected(reason: str) -> RegistrationResult:
+    return RegistrationResult(np.zeros(2), np.eye(2) * 1e6, 0.0, float("nan"), 0.0, 0.0, False, reason)

@@ -1,0 +1,167 @@
+"""Reference map refinement on the tiny synthetic city, against the manifest's exact truth (no mocks)."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from peng_geo.graph.io import load_graph
+from peng_geo.imagery import camera_rotation, load_image, save_image
+from peng_geo.refine import RefineError, RefineOptions, SatelliteOptions, node_errors, refine_city, register_to_tile
+from peng_geo.synth import load_synth_city
+from pipeline_fixtures import tiny_store  # noqa: F401  (pytest fixtures)
+from synth_fixtures import tiny_dir  # noqa: F401
+
+PRIOR_SIGMA_M = 1.5      # the realistic city's GNSS sigma, the adjustment's default prior
+
+
+@pytest.fixture(scope="module")
+def refined(tiny_store, tmp_path_factory):  # noqa: F811
+    city, store, _ = tiny_store
+    out = tmp_path_factory.mktemp("refined") / "tiny-refined"
+    report = refine_city(city, out, store_dir=store, workers=2, progress=False)
+    return city, store, out, report
+
+
+def test_refined_positions_and_yaws_beat_the_stored_metadata(refined):
+    city, _, out, _ = refined
+    before_m, before_deg = node_errors(city, load_synth_city(city).graph)
+    after_m, after_deg = node_errors(city, load_graph(out / "graph.json"))
+    assert np.median(before_m) > 1.0                       # the task is real: metre-level stored errors
+    assert np.median(after_m) <= 0.15 and np.percentile(after_m, 90) <= 0.5
+    assert np.median(after_deg) <= 0.3 < np.median(before_deg)
+
+
+def test_no_node_worse_than_its_prior_by_two_sigma_and_sigmas_cover_the_errors(refined):
+    city, _, out, report = refined
+    before_m, _ = node_errors(city, load_synth_city(city).graph)
+    after_m, _ = node_errors(city, load_graph(out / "graph.json"))
+    assert np.all(after_m <= before_m + 2 * PRIOR_SIGMA_M)
+    sigma = np.array([n["sigma_xy_m"] for n in report["nodes"]])
+    assert np.all(sigma > 0) and np.mean(after_m <= 3 * sigma) >= 0.8
+
+
+def test_refined_graph_keeps_the_schema_and_resolves_images(refined):
+    city, _, out, _ = refined
+    old, new = load_graph(city / "graph.json"), load_graph(out / "graph.json")
+    assert new.node_ids == old.node_ids and len(new.edges) == len(old.edges)
+    assert [(e.u, e.v, e.secondary) for e in new.edges] == [(e.u, e.v, e.secondary) for e in old.edges]
+    sig = new.metadata["refine"]["sigma_xy_m"]
+    assert len(sig) == new.num_nodes and all(s > 0 for s in sig)
+    for ref in new.street_images[:5] + new.satellite_images[:5]:
+        assert not Path(ref).is_absolute() and (out / ref).is_file()
+    # The refined folder is a synthetic city too: truth loads with the refined values as "stored".
+    truth = load_synth_city(out)
+    assert truth.nodes[0].stored_lat == pytest.approx(float(new.lat[0]))
+    assert load_image(truth.queries[0].image).shape[2] == 3
+
+
+def test_colmap_export_opens_matches_graph_and_reprojects(refined):
+    pycolmap = pytest.importorskip("pycolmap")
+    from peng_geo.references.store import ReferenceStore
+    city, store_dir, out, report = refined
+    rec = pycolmap.Reconstruction(str(out / "colmap"))
+    graph = load_graph(out / "graph.json")
+    store = ReferenceStore.open(city, store_dir)
+    assert rec.num_images() == len(store.all_views()) and rec.num_points3D() > 1000
+    xy = graph.xy
+    threshold = store.config.priors.triangulation_max_error_px
+    worst = 0.0
+    for image in rec.images.values():
+        view = store.view(Path(image.name).stem)
+        pose = image.cam_from_world()
+        R, t = pose.rotation.matrix(), pose.translation
+        centre = -R.T @ t
+        assert np.allclose(centre, [*xy[view.node], 2.5], atol=1e-3)
+        expected_yaw = view.heading_deg + (graph.yaw_deg[view.node] - store.graph.yaw_deg[view.node])
+        assert np.allclose(R, camera_rotation(expected_yaw), atol=1e-6)
+        cam = rec.cameras[image.camera_id]
+        for p2 in image.points2D:
+            if p2.has_point3D():
+                X = rec.points3D[p2.point3D_id].xyz
+                worst = max(worst, float(np.linalg.norm(cam.img_from_cam(R @ X + t) - p2.xy)))
+    assert worst <= threshold + 1e-6
+
+
+def test_rerun_resumes_from_the_cache(refined, tmp_path):
+    city, store, out, report = refined
+    again = refine_city(city, out, store_dir=store, workers=1, progress=False)
+    assert again["timings"]["satellite_s"] < 0.2 * report["timings"]["satellite_s"]
+    a, b = report["nodes"], again["nodes"]
+    assert [n["dx_m"] for n in a] == pytest.approx([n["dx_m"] for n in b], abs=1e-9)
+
+
+def _corrupt_copy(city: Path, folder: Path) -> tuple[Path, dict[str, str]]:
+    """A copy of ``city`` (same graph.json, so the store still fits) whose satellite folder has three bad tiles."""
+    folder.mkdir()
+    for name in ("graph.json", "manifest.json", "synth.json"):
+        shutil.copy(city / name, folder / name)
+    for sub in ("panoramas", "queries"):
+        (folder / sub).symlink_to((city / sub).resolve())
+    shutil.copytree(city / "satellite", folder / "satellite")
+    graph = load_graph(city / "graph.json")
+    sec = [int(i) for i in graph.secondary_indices()]
+    bad = {graph.node_ids[sec[3]]: "blank", graph.node_ids[sec[20]]: "noise", graph.node_ids[sec[35]]: "other"}
+    rng = np.random.default_rng(0)
+    for nid, how in bad.items():
+        path = folder / graph.satellite_images[graph.index_of(nid)]
+        tile = load_image(path)
+        if how == "blank":
+            tile = np.full_like(tile, 128)
+        elif how == "noise":
+            tile = rng.integers(0, 256, tile.shape, dtype=np.uint8)
+        else:   # a tile from the far side of the city
+            far = int(np.argmax(np.linalg.norm(graph.xy - graph.xy[graph.index_of(nid)], axis=1)))
+            tile = load_image(city / graph.satellite_images[far])
+        save_image(path, tile)
+    return folder, bad
+
+
+def test_corrupted_tiles_fall_back_to_priors_flagged(tiny_store, tmp_path):  # noqa: F811
+    city, store, _ = tiny_store
+    bad_city, bad = _corrupt_copy(city, tmp_path / "bad-city")
+    opts = RefineOptions(junctions=False, colmap=False)
+    report = refine_city(bad_city, tmp_path / "out", opts, store_dir=store, workers=2, progress=False)
+    by_id = {n["id"]: n for n in report["nodes"]}
+    before_m, _ = node_errors(city, load_synth_city(city).graph)
+    after_m, _ = node_errors(city, load_graph(tmp_path / "out" / "graph.json"))
+    graph = load_graph(city / "graph.json")
+    for nid in bad:
+        node = by_id[nid]
+        assert node["prior_fallback"] and node["satellite"]["status"] in ("rejected", "outlier"), node
+        i = graph.index_of(nid)
+        assert after_m[i] <= before_m[i] + 2 * PRIOR_SIGMA_M
+    assert by_id[[k for k, v in bad.items() if v == "blank"][0]]["satellite"]["reason"].startswith("the satellite "
+                                                                                                   "tile is blank")
+
+
+def test_registration_recovers_a_known_tile_shift(tiny_dir):  # noqa: F811
+    """Shift a tile by a known number of pixels: the registered offset moves by exactly that (truth by construction)."""
+    city = load_synth_city(tiny_dir)
+    n = city.nodes[5]
+    pano, tile = load_image(n.panorama), load_image(n.satellite)
+    opts = SatelliteOptions(yaw_range_deg=0)
+    base = register_to_tile(pano, tile, city.graph.yaw_deg[5], 2.5, opts)
+    shifted = register_to_tile(pano, np.roll(tile, (10, -15), axis=(0, 1)), city.graph.yaw_deg[5], 2.5, opts)
+    # Content moved 15 px west and 10 px south: the camera appears 3 m further west and 2 m further south.
+    assert base.accepted and shifted.accepted
+    assert np.allclose(shifted.offset_m - base.offset_m, [-3.0, -2.0], atol=0.1)
+    truth = n.pose.center[:2] - n.satellite_centre_xy
+    assert np.linalg.norm(base.offset_m - truth) < 0.3
+
+
+def test_bad_options_and_folders_are_refused(tiny_store, tmp_path):  # noqa: F811
+    city, store, _ = tiny_store
+    with pytest.raises(RefineError, match="yaw_step_deg"):
+        SatelliteOptions(yaw_step_deg=0)
+    with pytest.raises(RefineError, match="city folder itself"):
+        refine_city(city, city, store_dir=store, progress=False)
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "x.txt").write_text("x")
+    with pytest.raises(RefineError, match="not empty"):
+        refine_city(city, tmp_path / "busy", store_dir=store, progress=False)
+    with pytest.raises(RefineError, match="workers"):
+        refine_city(city, tmp_path / "o", workers=0)
