@@ -22,6 +22,7 @@ import numpy as np
 from peng_geo.evaluate import (RUN_COLUMNS, evaluate_runs, markdown_table, plot_cdf, reference_position_errors,
                                synth_queries)
 from peng_geo.fileio import atomic_write_json
+from peng_geo.references.store import PriorOptions, StoreConfig
 
 #: (run name, back end label, pipeline settings) of the demo, in table order.
 DEMO_RUNS: tuple[tuple[str, str, dict[str, Any]], ...] = (
@@ -30,6 +31,15 @@ DEMO_RUNS: tuple[tuple[str, str, dict[str, Any]], ...] = (
     ("gnss", "gnss", {"retrieval": "gnss"}),
     ("hloc", "hloc", {"mode": "hloc"}),
 )
+
+
+def demo_store_config(difficulty: str) -> StoreConfig:
+    """The store configuration of the demo: defaults, with the metadata accuracy the difficulty declares (a user
+    states their GNSS and compass accuracy the same way: ``peng-geo precompute --gnss-sigma --yaw-sigma``)."""
+    from peng_geo.synth.queries import difficulty as spec_of
+
+    spec = spec_of(difficulty)
+    return StoreConfig(priors=PriorOptions(gnss_sigma_m=spec.gnss_sigma_m, yaw_sigma_deg=spec.yaw_sigma_deg))
 
 
 def run_demo(out: str | Path, difficulty: str = "realistic", n_queries: int | None = None, seed: int = 0,
@@ -47,7 +57,7 @@ def run_demo(out: str | Path, difficulty: str = "realistic", n_queries: int | No
     timings["synth_s"] = time.perf_counter() - t
     log(f"city: {city_dir} ({timings['synth_s']:.0f} s)")
     t = time.perf_counter()
-    report = precompute(city_dir, workers=workers, progress=progress)
+    report = precompute(city_dir, config=demo_store_config(difficulty), workers=workers, progress=progress)
     timings["precompute_s"] = time.perf_counter() - t
     log(f"reference store: {report['views']} views of {report['nodes']} nodes, {report['edges']} edges "
         f"({timings['precompute_s']:.0f} s)")

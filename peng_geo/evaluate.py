@@ -101,7 +101,7 @@ def evaluate_queries(pipeline: Any, queries: list[Query], results_file: Path, pr
     todo = [q for q in queries if q.id not in done]
     with open(results_file, "a", encoding="utf-8") as fh:
         for q in tqdm(todo, desc=desc, disable=not progress, unit="query", leave=False):
-            rec = record(pipeline.localise_query(q), q)
+            rec = record(pipeline.localise_query_safely(q), q)
             fh.write(json.dumps(rec) + "\n")
             fh.flush()
             os.fsync(fh.fileno())
@@ -237,3 +237,34 @@ def stage1_recall(pipeline: Any, queries: list[Query], ks: tuple[int, ...] = (1,
 def _file_name(name: str) -> str:
     import re
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-").lower()
+
+
+def exact_metadata_city(city_dir: str | Path, out_dir: str | Path | None = None) -> Path:
+    """A copy of a synthetic city whose graph.json holds the exact node positions and yaws (from its manifest)
+    instead of the noisy stored ones -- the "exact metadata" condition -- with every image referenced in place
+    (relative paths into the original folder, nothing copied). Default ``out_dir``: ``<city>-exact`` beside it."""
+    import os
+
+    from peng_geo.fileio import atomic_write_json
+    from peng_geo.graph.io import save_graph
+    from peng_geo.synth import load_synth_city
+
+    src = Path(city_dir)
+    out = Path(out_dir) if out_dir is not None else src.with_name(src.name + "-exact")
+    city = load_synth_city(src)
+    rel = Path(os.path.relpath(src.resolve(), out.resolve()))
+    graph = city.true_graph()
+    graph = graph.replace_nodes(street_images=[None if p is None else str(rel / p) for p in graph.street_images],
+                                satellite_images=[None if p is None else str(rel / p) for p in graph.satellite_images])
+    graph.metadata["exact_metadata_of"] = str(src)
+    graph.metadata["gnss_sigma_m"] = graph.metadata["yaw_sigma_deg"] = 0.0    # declared exact: no adjustment
+    out.mkdir(parents=True, exist_ok=True)
+    man = json.loads((src / "manifest.json").read_text(encoding="utf-8"))
+    for n in man["nodes"]:
+        n["panorama"], n["satellite"] = str(rel / n["panorama"]), str(rel / n["satellite"])
+        n["stored"] = {"lat": n["lat"], "lon": n["lon"], "yaw_deg": n["yaw_deg"]}
+    for q in man["queries"]:
+        q["image"] = str(rel / q["image"])
+    save_graph(graph, out / "graph.json")
+    atomic_write_json(out / "manifest.json", man)
+    return out

@@ -24,9 +24,9 @@ from typing import Any, Iterable, Iterator
 
 import numpy as np
 
-from peng_geo.errors import PengGeoError
+import matchers
+from peng_geo.errors import ImageError, PengGeoError
 from peng_geo.geo import angle_diff_deg
-from peng_geo.imagery import load_image
 from peng_geo.localisation import (Candidate, EdgeEstimate, GnssFix, Localisation, Query, Truth, failed)
 from peng_geo.localise.compass import CandidateEdge, candidate_edges
 from peng_geo.localise.config import PipelineConfig
@@ -60,6 +60,7 @@ class PEnG:
         self.store = city if isinstance(city, ReferenceStore) else ReferenceStore.open(city, store_dir)
         self.config = config or PipelineConfig()
         self.matcher = self.store.config.make_matcher()
+        self.subset_matcher = _brute_force_variant(self.matcher)
         self.cache = cache
         self.backend = None
         if self.config.mode == "graph":
@@ -86,7 +87,15 @@ class PEnG:
         from tqdm import tqdm
         items = list(queries) if progress else queries
         for q in tqdm(items, desc="localise", disable=not progress, unit="query"):
-            yield self.localise_query(q)
+            yield self.localise_query_safely(q)
+
+    def localise_query_safely(self, query: Query) -> Localisation:
+        """:meth:`localise_query`, with even an unexpected exception (a bug) turned into a failed result naming it,
+        so that a batch never loses its other queries."""
+        try:
+            return self.localise_query(query)
+        except Exception as exc:  # noqa: BLE001 -- reported in the result, never swallowed silently
+            return failed(getattr(query, "id", "query"), f"internal error: {type(exc).__name__}: {exc}")
 
     def stage1(self, query: Query) -> tuple[Any, list[Candidate]]:
         """Stage 1 alone: the back end's NodeScores and the selected candidates (for recall@k evaluations)."""
@@ -119,7 +128,10 @@ class PEnG:
         cached = self.cache.features.get(key) if self.cache is not None else None
         if cached is None:
             t = time.perf_counter()
-            rgb = load_image(query.image)
+            try:
+                rgb = matchers.load_image(query.image)        # an array or a path: validated either way
+            except matchers.MatcherError as exc:
+                raise ImageError(str(exc)) from None
             feats = self.matcher.extract(rgb)
             qf = QueryFeatures(feats, self.store.index.encode(feats.descriptors.astype(np.float32)))
             cached = (qf, time.perf_counter() - t, rgb.shape[1], rgb.shape[0])
@@ -130,7 +142,7 @@ class PEnG:
         if camera.size != (w, h):
             raise PengGeoError(f"query {query.id}: camera is {camera.size[0]}x{camera.size[1]} but the image is "
                                f"{w}x{h}")
-        ctx = QueryContext(query, camera, qf, self.store, self.matcher, self.config)
+        ctx = QueryContext(query, camera, qf, self.store, self.matcher, self.config, self.subset_matcher)
         if self.cache is not None:   # query-to-view matches are the same for every pipeline with these settings
             verify = (self.config.verify_max_error_px, self.config.verify_iterations, self.config.min_verified_inliers)
             ctx._matches = self.cache.contexts.setdefault((key, str(self.store.root), verify), {})
@@ -281,6 +293,15 @@ class PEnG:
                 if float(angle_diff_deg(v.heading_deg, best.heading_deg)) <= 30.0:
                     return v
         return None
+
+
+def _brute_force_variant(matcher: Any) -> Any:
+    """The same matcher with brute-force search, for matching against a few hundred descriptors (a FLANN index costs
+    more to build than such a search); the matcher itself where it has no such option."""
+    import matchers
+    if matcher.config.get("matcher") == "flann":
+        return matchers.get_matcher(matcher.name, **{**matcher.config, "matcher": "bf"})
+    return matcher
 
 
 def _accepted(est: EdgeEstimate, cfg: PipelineConfig, query: Query) -> bool:

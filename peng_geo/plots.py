@@ -99,7 +99,8 @@ def plot_fix(graph: CityGraph, fix, out: str | Path, *, truth_xy: np.ndarray | N
         else ""
     ax.set_title(title or (f"{fix.query_id}: " + ("fix" + err if fix.success else f"failed: {fix.reason[:60]}")),
                  fontsize=9)
-    ax.legend(loc="upper right", fontsize=7)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper right", fontsize=7)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")

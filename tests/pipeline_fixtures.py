@@ -18,9 +18,11 @@ def tiny_store(tiny_dir, tmp_path_factory):
 def easy_store(tmp_path_factory):
     """(city folder, store folder) of a tiny city with exact reference metadata (difficulty easy)."""
     from peng_geo.references.precompute import precompute
+    from peng_geo.references.store import PriorOptions, StoreConfig
     from peng_geo.synth import generate_city
     city = tmp_path_factory.mktemp("synth-easy") / "tiny-easy"
     generate_city(city, preset="tiny", seed=0, difficulty_name="easy", workers=2, progress=False)
     store = city.parent / "refstore"
-    precompute(city, store, workers=2, progress=False)
+    exact = StoreConfig(priors=PriorOptions(gnss_sigma_m=0.0, yaw_sigma_deg=0.0))   # the metadata is exact
+    precompute(city, store, exact, workers=2, progress=False)
     return city, store

@@ -136,3 +136,26 @@ def test_evaluation_resumes_after_a_kill(tiny_store, tmp_path):
     assert again[:2] == first
     s = summarise(again)
     assert s["n_queries"] == 3 and s["failures"] == 0
+
+
+def test_localise_command_writes_geojson_and_maps(tiny_store, tmp_path, capsys):
+    """Two images, one corrupt: exit 0, one fix near the truth, one failed feature with its reason, one PNG each."""
+    from peng_geo.cli import main
+    city_dir, store, _ = tiny_store
+    city = load_synth_city(city_dir)
+    q = synth_queries(city, limit=1)[0]
+    corrupt = tmp_path / "broken.jpg"
+    corrupt.write_bytes(b"\xff\xd8\xff\xe0 not a jpeg" * 10)
+    out = tmp_path / "fixes.geojson"
+    code = main(["localise", str(city_dir), str(q.image), str(corrupt), "--store", str(store), "--heading",
+                 f"{q.heading_deg:.2f}", "--out", str(out), "--plots", str(tmp_path / "maps")])
+    assert code == 0
+    doc = json.loads(out.read_text())
+    assert doc["type"] == "FeatureCollection" and len(doc["features"]) == 2
+    ok, bad = doc["features"]
+    assert ok["properties"]["success"] and ok["properties"]["error_m"] < 5.0
+    lon, lat = ok["geometry"]["coordinates"]
+    assert np.linalg.norm(city.graph.frame.to_xy(lat, lon) - q.truth.position[:2]) < 5.0
+    assert not bad["properties"]["success"] and bad["geometry"] is None and "broken.jpg" in bad["properties"]["reason"]
+    assert sorted(p.name for p in (tmp_path / "maps").iterdir()) == ["broken.png", f"{q.image.stem}.png"]
+    assert "1 fixes, 1 failed" in capsys.readouterr().out

@@ -24,6 +24,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--ablation", action="store_true",
                    help="also the paper's ablation: CVGL only / 1 Pose / 2 Pose / Pose Priors (sameview stage 1)")
     p.add_argument("--stage1", action="store_true", help="also recall@1/5/10 of stage 1 alone per back end")
+    p.add_argument("--exact-metadata", action="store_true",
+                   help="evaluate on a copy of each city whose graph.json holds the exact reference poses "
+                        "(CITY-exact beside it, precomputed if needed): the geometry alone, without metadata error")
+    p.add_argument("--workers", type=int_type(minimum=1), default=2, help="processes for a needed precompute")
     p.add_argument("--queries", type=int_type(minimum=1), default=None, help="first N queries of each city")
     p.add_argument("--gnss-sigma", type=float_type(0.0, exclusive=True), default=30.0, help="GNSS sigma (m)")
     p.add_argument("--heading-sigma", type=float_type(0.0), default=5.0, help="compass sigma (deg)")
@@ -46,6 +50,9 @@ def _run(args: argparse.Namespace) -> int:
     metrics: dict = {"cities": [], "runs": [], "stage1": []}
     curves_all = {}
     for city_dir in args.cities:
+        metadata = "stored"
+        if args.exact_metadata:
+            city_dir, metadata = _exact_copy(city_dir, args.store, args.workers, not args.quiet), "exact"
         city = load_synth_city(city_dir)
         fov = float(city.config.get("fov_deg", 90.0))
         tag = f"{city_dir.name} ({fov:g} deg, {city.config.get('difficulty')})"
@@ -58,7 +65,7 @@ def _run(args: argparse.Namespace) -> int:
                                      progress=not args.quiet)
         ref_err = float(__import__("numpy").median(reference_position_errors(city)))
         for r in rows:
-            r.update(city=str(city_dir), fov_deg=fov, metadata="stored")
+            r.update(city=str(city_dir), fov_deg=fov, metadata=metadata)
         metrics["cities"].append({"city": str(city_dir), "fov_deg": fov, "difficulty": city.config.get("difficulty"),
                                   "reference_position_error_median_m": ref_err, "n_queries": len(queries)})
         metrics["runs"] += rows
@@ -79,6 +86,20 @@ def _run(args: argparse.Namespace) -> int:
     plot_cdf(curves_all, args.out / "cdf.png", title="position error")
     print(f"\nwrote {args.out / 'metrics.json'} and {args.out / 'cdf.png'}")
     return 0
+
+
+def _exact_copy(city_dir: Path, store: Path | None, workers: int, progress: bool) -> Path:
+    from peng_geo.errors import UsageError
+    from peng_geo.evaluate import exact_metadata_city
+    from peng_geo.references.precompute import precompute
+
+    if store is not None:
+        raise UsageError("{name} cannot be combined with --exact-metadata (the exact copy has its own store)",
+                         flag="--store", argument="store_dir")
+    exact = exact_metadata_city(city_dir)
+    if not (exact / "refstore" / "report.json").is_file():
+        precompute(exact, workers=workers, progress=progress)
+    return exact
 
 
 def _stage1_table(rows: list[dict]) -> str:

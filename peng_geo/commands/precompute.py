@@ -27,20 +27,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--fov", type=float_type(10.0), default=90.0, help="horizontal FOV of the crops, degrees")
     p.add_argument("--size", type=int_type(minimum=32), nargs=2, default=[640, 480], metavar=("W", "H"),
                    help="crop size in pixels")
+    p.add_argument("--gnss-sigma", type=float_type(0.0), default=None,
+                   help="accuracy (1 sigma, m) of the graph's positions for the pose-prior adjustment (default: the "
+                        "graph metadata's gnss_sigma_m, else 1.5); 0 means exact: no adjustment")
+    p.add_argument("--yaw-sigma", type=float_type(0.0), default=None,
+                   help="accuracy (1 sigma, deg) of the graph's yaws (default: metadata yaw_sigma_deg, else 2)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     from peng_geo.references.precompute import precompute
-    from peng_geo.references.store import StoreConfig
+    from peng_geo.references.store import PriorOptions, StoreConfig
     from peng_geo.references.views import ViewOptions
 
     input_folder(args.city, "CITY", "city folder")
     if args.store is not None:
         output_folder(args.store, "--store")
+    priors = {k: v for k, v in (("gnss_sigma_m", args.gnss_sigma), ("yaw_sigma_deg", args.yaw_sigma)) if v is not None}
     config = StoreConfig(views=ViewOptions(fov_deg=args.fov, size=tuple(args.size)), matcher=args.matcher,
-                         matcher_config={"max_keypoints": args.max_keypoints})
+                         matcher_config={"max_keypoints": args.max_keypoints}, priors=PriorOptions(**priors))
     report = precompute(args.city, args.store, config, workers=args.workers, scheduler=args.scheduler,
                         progress=not args.quiet)
     t = report["timings"]

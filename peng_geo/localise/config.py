@@ -49,6 +49,7 @@ class PipelineConfig:
     absolute_method: str = "pycolmap"
     relative_method: str = "opencv-magsac"
     pnp_max_error_px: float = 4.0
+    pnp_pairs: int = 2
     min_inliers: int = 12
     max_rotation_error_deg: float = 3.0
     no_compass_yaw_allowance_deg: float = 20.0
@@ -65,7 +66,7 @@ class PipelineConfig:
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         for name in ("top_k", "max_edges", "coarse_verify", "verify_iterations", "min_verified_inliers",
-                     "min_inliers", "accept_inliers", "hloc_top_k"):
+                     "min_inliers", "accept_inliers", "hloc_top_k", "pnp_pairs"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {value!r}")

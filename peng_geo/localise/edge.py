@@ -46,7 +46,9 @@ class QueryContext:
     store: ReferenceStore
     matcher: Any
     config: PipelineConfig
+    subset_matcher: Any = None
     _matches: dict[str, tuple[Any, int]] = field(default_factory=dict)
+    _subset_matches: dict[tuple, Any] = field(default_factory=dict)
 
     def match(self, view: View) -> tuple[Any, int]:
         """(matches query -> view, verified inlier count) -- cached."""
@@ -55,6 +57,23 @@ class QueryContext:
             m = self.matcher.match_features(self.features.features, self.store.features(view))
             hit = (m, verified_inliers(m, self.camera, view.camera, self.config))
             self._matches[view.name] = hit
+        return hit
+
+
+    def match_subset(self, view: View, keypoints: np.ndarray) -> np.ndarray:
+        """Matches (M, 2) = (query keypoint, view keypoint) between the query and only ``keypoints`` (indices) of the
+        view -- those with a metric 3D point -- cached."""
+        key = (view.name, keypoints.tobytes())
+        hit = self._subset_matches.get(key)
+        if hit is None:
+            from matchers import Features
+            f = self.store.features(view)
+            sub = Features(f.keypoints[keypoints], f.descriptors[keypoints], f.scores[keypoints], f.image_size)
+            # From the view's few hundred descriptors to the query's thousands: the ratio test then compares each
+            # against every query feature (as discriminative as full matching), at a fraction of the cost.
+            m = (self.subset_matcher or self.matcher).match_features(sub, self.features.features)
+            hit = np.column_stack([m.indices[:, 1], keypoints[m.indices[:, 0]]]) if len(m) else np.zeros((0, 2), int)
+            self._subset_matches[key] = hit
         return hit
 
 
@@ -94,6 +113,8 @@ def localise_on_edge(ctx: QueryContext, edge: int, direction: str) -> EdgeEstima
     views = [store.view(n) for n in names]
     sims = store.index.similarity(ctx.features.vlad, names)
     sims = np.nan_to_num(sims, nan=-1.0)
+    if cfg.stage2 == "refine" and cfg.refine == "pnp" and cfg.use_priors:
+        return _pnp_search(ctx, edge, direction, prior, views, sims, t0)
     ranked = list(np.argsort(-sims, kind="stable")[:cfg.coarse_verify])
     inliers = {int(k): ctx.match(views[k])[1] for k in ranked}
     best = max(ranked, key=lambda k: (inliers[int(k)], sims[k]))
@@ -126,6 +147,76 @@ def localise_on_edge(ctx: QueryContext, edge: int, direction: str) -> EdgeEstima
     if gate:
         return EdgeEstimate(edge, False, reason=gate, num_inliers=n_in, references=(names[a], names[b]), **base)
     return _scored(ctx, edge, direction, prior, pose, n_in, (names[a], names[b]), base, t0)
+
+
+def _pnp_search(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, views: list[View], sims: np.ndarray,
+                t0: float) -> EdgeEstimate:
+    """Coarse and refined at once, on the precomputed points: the pairs of consecutive references touching the
+    ``coarse_verify`` views most similar to the query are each tried by PnP (query matched against the keypoints that
+    have a 3D point only); the pair with the most inliers wins, and with ``pnp_pairs`` 2 the pose is solved again
+    with its better neighbouring pair's points added (measured on the tiny easy city: median 3.8 -> 3.1 cm)."""
+    cfg = ctx.config
+    ranked = [int(k) for k in np.argsort(-sims, kind="stable")[:cfg.coarse_verify]]
+    pair_ids = sorted({i for k in ranked for i in (k - 1, k) if 0 <= i < len(views) - 1})
+    pairs = prior.pairs[direction]
+    base = dict(coarse_node=views[ranked[0]].node, coarse_position=prior.poses[views[ranked[0]].name].center,
+                timings={})
+    tried = [_pnp(ctx, *_pair_correspondences(ctx, pairs, views, [i]), i) for i in pair_ids]
+    n_in, i, pose, reason = max(tried, key=lambda t: (t[0], -abs(t[1] - ranked[0])))
+    used = [i]
+    if cfg.pnp_pairs > 1 and pose is not None:
+        # PnP again with the better neighbouring pair added: more points, from the views around the best pair
+        nbrs = [j for j in (i - 1, i + 1) if 0 <= j < len(pairs)]
+        if nbrs:
+            j = max(nbrs, key=lambda j: sims[j] + sims[j + 1])
+            union = _pnp(ctx, *_pair_correspondences(ctx, pairs, views, sorted({i, j})), i)
+            if union[2] is not None:
+                n_in, _, pose, reason = union
+                used = sorted({i, j})
+    refs = tuple(dict.fromkeys(views[k].name for p in used for k in (p, p + 1)))
+    base["timings"]["refine_s"] = time.perf_counter() - t0
+    if pose is None:
+        return EdgeEstimate(edge, False, reason=f"no reference pair of edge {edge} gives a pose (best: {reason})",
+                            num_inliers=n_in, references=refs, **base)
+    gate = _gate(ctx.store, edge, pose, prior.poses[views[i].name].center[2], cfg)
+    if gate:
+        return EdgeEstimate(edge, False, reason=gate, num_inliers=n_in, references=refs, **base)
+    return _scored(ctx, edge, direction, prior, pose, n_in, refs, base, t0)
+
+
+def _pair_correspondences(ctx: QueryContext, pairs: list, views: list[View], pair_ids: list[int]) -> \
+        tuple[list, list]:
+    """Query keypoints (2D) and the metric points (3D) they see, through the views of the given pairs."""
+    p2d, p3d = [], []
+    seen: set[int] = set()
+    for i in pair_ids:
+        for k, idx in ((i, pairs[i].index_a), (i + 1, pairs[i].index_b)):
+            row = {int(v): r for r, v in enumerate(idx)}
+            for iq, iv in ctx.match_subset(views[k], _point_keypoints(pairs, k)):
+                r = row.get(int(iv))
+                if r is not None and int(iq) not in seen:
+                    seen.add(int(iq))
+                    p2d.append(ctx.features.features.keypoints[iq])
+                    p3d.append(pairs[i].points3D[r])
+    return p2d, p3d
+
+
+def _pnp(ctx: QueryContext, p2d: list, p3d: list, pair: int) -> tuple[int, int, Pose | None, str]:
+    """(inliers, pair, pose or None, reason) of PnP on the correspondences."""
+    cfg = ctx.config
+    if len(p2d) < cfg.min_inliers:
+        return 0, pair, None, f"{len(p2d)} 2D-3D correspondences ({cfg.min_inliers} needed)"
+    res = estimate_absolute_pose(np.array(p2d), np.array(p3d), ctx.camera, method=cfg.absolute_method,
+                                 max_error_px=cfg.pnp_max_error_px, min_inliers=cfg.min_inliers, seed=0)
+    return (res.num_inliers, pair, res.pose, "") if res.success else (0, pair, None, res.reason)
+
+
+def _point_keypoints(pairs: list, k: int) -> np.ndarray:
+    """Keypoint indices of view ``k`` of the chain that carry a 3D point of either pair it belongs to."""
+    parts = [pairs[k - 1].index_b] if k >= 1 else []
+    if k < len(pairs):
+        parts.append(pairs[k].index_a)
+    return np.unique(np.concatenate(parts)).astype(np.int64) if parts else np.zeros(0, np.int64)
 
 
 def _scored(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, pose: Pose, n_inliers: int,

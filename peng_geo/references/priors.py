@@ -3,8 +3,9 @@
 For each direction along an edge (facing u -> v, and v -> u) the views of consecutive chain nodes are matched and
 their relative pose estimated. The metadata poses of the edge's nodes are then adjusted, all at once, to agree with
 those relative poses (rotation and translation direction) and with their own metadata (GNSS position and compass yaw
-priors), by robust least squares (``scipy.optimize.least_squares``, soft-L1 loss on residuals in units of their sigma,
-so an outlying relative pose costs linearly, not quadratically). Relative geometry cannot remove the offset a drive's
+priors), by robust least squares (``scipy.optimize.least_squares`` on residuals in units of their sigma, with the
+Cauchy loss by default, whose pull vanishes for a gross outlier such as a relative pose locked onto a repeated
+facade; relative poses with fewer than ``adjust_min_inliers`` inliers are left out). Relative geometry cannot remove the offset a drive's
 positions share (GNSS errors are correlated along it); it removes the scatter between neighbours, the yaw jitter, and
 junction nodes disagreeing with the drive. Metric 3D points are then triangulated between consecutive views with the
 adjusted poses; the edge's median rotation per direction is the rotation of the median adjusted heading (all views
@@ -37,7 +38,7 @@ class _Measured:
     inliers: int
     kpts_a: np.ndarray
     kpts_b: np.ndarray
-    index: np.ndarray       # (M, 2) keypoint indices of the inlier matches
+    index: np.ndarray       # (M, 2) keypoint indices of the matches
 
 
 def chain_headings(store: ReferenceStore, edge: int) -> list[tuple[int, float]]:
@@ -76,9 +77,10 @@ def _measure(store: ReferenceStore, matcher: Any, edge: int) -> tuple[dict[str, 
             rel = estimate_relative_pose(m.keypoints0, m.keypoints1, va.camera, vb.camera, method=opts.relative_method,
                                          max_error_px=opts.max_error_px, max_iterations=opts.max_iterations,
                                          min_inliers=opts.min_inliers, seed=0)
-            keep = rel.inliers if rel.success else np.zeros(len(m), bool)
-            measured.append(_Measured(direction, va, vb, rel.pose if rel.success else None, int(keep.sum()),
-                                      m.keypoints0[keep], m.keypoints1[keep], m.indices[keep]))
+            # Every match is kept for triangulation: its reprojection error under the (adjusted) known poses is
+            # the check, and it keeps points that the 1-pixel epipolar RANSAC threshold would drop.
+            measured.append(_Measured(direction, va, vb, rel.pose if rel.success else None,
+                                      rel.num_inliers if rel.success else 0, m.keypoints0, m.keypoints1, m.indices))
     return views_by_dir, measured
 
 
@@ -88,68 +90,65 @@ def _adjusted_pose(view: View, correction: np.ndarray) -> Pose:
     return Pose.from_center(camera_rotation(view.heading_deg + correction[2]), C)
 
 
+def relative_yaw_deg(R: np.ndarray) -> float:
+    """The yaw of a level camera b relative to a level camera a (degrees, clockwise) from R = cam_b-from-cam_a."""
+    return math.degrees(math.atan2(-R[0, 2], R[2, 2]))
+
+
 def adjust_edge(store: ReferenceStore, views: list[View], measured: list[_Measured]) -> tuple[dict[int, np.ndarray],
                                                                                              dict[str, Any]]:
-    """Per node of the edge, the correction (dx, dy, dyaw) that best explains the relative poses and the priors."""
+    """Per node of the edge, the correction (dx, dy metres, dyaw degrees) that best explains the relative poses and
+    the priors. Every view is a level crop, so a relative pose gives two numbers: the relative yaw of the two views,
+    and the bearing from a to b (seen from a, turned by a's yaw); their residuals and the priors' are in sigmas."""
     from scipy.optimize import least_squares
 
     opts = store.config.priors
     meta = store.graph.metadata
-    sigma_xy = float(meta.get("gnss_sigma_m", opts.gnss_sigma_m))
-    sigma_yaw = float(meta.get("yaw_sigma_deg", opts.yaw_sigma_deg))
+    # The metadata's accuracy: as configured, else as the graph declares it, else typical GNSS / compass figures.
+    # Zero means exact metadata: nothing to adjust.
+    sigma_xy = float(opts.gnss_sigma_m if opts.gnss_sigma_m is not None else meta.get("gnss_sigma_m", 1.5))
+    sigma_yaw = float(opts.yaw_sigma_deg if opts.yaw_sigma_deg is not None else meta.get("yaw_sigma_deg", 2.0))
     nodes = sorted({v.node for v in views})
     col = {n: k for k, n in enumerate(nodes)}
-    usable = [m for m in measured if m.relative is not None]
+    usable = [m for m in measured if m.relative is not None and m.inliers >= opts.adjust_min_inliers]
     info: dict[str, Any] = {"nodes": len(nodes), "relative_poses": len(usable), "adjusted": False}
     zero = {n: np.zeros(3) for n in nodes}
     if not opts.adjust or not usable or sigma_xy <= 0 or sigma_yaw <= 0:
         return zero, info
-    s_rot, s_dir = opts.relative_rotation_sigma_deg, math.radians(opts.relative_direction_sigma_deg)
-    meas_dir = [-(m.relative.R.T @ m.relative.t) for m in usable]      # centre of b seen from a, unit
+    a = np.array([col[m.view_a.node] for m in usable])
+    b = np.array([col[m.view_b.node] for m in usable])
+    h_a = np.array([m.view_a.heading_deg for m in usable])
+    h_b = np.array([m.view_b.heading_deg for m in usable])
+    C_a = np.array([m.view_a.pose.center[:2] for m in usable])
+    C_b = np.array([m.view_b.pose.center[:2] for m in usable])
+    yaw_meas = np.array([relative_yaw_deg(m.relative.R) for m in usable])
+    c = np.array([-(m.relative.R.T @ m.relative.t) for m in usable])       # centre of b in a's camera frame
+    alpha_meas = np.degrees(np.arctan2(c[:, 0], c[:, 2]))                   # its bearing relative to a's axis
+    s_rot, s_dir = opts.relative_rotation_sigma_deg, opts.relative_direction_sigma_deg
 
     def residuals(x: np.ndarray) -> np.ndarray:
-        c = x.reshape(-1, 3)
-        out = [c[:, 0] / sigma_xy, c[:, 1] / sigma_xy, c[:, 2] / sigma_yaw]
-        for m, d_meas in zip(usable, meas_dir):
-            pa = _adjusted_pose(m.view_a, c[col[m.view_a.node]])
-            pb = _adjusted_pose(m.view_b, c[col[m.view_b.node]])
-            out.append(_small_rotation_deg(m.relative.R @ (pb.R @ pa.R.T).T) / s_rot)
-            d = pa.R @ (pb.center - pa.center)
-            n = np.linalg.norm(d)
-            out.append((d / n - d_meas) / s_dir if n > 1e-6 else np.zeros(3))
-        return np.concatenate(out)
+        d = x.reshape(-1, 3)
+        r_rot = _wrap((h_b + d[b, 2]) - (h_a + d[a, 2]) - yaw_meas) / s_rot
+        delta = (C_b + d[b, :2]) - (C_a + d[a, :2])
+        bearing = np.degrees(np.arctan2(delta[:, 0], delta[:, 1]))
+        r_dir = _wrap(bearing - (h_a + d[a, 2] + alpha_meas)) / s_dir
+        return np.concatenate([d[:, 0] / sigma_xy, d[:, 1] / sigma_xy, d[:, 2] / sigma_yaw, r_rot, r_dir])
 
     x0 = np.zeros(3 * len(nodes))
-    sol = least_squares(residuals, x0, loss="soft_l1", f_scale=1.0, jac_sparsity=_sparsity(usable, col),
-                        x_scale=np.tile([sigma_xy, sigma_xy, sigma_yaw], len(nodes)))
-    c = sol.x.reshape(-1, 3)
-    info.update(adjusted=bool(sol.success), cost_before=float(0.5 * np.sum(residuals(x0) ** 2)),
+    sol = least_squares(residuals, x0, loss=opts.adjust_loss, f_scale=1.0, 
+                        x_scale=np.tile([sigma_xy, sigma_xy, sigma_yaw], len(nodes)), max_nfev=200)
+    d = sol.x.reshape(-1, 3)
+    info.update(adjusted=bool(sol.status > 0), evaluations=int(sol.nfev),
+                cost_before=float(0.5 * np.sum(residuals(x0) ** 2)),
                 cost_after=float(0.5 * np.sum(residuals(sol.x) ** 2)),
-                max_shift_m=float(np.max(np.hypot(c[:, 0], c[:, 1]))), max_yaw_deg=float(np.max(np.abs(c[:, 2]))))
-    if not sol.success:
+                max_shift_m=float(np.max(np.hypot(d[:, 0], d[:, 1]))), max_yaw_deg=float(np.max(np.abs(d[:, 2]))))
+    if sol.status <= 0:
         return zero, info
-    return {n: c[col[n]] for n in nodes}, info
+    return {n: d[col[n]] for n in nodes}, info
 
 
-def _small_rotation_deg(R: np.ndarray) -> np.ndarray:
-    """The rotation vector (3,) of a near-identity rotation, degrees (sin(angle) times the axis: exact to 0.1 %
-    below 5 degrees, and cheap enough for the numerical Jacobian)."""
-    return np.degrees(0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]))
-
-
-def _sparsity(usable: list[_Measured], col: dict[int, int]):
-    """Which variables each residual depends on: priors on their own node, a relative pose on its two nodes."""
-    from scipy.sparse import lil_matrix
-
-    n = len(col)
-    J = lil_matrix((3 * n + 6 * len(usable), 3 * n), dtype=int)
-    for k in range(n):
-        for j in range(3):
-            J[j * n + k, 3 * k + j] = 1
-    for r, m in enumerate(usable):
-        for node in (m.view_a.node, m.view_b.node):
-            J[3 * n + 6 * r: 3 * n + 6 * r + 6, 3 * col[node]: 3 * col[node] + 3] = 1
-    return J
+def _wrap(angle_deg: np.ndarray) -> np.ndarray:
+    return (angle_deg + 180.0) % 360.0 - 180.0
 
 
 def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePrior:
@@ -164,7 +163,8 @@ def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePr
         pa, pb = poses[m.view_a.name], poses[m.view_b.name]
         X, valid = triangulate(m.kpts_a, m.kpts_b, m.view_a.camera, pa, m.view_b.camera, pb,
                                max_reprojection_error_px=opts.triangulation_max_error_px,
-                               min_triangulation_angle_deg=opts.min_triangulation_angle_deg, min_depth=0.5)
+                               min_triangulation_angle_deg=opts.min_triangulation_angle_deg, min_depth=0.5,
+                               refine_iterations=opts.triangulation_refine_iterations)
         pairs[m.direction].append(PairPrior(m.view_a.name, m.view_b.name, m.relative, m.inliers, X[valid],
                                             m.index[valid, 0], m.index[valid, 1]))
     median = {}

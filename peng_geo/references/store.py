@@ -51,13 +51,16 @@ class PriorOptions:
     max_error_px: float = 1.0
     max_iterations: int = 50000
     min_inliers: int = 15
-    triangulation_max_error_px: float = 2.0
+    triangulation_max_error_px: float = 3.0
     min_triangulation_angle_deg: float = 1.0
+    triangulation_refine_iterations: int = 0   # Gauss-Newton steps on the pixel error after DLT (3 measured no better)
     adjust: bool = True              # adjust the edge's reference poses to the relative poses (robust least squares)
-    gnss_sigma_m: float = 1.5        # prior sigma of metadata positions (graph metadata "gnss_sigma_m" overrides)
-    yaw_sigma_deg: float = 2.0       # prior sigma of metadata yaws (graph metadata "yaw_sigma_deg" overrides)
+    gnss_sigma_m: float | None = None   # sigma of the metadata positions; None: graph metadata "gnss_sigma_m", else 1.5
+    yaw_sigma_deg: float | None = None  # sigma of the metadata yaws; None: graph metadata "yaw_sigma_deg", else 2.0
     relative_rotation_sigma_deg: float = 0.3
     relative_direction_sigma_deg: float = 1.5
+    adjust_min_inliers: int = 30     # relative poses with fewer inliers are not used by the adjustment
+    adjust_loss: str = "cauchy"      # scipy least_squares loss: a wrong relative pose must not drag its nodes
 
 
 @dataclass(frozen=True)
