@@ -171,7 +171,7 @@ def plot_cdf(curves: dict[str, list[dict[str, Any]]], out: Path, title: str = ""
     ax.set_ylim(0, 100)
     ax.set_xlabel("position error (m, log scale)")
     ax.set_ylabel("queries within (%)")
-    ax.set_title(title)
+    ax.set_title(title, fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()

@@ -10,6 +10,7 @@ World frame: the local east-north-up frame (x east, y north, z up). Camera frame
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import cv2
@@ -77,6 +78,20 @@ def pano_pixel_from_direction(directions_world: np.ndarray, pano_yaw_deg: float,
     return np.stack([u, v], axis=1)
 
 
+@lru_cache(maxsize=32)
+def _crop_rays(hfov_deg: float, width: int, height: int, pitch_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Bearing (relative to the camera's yaw) and elevation, degrees (height, width) float64, of every pixel centre
+    of a pinhole camera ``Camera.from_fov(hfov_deg, width, height)`` pitched up by ``pitch_deg``."""
+    camera = Camera.from_fov(hfov_deg, width, height)
+    u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
+    rays = camera.unproject(np.stack([u.ravel(), v.ravel()], axis=1)) @ camera_rotation(0.0, pitch_deg)
+    bearing = np.degrees(np.arctan2(rays[:, 0], rays[:, 1])).reshape(height, width)
+    elevation = np.degrees(np.arctan2(rays[:, 2], np.hypot(rays[:, 0], rays[:, 1]))).reshape(height, width)
+    bearing.setflags(write=False)
+    elevation.setflags(write=False)
+    return bearing, elevation
+
+
 @dataclass(frozen=True)
 class Crop:
     """A perspective view cut from a panorama: the RGB image (h, w, 3), its intrinsics, and its rotation as a
@@ -102,11 +117,12 @@ def perspective_crop(pano: np.ndarray, pano_yaw_deg: float, hfov_deg: float, yaw
     width, height = size
     camera = Camera.from_fov(hfov_deg, width, height)
     R = camera_rotation(yaw_deg, pitch_deg)
-    u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
-    rays_cam = camera.unproject(np.stack([u.ravel(), v.ravel()], axis=1))
-    rays_world = rays_cam @ R                     # R^T @ ray for each row
-    pix = pano_pixel_from_direction(rays_world, pano_yaw_deg, pano.shape[1], pano.shape[0])
-    map_x = pix[:, 0].reshape(height, width).astype(np.float32)
-    map_y = pix[:, 1].reshape(height, width).astype(np.float32)
+    # Turning the camera about the vertical adds the same angle to every ray's bearing and keeps its elevation, so
+    # the rays of a yaw-0 crop (cached per camera and pitch) serve every heading: one addition per pixel.
+    rel_bearing, elevation = _crop_rays(float(hfov_deg), int(width), int(height), float(pitch_deg))
+    pano_w, pano_h = pano.shape[1], pano.shape[0]
+    rel = (rel_bearing + (yaw_deg - pano_yaw_deg) + 180.0) % 360.0 - 180.0
+    map_x = ((rel / 360.0 + 0.5) * pano_w - 0.5).astype(np.float32)
+    map_y = ((90.0 - elevation) / 180.0 * pano_h - 0.5).astype(np.float32)
     image = cv2.remap(pano, map_x, map_y, interpolation, borderMode=cv2.BORDER_WRAP)
     return Crop(image=image, camera=camera, pose=Pose(R, np.zeros(3)))

@@ -23,6 +23,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="sigma (m) of the degraded GNSS fix given to the gnss back end")
     p.add_argument("--heading-sigma", type=float_type(0.0), default=5.0, help="compass sigma (deg)")
     p.add_argument("--workers", type=int_type(minimum=1), default=os.cpu_count() or 1, help="processes")
+    p.add_argument("--no-refine", action="store_true",
+                   help="skip the refined rows (peng-geo refine, a second precompute and a second localisation)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_run)
 
@@ -32,5 +34,6 @@ def _run(args: argparse.Namespace) -> int:
 
     output_folder(args.out, "--out")
     run_demo(args.out, difficulty=args.difficulty, n_queries=args.queries, seed=args.seed, workers=args.workers,
-             gnss_sigma_m=args.gnss_sigma, heading_sigma_deg=args.heading_sigma, progress=not args.quiet)
+             gnss_sigma_m=args.gnss_sigma, heading_sigma_deg=args.heading_sigma, refine=not args.no_refine,
+             progress=not args.quiet)
     return 0
