@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from peng_geo.evaluate import (RUN_COLUMNS, evaluate_runs, markdown_table, plot_cdf, reference_position_errors,
+from peng_geo.evaluate import (RUN_COLUMNS, crossview_settings, evaluate_runs, markdown_table, plot_cdf, reference_position_errors,
                                synth_queries)
 from peng_geo.fileio import atomic_write_json
 from peng_geo.references.store import PriorOptions, StoreConfig
@@ -46,7 +46,7 @@ def demo_store_config(difficulty: str) -> StoreConfig:
 
 def run_demo(out: str | Path, difficulty: str = "realistic", n_queries: int | None = None, seed: int = 0,
              workers: int = 2, gnss_sigma_m: float = 30.0, heading_sigma_deg: float = 5.0, refine: bool = True,
-             progress: bool = True, log=print) -> dict[str, Any]:
+             crossview_weights: str | Path | None = None, progress: bool = True, log=print) -> dict[str, Any]:
     """Run the demo into ``out``; returns the metrics written to ``out/metrics.json``."""
     from peng_geo.references.precompute import precompute
     from peng_geo.synth import generate_city, load_synth_city
@@ -67,7 +67,10 @@ def run_demo(out: str | Path, difficulty: str = "realistic", n_queries: int | No
     queries = synth_queries(city, heading_sigma_deg=heading_sigma_deg, gnss_sigma_m=gnss_sigma_m, seed=seed,
                             limit=n_queries)
     t = time.perf_counter()
-    rows, curves = evaluate_runs(city_dir, list(DEMO_RUNS), queries, out / "results", progress=progress)
+    runs = list(DEMO_RUNS)
+    if crossview_weights is not None:     # the learned stage 1, when the user has a checkpoint
+        runs.append(("crossview", "crossview", crossview_settings(crossview_weights)))
+    rows, curves = evaluate_runs(city_dir, runs, queries, out / "results", progress=progress)
     for r in rows:
         r["metadata"] = "stored"
         r["label"] = "hloc-style (no graph)" if r["backend"] == "hloc" else "PEnG graph search"
@@ -76,8 +79,8 @@ def run_demo(out: str | Path, difficulty: str = "realistic", n_queries: int | No
     ref_err = reference_position_errors(city)
     refined_err = None
     if refine and float(np.max(ref_err)) > 0:    # exact metadata (easy) has nothing to refine
-        refined_rows, refined_curves, refined_err = _refined_runs(city_dir, out, queries, workers, progress, log,
-                                                                 timings)
+        refined_rows, refined_curves, refined_err = _refined_runs(city_dir, out, queries, runs, workers, progress,
+                                                                 log, timings)
         rows += refined_rows
         curves.update(refined_curves)
     metrics = {"difficulty": difficulty, "n_queries": len(queries),
@@ -100,7 +103,7 @@ def run_demo(out: str | Path, difficulty: str = "realistic", n_queries: int | No
     return metrics
 
 
-def _refined_runs(city_dir: Path, out: Path, queries: list, workers: int, progress: bool, log,
+def _refined_runs(city_dir: Path, out: Path, queries: list, base_runs: list, workers: int, progress: bool, log,
                   timings: dict) -> tuple[list, dict, float]:
     """Refine the references (``peng-geo refine``), precompute the refined city and run every back end again on it."""
     from peng_geo.references.precompute import precompute
@@ -118,7 +121,7 @@ def _refined_runs(city_dir: Path, out: Path, queries: list, workers: int, progre
     log(f"refined references: median position error {refined_err:.2f} m ({timings['refine_s']:.0f} s + "
         f"precompute {timings['precompute_refined_s']:.0f} s)")
     t = time.perf_counter()
-    runs = [(f"{name}-refined", backend, settings) for name, backend, settings in DEMO_RUNS]
+    runs = [(f"{name}-refined", backend, settings) for name, backend, settings in base_runs]
     rows, curves = evaluate_runs(refined_dir, runs, queries, out / "results", progress=progress)
     for r in rows:
         r["metadata"] = "refined"

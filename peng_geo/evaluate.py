@@ -193,6 +193,12 @@ ABLATION_RUNS: tuple[tuple[str, dict[str, Any]], ...] = (
 )
 
 
+def crossview_settings(weights: str | Path) -> dict[str, Any]:
+    """Pipeline settings of a ``crossview`` stage-1 run with the checkpoint ``weights`` (every node's tile scored,
+    which suits mid-block queries better than junction tiles alone; see ``peng_geo.retrieval.crossview``)."""
+    return {"retrieval": "crossview", "retrieval_config": {"weights": str(weights), "nodes": "all"}}
+
+
 def evaluate_runs(city_dir: Path, runs: list[tuple[str, str, dict[str, Any]]], queries: list[Query], out: Path,
                   store_dir: Path | None = None, cache: Any = None, progress: bool = False) -> tuple[list, dict]:
     """Localise ``queries`` with each (name, label, pipeline settings) run; records go to ``out/<name>.jsonl``.

@@ -30,10 +30,11 @@ from peng_geo.geo import angle_diff_deg
 from peng_geo.localisation import (Candidate, EdgeEstimate, GnssFix, Localisation, Query, Truth, failed)
 from peng_geo.localise.compass import CandidateEdge, candidate_edges
 from peng_geo.localise.config import PipelineConfig
-from peng_geo.localise.edge import QueryContext, direction_for, localise_on_edge, stop_threshold_deg
+from peng_geo.localise.edge import (QueryContext, direction_for, lift_to_3d, localise_on_edge, solve_pnp,
+                                    stop_threshold_deg)
 from peng_geo.references.store import ReferenceStore
 from peng_geo.retrieval import QueryFeatures, RetrievalError, get_backend, select_candidates
-from solvers import Camera, Pose, estimate_absolute_pose, triangulate
+from solvers import Camera, Pose, triangulate
 
 
 @dataclass
@@ -186,7 +187,7 @@ class PEnG:
         for ce in edges:
             for direction in self._directions(ce.edge, query):
                 est = _fused(self._estimate(ctx, ce.edge, direction), ce)
-                measured_s += est.timings.get("stage2_s", est.timings.get("coarse_s", 0.0))
+                measured_s += est.timings["stage2_s"]
                 tried.append(est)
                 if _accepted(est, cfg, query):
                     chosen = est
@@ -251,29 +252,17 @@ class PEnG:
         m = self.matcher.match_features(store.features(best), store.features(partner))
         X, valid = triangulate(m.keypoints0, m.keypoints1, best.camera, best.pose, partner.camera, partner.pose,
                                max_reprojection_error_px=4.0, min_triangulation_angle_deg=1.0, min_depth=0.5)
-        p2d, p3d, seen = [], [], set()
-        for view, col in ((best, 0), (partner, 1)):
-            row = {int(k): r for r, k in enumerate(m.indices[valid, col])}
-            Xv = X[valid]
-            mq, _ = ctx.match(view)
-            for (iq, iv), kp in zip(mq.indices, mq.keypoints0):
-                r = row.get(int(iv))
-                if r is not None and int(iq) not in seen:
-                    seen.add(int(iq))
-                    p2d.append(kp)
-                    p3d.append(Xv[r])
+        Xv = X[valid]
+        sources = [(ctx.match(view)[0].indices, m.indices[valid, col], Xv) for view, col in ((best, 0), (partner, 1))]
+        p2d, p3d = lift_to_3d(sources, ctx.features.features.keypoints)
+        pose, n_in, reason = solve_pnp(p2d, p3d, ctx.camera, cfg)
         timings["stage2_s"] = time.perf_counter() - t2
-        if len(p2d) < cfg.min_inliers:
-            return failed(query.id, f"hloc: {len(p2d)} 2D-3D correspondences", timings=timings)
-        res = estimate_absolute_pose(np.array(p2d), np.array(p3d), ctx.camera, method=cfg.absolute_method,
-                                     max_error_px=cfg.pnp_max_error_px, min_inliers=cfg.min_inliers, seed=0)
-        timings["stage2_s"] = time.perf_counter() - t2
-        if not res.success:
-            return failed(query.id, f"hloc: PnP failed: {res.reason}", timings=timings)
-        conf = res.num_inliers / (res.num_inliers + cfg.accept_inliers)
-        est = EdgeEstimate(-1, True, pose=res.pose, num_inliers=res.num_inliers, confidence=conf,
-                           fused_confidence=conf, references=(best.name, partner.name))
-        return self._fix(query, (), (est,), None, res.pose.center, conf, None, timings, pose=res.pose)
+        if pose is None:
+            return failed(query.id, f"hloc: {reason}", timings=timings)
+        conf = n_in / (n_in + cfg.accept_inliers)
+        est = EdgeEstimate(-1, True, pose=pose, num_inliers=n_in, confidence=conf, fused_confidence=conf,
+                           references=(best.name, partner.name))
+        return self._fix(query, (), (est,), None, pose.center, conf, None, timings, pose=pose)
 
     def _hloc_partner(self, ctx: QueryContext, best: Any, views: list, verified: list) -> Any:
         """The best-verified other retrieved view within ``hloc_neighbour_m`` of the best, else the nearest view of

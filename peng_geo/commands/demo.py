@@ -5,7 +5,7 @@ import argparse
 import os
 from pathlib import Path
 
-from peng_geo.cliutil import float_type, int_type, output_folder
+from peng_geo.cliutil import float_type, input_file, int_type, output_folder
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -23,6 +23,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="sigma (m) of the degraded GNSS fix given to the gnss back end")
     p.add_argument("--heading-sigma", type=float_type(0.0), default=5.0, help="compass sigma (deg)")
     p.add_argument("--workers", type=int_type(minimum=1), default=os.cpu_count() or 1, help="processes")
+    p.add_argument("--crossview-weights", type=Path, default=None,
+                   help="a crossview checkpoint (peng-geo train-crossview): adds the learned stage 1 as a row")
     p.add_argument("--no-refine", action="store_true",
                    help="skip the refined rows (peng-geo refine, a second precompute and a second localisation)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -33,7 +35,10 @@ def _run(args: argparse.Namespace) -> int:
     from peng_geo.demo import run_demo
 
     output_folder(args.out, "--out")
+    if args.crossview_weights is not None:
+        input_file(args.crossview_weights, "--crossview-weights", "checkpoint file")
     run_demo(args.out, difficulty=args.difficulty, n_queries=args.queries, seed=args.seed, workers=args.workers,
              gnss_sigma_m=args.gnss_sigma, heading_sigma_deg=args.heading_sigma, refine=not args.no_refine,
+             crossview_weights=args.crossview_weights,
              progress=not args.quiet)
     return 0

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from peng_geo.cliutil import float_type, input_folder, int_type, output_folder
+from peng_geo.cliutil import float_type, input_file, input_folder, int_type, output_folder
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -21,6 +21,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--store", type=Path, default=None, help="reference store (default CITY/refstore)")
     p.add_argument("--backends", nargs="+", default=["oracle", "sameview", "gnss", "hloc"],
                    help="stage-1 back ends to run ('hloc' is the hloc-style mode)")
+    p.add_argument("--crossview-weights", type=Path, default=None,
+                   help="a crossview checkpoint (peng-geo train-crossview): adds a 'crossview' stage-1 row")
     p.add_argument("--ablation", action="store_true",
                    help="also the paper's ablation: CVGL only / 1 Pose / 2 Pose / Pose Priors (sameview stage 1)")
     p.add_argument("--stage1", action="store_true", help="also recall@1/5/10 of stage 1 alone per back end")
@@ -37,8 +39,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from peng_geo.evaluate import (ABLATION_RUNS, RUN_COLUMNS, evaluate_runs, markdown_table, plot_cdf,
-                                   reference_position_errors, stage1_recall, synth_queries)
+    from peng_geo.evaluate import (ABLATION_RUNS, RUN_COLUMNS, crossview_settings, evaluate_runs, markdown_table,
+                                   plot_cdf, reference_position_errors, stage1_recall, synth_queries)
     from peng_geo.fileio import atomic_write_json
     from peng_geo.localise.config import PipelineConfig
     from peng_geo.pipeline import PEnG, SharedCache
@@ -46,6 +48,8 @@ def _run(args: argparse.Namespace) -> int:
 
     for c in args.cities:
         input_folder(c, "CITY", "city folder")
+    if args.crossview_weights is not None:
+        input_file(args.crossview_weights, "--crossview-weights", "checkpoint file")
     output_folder(args.out, "--out")
     metrics: dict = {"cities": [], "runs": [], "stage1": []}
     curves_all = {}
@@ -58,6 +62,8 @@ def _run(args: argparse.Namespace) -> int:
         tag = f"{city_dir.name} ({fov:g} deg, {city.config.get('difficulty')})"
         queries = synth_queries(city, args.heading_sigma, args.gnss_sigma, args.seed, args.queries)
         runs = [(b, b, {"mode": "hloc"} if b == "hloc" else {"retrieval": b}) for b in args.backends]
+        if args.crossview_weights is not None:
+            runs.append(("crossview", "crossview", crossview_settings(args.crossview_weights)))
         if args.ablation:
             runs += [(name, "ablation", {"retrieval": "sameview", **s}) for name, s in ABLATION_RUNS]
         cache = SharedCache()
@@ -73,9 +79,11 @@ def _run(args: argparse.Namespace) -> int:
         print(f"\n### {tag}: references' own median position error {ref_err:.2f} m\n")
         print(markdown_table(rows, [("run", "run", "")] + RUN_COLUMNS[2:]))
         if args.stage1:
-            for b in [b for b in args.backends if b != "hloc"]:
-                pipe = PEnG(city_dir, PipelineConfig(retrieval=b), store_dir=args.store, cache=cache)
-                metrics["stage1"].append({"city": str(city_dir), "backend": b, **stage1_recall(pipe, queries)})
+            for name, label, settings in runs:
+                if label == "ablation" or settings.get("mode") == "hloc":
+                    continue                                   # same stage 1 as sameview / no stage 1 at all
+                pipe = PEnG(city_dir, PipelineConfig(**settings), store_dir=args.store, cache=cache)
+                metrics["stage1"].append({"city": str(city_dir), "backend": name, **stage1_recall(pipe, queries)})
             print()
             print(_stage1_table([s for s in metrics["stage1"] if s["city"] == str(city_dir)]))
     if len(args.cities) > 1:

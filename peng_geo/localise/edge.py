@@ -17,6 +17,7 @@ references' height and within ``max_edge_distance_m`` of the edge.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -102,8 +103,13 @@ def expected_rotation(prior: EdgePrior, direction: str, heading_deg: float | Non
 
 def localise_on_edge(ctx: QueryContext, edge: int, direction: str) -> EdgeEstimate:
     """Stage 2 on ``edge`` for a query facing ``direction`` (see the module docstring). Never raises for a bad
-    match: a failure is an estimate with ``success`` False and its reason."""
+    match: a failure is an estimate with ``success`` False and its reason. ``timings["stage2_s"]`` is its cost."""
     t0 = time.perf_counter()
+    est = _localise_on_edge(ctx, edge, direction, t0)
+    return dataclasses.replace(est, timings={**est.timings, "stage2_s": time.perf_counter() - t0})
+
+
+def _localise_on_edge(ctx: QueryContext, edge: int, direction: str, t0: float) -> EdgeEstimate:
     cfg, store = ctx.config, ctx.store
     prior = store.edge_prior(edge)
     names = [] if prior is None else prior.chain_views[direction]
@@ -184,31 +190,45 @@ def _pnp_search(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, 
     return _scored(ctx, edge, direction, prior, pose, n_in, refs, base, t0)
 
 
+def lift_to_3d(sources: list[tuple[np.ndarray, np.ndarray, np.ndarray]], query_keypoints: np.ndarray) -> \
+        tuple[np.ndarray, np.ndarray]:
+    """2D-3D correspondences of the query through reference views.
+
+    ``sources``: per view, (matches (M, 2) = (query keypoint, view keypoint), the view keypoints (P,) that carry a
+    point, those points (P, 3)). A query keypoint is used once (its first lifted match). Returns (N, 2), (N, 3)."""
+    p2d, p3d, seen = [], [], set()
+    for matches, view_kps, points in sources:
+        row = {int(k): r for r, k in enumerate(view_kps)}
+        for iq, iv in matches:
+            r = row.get(int(iv))
+            if r is not None and int(iq) not in seen:
+                seen.add(int(iq))
+                p2d.append(query_keypoints[iq])
+                p3d.append(points[r])
+    return np.array(p2d, float).reshape(-1, 2), np.array(p3d, float).reshape(-1, 3)
+
+
 def _pair_correspondences(ctx: QueryContext, pairs: list, views: list[View], pair_ids: list[int]) -> \
-        tuple[list, list]:
+        tuple[np.ndarray, np.ndarray]:
     """Query keypoints (2D) and the metric points (3D) they see, through the views of the given pairs."""
-    p2d, p3d = [], []
-    seen: set[int] = set()
-    for i in pair_ids:
-        for k, idx in ((i, pairs[i].index_a), (i + 1, pairs[i].index_b)):
-            row = {int(v): r for r, v in enumerate(idx)}
-            for iq, iv in ctx.match_subset(views[k], _point_keypoints(pairs, k)):
-                r = row.get(int(iv))
-                if r is not None and int(iq) not in seen:
-                    seen.add(int(iq))
-                    p2d.append(ctx.features.features.keypoints[iq])
-                    p3d.append(pairs[i].points3D[r])
-    return p2d, p3d
+    sources = [(ctx.match_subset(views[k], _point_keypoints(pairs, k)), idx, pairs[i].points3D)
+               for i in pair_ids for k, idx in ((i, pairs[i].index_a), (i + 1, pairs[i].index_b))]
+    return lift_to_3d(sources, ctx.features.features.keypoints)
 
 
-def _pnp(ctx: QueryContext, p2d: list, p3d: list, pair: int) -> tuple[int, int, Pose | None, str]:
+def _pnp(ctx: QueryContext, p2d: np.ndarray, p3d: np.ndarray, pair: int) -> tuple[int, int, Pose | None, str]:
     """(inliers, pair, pose or None, reason) of PnP on the correspondences."""
-    cfg = ctx.config
+    pose, n, reason = solve_pnp(p2d, p3d, ctx.camera, ctx.config)
+    return (n, pair, pose, "") if pose is not None else (0, pair, None, reason)
+
+
+def solve_pnp(p2d: np.ndarray, p3d: np.ndarray, camera: Camera, cfg: PipelineConfig) -> tuple[Pose | None, int, str]:
+    """PnP with the configured absolute solver: (pose or None, inliers, reason)."""
     if len(p2d) < cfg.min_inliers:
-        return 0, pair, None, f"{len(p2d)} 2D-3D correspondences ({cfg.min_inliers} needed)"
-    res = estimate_absolute_pose(np.array(p2d), np.array(p3d), ctx.camera, method=cfg.absolute_method,
-                                 max_error_px=cfg.pnp_max_error_px, min_inliers=cfg.min_inliers, seed=0)
-    return (res.num_inliers, pair, res.pose, "") if res.success else (0, pair, None, res.reason)
+        return None, len(p2d), f"{len(p2d)} 2D-3D correspondences ({cfg.min_inliers} needed)"
+    res = estimate_absolute_pose(p2d, p3d, camera, method=cfg.absolute_method, max_error_px=cfg.pnp_max_error_px,
+                                 min_inliers=cfg.min_inliers, seed=0)
+    return (res.pose, res.num_inliers, "") if res.success else (None, res.num_inliers, f"PnP failed: {res.reason}")
 
 
 def _point_keypoints(pairs: list, k: int) -> np.ndarray:
@@ -225,7 +245,6 @@ def _scored(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, pose
     rot_err = weighted_rotation_error_deg(pose.R, R_exp) if R_exp is not None else math.inf
     theta = stop_threshold_deg(ctx.config, ctx.query)
     confidence = n_inliers / (n_inliers + ctx.config.accept_inliers) * math.exp(-0.5 * (rot_err / theta) ** 2)
-    base["timings"]["stage2_s"] = time.perf_counter() - t0
     return EdgeEstimate(edge, True, pose=pose, num_inliers=int(n_inliers), rotation_error_deg=float(rot_err),
                         confidence=float(confidence), references=refs, **base)
 
@@ -273,24 +292,10 @@ def _pair_points(ctx: QueryContext, prior: EdgePrior, direction: str, views: lis
 def _refine_pnp(ctx: QueryContext, prior: EdgePrior, direction: str, views: list[View], poses: dict[str, Pose],
                 a: int, b: int) -> tuple[Pose | None, int, str]:
     X, idx_a, idx_b = _pair_points(ctx, prior, direction, views, poses, a, b)
-    p2d, p3d, seen = [], [], set()
-    for view, idx in ((views[a], idx_a), (views[b], idx_b)):
-        row = {int(k): r for r, k in enumerate(idx)}
-        m, _ = ctx.match(view)
-        for (iq, iv), kp in zip(m.indices, m.keypoints0):
-            r = row.get(int(iv))
-            if r is not None and int(iq) not in seen:
-                seen.add(int(iq))
-                p2d.append(kp)
-                p3d.append(X[r])
-    if len(p2d) < ctx.config.min_inliers:
-        return None, len(p2d), (f"{len(p2d)} 2D-3D correspondences with references {views[a].name}, {views[b].name} "
-                                f"({ctx.config.min_inliers} needed)")
-    res = estimate_absolute_pose(np.array(p2d), np.array(p3d), ctx.camera, method=ctx.config.absolute_method,
-                                 max_error_px=ctx.config.pnp_max_error_px, min_inliers=ctx.config.min_inliers, seed=0)
-    if not res.success:
-        return None, res.num_inliers, f"PnP failed: {res.reason}"
-    return res.pose, res.num_inliers, ""
+    sources = [(ctx.match(views[k])[0].indices, idx, X) for k, idx in ((a, idx_a), (b, idx_b))]
+    p2d, p3d = lift_to_3d(sources, ctx.features.features.keypoints)
+    pose, n, reason = solve_pnp(p2d, p3d, ctx.camera, ctx.config)
+    return pose, n, (f"{reason} (references {views[a].name}, {views[b].name})" if pose is None else "")
 
 
 def _refine_relative(ctx: QueryContext, edge: int, views: list[View], poses: dict[str, Pose], a: int, b: int,
