@@ -159,3 +159,25 @@ def test_localise_command_writes_geojson_and_maps(tiny_store, tmp_path, capsys):
     assert not bad["properties"]["success"] and bad["geometry"] is None and "broken.jpg" in bad["properties"]["reason"]
     assert sorted(p.name for p in (tmp_path / "maps").iterdir()) == ["broken.png", f"{q.image.stem}.png"]
     assert "1 fixes, 1 failed" in capsys.readouterr().out
+
+
+def test_fusion_is_the_product_of_both_stages(tiny_store):
+    """The fix's confidence: stage 2's n / (n + 30) * exp(-score^2 / (2 theta^2)) times the edge's stage-1 confidence
+    (the best min-max confidence of its candidate junctions)."""
+    import math
+
+    from peng_geo.localise.edge import stop_threshold_deg
+    city_dir, store, _ = tiny_store
+    q = synth_queries(load_synth_city(city_dir), limit=3)[2]
+    cfg = PipelineConfig(retrieval="gnss")
+    peng = PEnG(city_dir, cfg, store_dir=store)
+    fix = peng.localise_query(q)
+    assert fix.success
+    chosen = [e for e in fix.estimates if e.success and e.edge == fix.edge][-1]
+    theta = stop_threshold_deg(cfg, q)
+    stage2 = chosen.num_inliers / (chosen.num_inliers + cfg.accept_inliers) * \
+        math.exp(-0.5 * (chosen.rotation_error_deg / theta) ** 2)
+    e = peng.store.graph.edges[fix.edge]
+    stage1 = max(c.confidence for c in fix.candidates if c.node in (e.u, e.v))
+    assert abs(chosen.confidence - stage2) < 1e-12
+    assert abs(fix.confidence - stage1 * stage2) < 1e-12 and 0.0 < fix.confidence <= 1.0
