@@ -46,9 +46,27 @@ def write_panos(folder, positions=POSITIONS, links=LINKS, extra_links=(), node_l
 
 @pytest.fixture
 def hand_graph(tmp_path):
-    # Extra: a duplicate link, a self-loop and a one-way link (C -> a2 listed one way only must become a road).
+    # Extra: a duplicate link (J -> a1 listed a third time) and a self-loop (B -> B).
     folder = write_panos(tmp_path / "g", extra_links=[("J", "a1"), ("B", "B")])
     return build_from_panos(folder, min_component_size=3)
+
+
+def _chains(g) -> set[tuple[str, ...]]:
+    return {tuple(g.node_ids[i] for i in (e.u, *e.secondary, e.v)) for e in g.edges}
+
+
+def test_a_one_way_link_becomes_a_road(tmp_path):
+    """Touchdown lists most steps both ways; a step listed one way only (a -> b, no b -> a) is still a road: the graph
+    is the same as with both directions listed."""
+    both = build_from_panos(write_panos(tmp_path / "both"), min_component_size=3)
+    folder = write_panos(tmp_path / "oneway")
+    a, b = LINKS[0]
+    lines = [line for line in (folder / "links.txt").read_text().splitlines() if line != f"{b},0,{a}"]
+    assert len(lines) == 2 * len(LINKS) - 1                      # the reverse of one step is really gone
+    (folder / "links.txt").write_text("\n".join(lines) + "\n")
+    one_way = build_from_panos(folder, min_component_size=3)
+    assert _chains(one_way) == _chains(both) and len(one_way.edges) == len(both.edges)
+    assert set(one_way.primary_indices()) == set(both.primary_indices())
 
 
 def test_hand_made_graph_has_known_primaries_chains_and_counts(hand_graph):
