@@ -74,7 +74,6 @@ def run_demo(out: str | Path, difficulty: str = "realistic", n_queries: int | No
     for r in rows:
         r["metadata"] = "stored"
         r["label"] = "hloc-style (no graph)" if r["backend"] == "hloc" else "PEnG graph search"
-    rows = list(rows)
     timings["localise_s"] = time.perf_counter() - t
     ref_err = reference_position_errors(city)
     refined_err = None

@@ -211,7 +211,7 @@ def evaluate_runs(city_dir: Path, runs: list[tuple[str, str, dict[str, Any]]], q
     for name, label, settings in runs:
         cfg = PipelineConfig(**settings)
         pipeline = PEnG(city_dir, cfg, store_dir=store_dir, cache=cache)
-        records = evaluate_queries(pipeline, queries, Path(out) / f"{_file_name(name)}.jsonl", progress=progress,
+        records = evaluate_queries(pipeline, queries, Path(out) / f"{file_name(name)}.jsonl", progress=progress,
                                    desc=name)
         rows.append({"run": name, "label": label, "backend": "hloc" if cfg.mode == "hloc" else cfg.retrieval,
                      **summarise(records)})
@@ -240,7 +240,8 @@ def stage1_recall(pipeline: Any, queries: list[Query], ks: tuple[int, ...] = (1,
     return out
 
 
-def _file_name(name: str) -> str:
+def file_name(name: str) -> str:
+    """``name`` as a safe file name: runs of other characters become one dash."""
     import re
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-").lower()
 

@@ -31,10 +31,10 @@ from peng_geo.localisation import (Candidate, EdgeEstimate, GnssFix, Localisatio
 from peng_geo.localise.compass import CandidateEdge, candidate_edges
 from peng_geo.localise.config import PipelineConfig
 from peng_geo.localise.edge import (QueryContext, direction_for, lift_to_3d, localise_on_edge, solve_pnp,
-                                    stop_threshold_deg)
+                                    stop_threshold_deg, triangulate_views)
 from peng_geo.references.store import ReferenceStore
 from peng_geo.retrieval import QueryFeatures, RetrievalError, get_backend, select_candidates
-from solvers import Camera, Pose, triangulate
+from solvers import Camera, Pose
 
 
 @dataclass
@@ -43,7 +43,7 @@ class SharedCache:
     per-(query, edge, direction, stage-2 settings) estimates. Cached estimates keep the timings measured when they
     were computed, so reported latencies are those of a single pipeline."""
 
-    features: dict[str, tuple[QueryFeatures, float]] = field(default_factory=dict)
+    features: dict[str, tuple[QueryFeatures, float, int, int]] = field(default_factory=dict)  # + extract s, w, h
     estimates: dict[tuple, EdgeEstimate] = field(default_factory=dict)
     contexts: dict[tuple, dict] = field(default_factory=dict)
 
@@ -230,12 +230,8 @@ class PEnG:
     def _hloc(self, ctx: QueryContext) -> Localisation:
         cfg, query, store = self.config, ctx.query, self.store
         t1 = time.perf_counter()
-        index = store.index
-        sims = index.similarity(ctx.features.vlad)
-        if cfg.hloc_use_heading and query.heading_deg is not None:
-            headings = np.array([float(n.rsplit("@h", 1)[1]) / 10.0 for n in index.names])
-            sims = np.where(angle_diff_deg(headings, query.heading_deg) > 60.0, -np.inf, sims)
-        top = [index.names[i] for i in np.argsort(-sims)[:cfg.hloc_top_k]]
+        sims = store.similarities(ctx.features.vlad, query.heading_deg if cfg.hloc_use_heading else None)
+        top = [store.index.names[i] for i in np.argsort(-sims)[:cfg.hloc_top_k]]
         views = [store.view(n) for n in top]
         verified = [(ctx.match(v)[1], k) for k, v in enumerate(views)]
         timings = {"stage1_s": time.perf_counter() - t1}
@@ -249,11 +245,8 @@ class PEnG:
         if partner is None:
             return failed(query.id, f"hloc: no neighbour of {best.name} within {cfg.hloc_neighbour_m} m to "
                           "triangulate with", timings={**timings, "stage2_s": time.perf_counter() - t2})
-        m = self.matcher.match_features(store.features(best), store.features(partner))
-        X, valid = triangulate(m.keypoints0, m.keypoints1, best.camera, best.pose, partner.camera, partner.pose,
-                               max_reprojection_error_px=4.0, min_triangulation_angle_deg=1.0, min_depth=0.5)
-        Xv = X[valid]
-        sources = [(ctx.match(view)[0].indices, m.indices[valid, col], Xv) for view, col in ((best, 0), (partner, 1))]
+        X, idx_best, idx_partner = triangulate_views(ctx, best, best.pose, partner, partner.pose)
+        sources = [(ctx.match(best)[0].indices, idx_best, X), (ctx.match(partner)[0].indices, idx_partner, X)]
         p2d, p3d = lift_to_3d(sources, ctx.features.features.keypoints)
         pose, n_in, reason = solve_pnp(p2d, p3d, ctx.camera, cfg)
         timings["stage2_s"] = time.perf_counter() - t2

@@ -8,7 +8,6 @@ from peng_geo.localisation import Candidate, GnssFix, Query, QueryError, Truth
 from peng_geo.localise.compass import candidate_edges
 from peng_geo.retrieval import (NodeScores, RetrievalBackend, RetrievalError, backend_names, get_backend,
                                 register_backend, select_candidates)
-from peng_geo.retrieval.gnss import distances_to_edges
 from test_references import _cross
 
 
@@ -44,7 +43,7 @@ def test_compass_keeps_edges_along_the_heading_either_way():
 def test_gnss_distances_to_edges():
     g = _cross()
     xy = g.xy[g.index_of("n2")] + np.array([3.0, 0.0])      # 3 m east of the northern road
-    d = distances_to_edges(g, xy)
+    d = g.distances_to_edges(xy)
     assert abs(np.sort(d)[0] - 3.0) < 1e-6
 
 

@@ -3,7 +3,6 @@ a FOV sweep (one city per FOV), stage-1 recall -- as tables, metrics.json and a 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from peng_geo.cliutil import float_type, input_file, input_folder, int_type, output_folder
@@ -41,6 +40,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     from peng_geo.evaluate import (ABLATION_RUNS, RUN_COLUMNS, crossview_settings, evaluate_runs, markdown_table,
                                    plot_cdf, reference_position_errors, stage1_recall, synth_queries)
+    import numpy as np
+
     from peng_geo.fileio import atomic_write_json
     from peng_geo.localise.config import PipelineConfig
     from peng_geo.pipeline import PEnG, SharedCache
@@ -69,7 +70,7 @@ def _run(args: argparse.Namespace) -> int:
         cache = SharedCache()
         rows, curves = evaluate_runs(city_dir, runs, queries, args.out / _slug(city_dir), args.store, cache,
                                      progress=not args.quiet)
-        ref_err = float(__import__("numpy").median(reference_position_errors(city)))
+        ref_err = float(np.median(reference_position_errors(city)))
         for r in rows:
             r.update(city=str(city_dir), fov_deg=fov, metadata=metadata)
         metrics["cities"].append({"city": str(city_dir), "fov_deg": fov, "difficulty": city.config.get("difficulty"),
@@ -118,4 +119,5 @@ def _stage1_table(rows: list[dict]) -> str:
 
 
 def _slug(city_dir: Path) -> str:
-    return json.dumps(str(city_dir.resolve()))[1:-1].strip("/").replace("/", "_")[-80:]
+    """A results sub-folder per city: its resolved path, flattened."""
+    return str(city_dir.resolve()).strip("/").replace("/", "_")[-80:]

@@ -432,8 +432,23 @@ class CityGraph:
 
     def edge_along(self, edge: int, lat: float, lon: float) -> float:
         """Metres from the edge's u end of the projection of (lat, lon) onto the edge."""
+        return self.project_on_edge(edge, self.frame.to_xy(lat, lon))[1]
+
+    def project_on_edge(self, edge: int, xy: np.ndarray) -> tuple[np.ndarray, float]:
+        """The point (2,) of the edge's polyline nearest to the local-frame point ``xy`` (2,), and its metres from the
+        edge's u end (both within the edge's limits)."""
         e = self._edge(edge)
-        return float(_project_onto_polyline(e.shape_xy, polyline_lengths(e.shape_xy), self.frame.to_xy(lat, lon))[1])
+        point, along = _project_onto_polyline(e.shape_xy, polyline_lengths(e.shape_xy), np.asarray(xy, dtype=float))
+        return point, float(along)
+
+    def distances_to_edges(self, xy: np.ndarray) -> np.ndarray:
+        """(E,) metres from the local-frame point ``xy`` (2,) to each edge's polyline."""
+        q = np.asarray(xy, dtype=float)
+        starts, ends, owner = self._segments
+        points, _, _ = _project_onto_segments(starts, ends, q)
+        out = np.full(len(self.edges), np.inf)
+        np.minimum.at(out, owner, np.linalg.norm(points - q, axis=1))
+        return out
 
     def edge_direction_deg(self, edge: int, along_m: float) -> float:
         """Road bearing (local frame, towards v) at ``along_m`` metres along the edge."""

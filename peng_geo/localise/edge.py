@@ -26,7 +26,6 @@ from typing import Any
 import numpy as np
 
 from peng_geo.geo import angle_diff_deg
-from peng_geo.graph.model import interpolate_polyline, polyline_lengths
 from peng_geo.imagery import camera_rotation
 from peng_geo.localisation import EdgeEstimate, Query
 from peng_geo.localise.config import PipelineConfig
@@ -59,7 +58,6 @@ class QueryContext:
             hit = (m, verified_inliers(m, self.camera, view.camera, self.config))
             self._matches[view.name] = hit
         return hit
-
 
     def match_subset(self, view: View, keypoints: np.ndarray) -> np.ndarray:
         """Matches (M, 2) = (query keypoint, view keypoint) between the query and only ``keypoints`` (indices) of the
@@ -123,8 +121,7 @@ def _localise_on_edge(ctx: QueryContext, edge: int, direction: str, t0: float) -
         return _pnp_search(ctx, edge, direction, prior, views, sims, t0)
     ranked = list(np.argsort(-sims, kind="stable")[:cfg.coarse_verify])
     inliers = {int(k): ctx.match(views[k])[1] for k in ranked}
-    best = max(ranked, key=lambda k: (inliers[int(k)], sims[k]))
-    best = int(best)
+    best = int(max(ranked, key=lambda k: (inliers[int(k)], sims[k])))
     t_coarse = time.perf_counter() - t0
     base = dict(coarse_node=views[best].node, timings={"coarse_s": t_coarse})
     if inliers[best] < cfg.min_verified_inliers:
@@ -143,7 +140,7 @@ def _localise_on_edge(ctx: QueryContext, edge: int, direction: str, t0: float) -
     a, b = min(best, nb), max(best, nb)
     t1 = time.perf_counter()
     if cfg.refine == "pnp":
-        pose, n_in, reason = _refine_pnp(ctx, prior, direction, views, poses, a, b)
+        pose, n_in, reason = _refine_pnp(ctx, views, poses, a, b)
     else:
         pose, n_in, reason = _refine_relative(ctx, edge, views, poses, a, b, coarse_c)
     base["timings"]["refine_s"] = time.perf_counter() - t1
@@ -262,36 +259,27 @@ def _gate(store: ReferenceStore, edge: int, pose: Pose, ref_height: float, cfg: 
     if abs(c[2] - ref_height) > cfg.max_height_diff_m:
         return (f"pose rejected: camera {c[2] - ref_height:+.1f} m above the references' height (more than "
                 f"{cfg.max_height_diff_m} m: not a camera on this road)")
-    shape = store.graph.edges[edge].shape_xy
-    d = _distance_to_polyline(shape, c[:2])
+    d = float(np.linalg.norm(store.graph.project_on_edge(edge, c[:2])[0] - c[:2]))
     if d > cfg.max_edge_distance_m:
         return f"pose rejected: {d:.1f} m from edge {edge} (more than {cfg.max_edge_distance_m} m)"
     return ""
 
 
-def _distance_to_polyline(shape: np.ndarray, p: np.ndarray) -> float:
-    a, b = shape[:-1], shape[1:]
-    d = b - a
-    s = np.clip(((p - a) * d).sum(1) / np.maximum((d * d).sum(1), 1e-12), 0, 1)
-    return float(np.min(np.linalg.norm(a + s[:, None] * d - p, axis=1)))
-
-
-def _pair_points(ctx: QueryContext, prior: EdgePrior, direction: str, views: list[View], poses: dict[str, Pose],
-                 a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Metric points between views a and b (M, 3) and the keypoint index of each in a's and b's features."""
-    if ctx.config.use_priors:
-        p = prior.pairs[direction][a]
-        return p.points3D, p.index_a, p.index_b
-    va, vb = views[a], views[b]
+def triangulate_views(ctx: QueryContext, va: View, pose_a: Pose, vb: View, pose_b: Pose) -> \
+        tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Metric points (M, 3) triangulated now between two reference views placed at the given poses, and the keypoint
+    index (M,) of each in a's and in b's features (the online geometry of "2 Pose" and of the hloc-style mode)."""
     m = ctx.matcher.match_features(ctx.store.features(va), ctx.store.features(vb))
-    X, valid = triangulate(m.keypoints0, m.keypoints1, va.camera, poses[va.name], vb.camera, poses[vb.name],
+    X, valid = triangulate(m.keypoints0, m.keypoints1, va.camera, pose_a, vb.camera, pose_b,
                            max_reprojection_error_px=4.0, min_triangulation_angle_deg=1.0, min_depth=0.5)
     return X[valid], m.indices[valid, 0], m.indices[valid, 1]
 
 
-def _refine_pnp(ctx: QueryContext, prior: EdgePrior, direction: str, views: list[View], poses: dict[str, Pose],
-                a: int, b: int) -> tuple[Pose | None, int, str]:
-    X, idx_a, idx_b = _pair_points(ctx, prior, direction, views, poses, a, b)
+def _refine_pnp(ctx: QueryContext, views: list[View], poses: dict[str, Pose], a: int, b: int) -> \
+        tuple[Pose | None, int, str]:
+    """PnP against points triangulated now between views a and b (``use_priors`` False; with the priors,
+    :func:`_pnp_search` uses the precomputed points)."""
+    X, idx_a, idx_b = triangulate_views(ctx, views[a], poses[views[a].name], views[b], poses[views[b].name])
     sources = [(ctx.match(views[k])[0].indices, idx, X) for k, idx in ((a, idx_a), (b, idx_b))]
     p2d, p3d = lift_to_3d(sources, ctx.features.features.keypoints)
     pose, n, reason = solve_pnp(p2d, p3d, ctx.camera, ctx.config)
@@ -323,10 +311,7 @@ def _refine_relative(ctx: QueryContext, edge: int, views: list[View], poses: dic
         A.append(P)
         rhs.append(P @ C[:2])
     xy = np.linalg.solve(np.sum(A, axis=0), np.sum(rhs, axis=0))
-    e = ctx.store.graph.edges[edge]
-    cum = polyline_lengths(e.shape_xy)
-    along = ctx.store.graph.edge_along(edge, *ctx.store.graph.frame.to_latlon(xy))
-    xy = interpolate_polyline(e.shape_xy, float(np.clip(along, 0.0, cum[-1])))   # the edge's limits, as the paper
+    xy, _ = ctx.store.graph.project_on_edge(edge, xy)       # onto the edge, within its limits, as the paper
     C = np.array([xy[0], xy[1], coarse_c[2]])
     from scipy.spatial.transform import Rotation
     R = Rotation.from_matrix(np.array(rotations)).mean().as_matrix()

@@ -35,7 +35,8 @@ from matchers import FeatureStore, Features
 from peng_geo.fileio import atomic_write_json
 from peng_geo.graph.io import load_graph
 from peng_geo.graph.model import CityGraph
-from peng_geo.references.views import ReferenceError, View, ViewOptions
+from peng_geo.geo import angle_diff_deg
+from peng_geo.references.views import ReferenceError, View, ViewOptions, parse_view_name
 from solvers import Camera, Pose
 
 FORMAT = "peng-geo/refstore"
@@ -260,7 +261,7 @@ class ReferenceStore:
         return [v for i in range(self.graph.num_nodes) for v in self.views_of(i)]
 
     def view(self, name: str) -> View:
-        node = self.graph.index_of(name.rsplit("@", 1)[0])
+        node = self.graph.index_of(parse_view_name(name)[0])
         for v in self.views_of(node):
             if v.name == name:
                 return v
@@ -296,6 +297,22 @@ class ReferenceStore:
     def index(self):
         from peng_geo.references.vlad import VladIndex
         return VladIndex.load(self.index_file)
+
+    @cached_property
+    def index_views(self) -> tuple[np.ndarray, np.ndarray]:
+        """Node index (V,) and heading in degrees (V,) of every view of the index, in its row order."""
+        parsed = [parse_view_name(n) for n in self.index.names]
+        return (np.array([self.graph.index_of(node_id) for node_id, _ in parsed], dtype=int),
+                np.array([heading for _, heading in parsed], dtype=float))
+
+    def similarities(self, vlad: np.ndarray, heading_deg: float | None = None, window_deg: float = 60.0) -> np.ndarray:
+        """(V,) cosine similarity of a query's VLAD vector with every view of the index; -inf for views facing more
+        than ``window_deg`` away from ``heading_deg`` when one is given."""
+        sims = self.index.similarity(vlad)
+        if heading_deg is None:
+            return sims
+        away = angle_diff_deg(self.index_views[1], heading_deg) > window_deg
+        return np.where(away, -np.inf, sims)
 
 
 def view_key(view: View) -> str:

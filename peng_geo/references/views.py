@@ -73,6 +73,12 @@ def view_name(node_id: str, heading_deg: float) -> str:
     return f"{node_id}@h{int(round(heading_deg * 10)) % 3600:04d}"
 
 
+def parse_view_name(name: str) -> tuple[str, float]:
+    """(node id, heading in degrees) of a name made by :func:`view_name`."""
+    node_id, tenths = name.rsplit("@h", 1)
+    return node_id, int(tenths) / 10.0
+
+
 def canonical_headings(graph: CityGraph, node: int, merge_deg: float) -> list[float]:
     """Headings (degrees, ascending) of the views of ``node``: every road direction leaving it, both ways."""
     raw: list[float] = []

@@ -12,18 +12,6 @@ from peng_geo.retrieval.base import NodeScores, QueryFeatures, RetrievalBackend,
 from peng_geo.retrieval.registry import register_backend
 
 
-def distances_to_edges(graph: Any, xy: np.ndarray) -> np.ndarray:
-    """(E,) distance in metres from the local-frame point ``xy`` (2,) to each edge's polyline."""
-    starts, ends, owner = graph._segments
-    d = ends - starts
-    L2 = np.maximum((d * d).sum(1), 1e-12)
-    s = np.clip(((xy - starts) * d).sum(1) / L2, 0.0, 1.0)
-    dist = np.linalg.norm(starts + s[:, None] * d - xy, axis=1)
-    out = np.full(len(graph.edges), np.inf)
-    np.minimum.at(out, owner, dist)
-    return out
-
-
 @register_backend("gnss")
 class GnssRetrieval(RetrievalBackend):
     default_config: ClassVar[dict[str, Any]] = {"max_sigmas": 5.0}
@@ -34,7 +22,7 @@ class GnssRetrieval(RetrievalBackend):
                                  "with known truth in an evaluation)")
         g = self.store.graph
         xy = g.frame.to_xy(query.gnss.lat, query.gnss.lon)
-        d = distances_to_edges(g, np.asarray(xy, float))
+        d = g.distances_to_edges(xy)
         sigma = query.gnss.sigma_m
         edge_scores = np.exp(-0.5 * (d / sigma) ** 2)
         edge_scores[d > self.config["max_sigmas"] * sigma] = -np.inf

@@ -9,7 +9,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from peng_geo.geo import angle_diff_deg
 from peng_geo.localisation import Query
 from peng_geo.retrieval.base import NodeScores, QueryFeatures, RetrievalBackend, nodes_from_edges
 from peng_geo.retrieval.registry import register_backend
@@ -21,9 +20,8 @@ class SameViewRetrieval(RetrievalBackend):
 
     def prepare(self, store: Any) -> None:
         super().prepare(store)
-        index, g = store.index, store.graph
-        node_of = np.array([g.index_of(n.rsplit("@", 1)[0]) for n in index.names], dtype=int)
-        self.view_heading = np.array([float(n.rsplit("@h", 1)[1]) / 10.0 for n in index.names])
+        g = store.graph
+        node_of = store.index_views[0]
         rows, edges = [], []
         edges_of_node: dict[int, list[int]] = {}
         for e in g.edges:
@@ -37,11 +35,7 @@ class SameViewRetrieval(RetrievalBackend):
 
     def view_similarities(self, query: Query, features: QueryFeatures) -> np.ndarray:
         """(V,) cosine similarity of the query with every view, -inf for views facing away from its heading."""
-        sims = self.store.index.similarity(features.vlad)
-        if query.heading_deg is not None:
-            away = angle_diff_deg(self.view_heading, query.heading_deg) > self.config["heading_window_deg"]
-            sims = np.where(away, -np.inf, sims)
-        return sims
+        return self.store.similarities(features.vlad, query.heading_deg, self.config["heading_window_deg"])
 
     def score(self, query: Query, features: QueryFeatures) -> NodeScores:
         sims = self.view_similarities(query, features)
