@@ -165,3 +165,61 @@ def test_bad_options_and_folders_are_refused(tiny_store, tmp_path):  # noqa: F81
         refine_city(city, tmp_path / "busy", store_dir=store, progress=False)
     with pytest.raises(RefineError, match="workers"):
         refine_city(city, tmp_path / "o", workers=0)
+
+
+def _straight_road_problem(use_scale: bool):
+    """A straight east-bound road of 11 references 10 m apart whose stored positions drift along the road by up to
+    1.5 m; only the two junctions have (exact) satellite fixes; relative poses and spacing ratios are exact. Returns
+    the true positions (11, 2) and the solved ones."""
+    from peng_geo.geo import LocalFrame
+    from peng_geo.graph.model import CityGraph
+    from peng_geo.refine.adjust import AdjustOptions, Problem, _rotations
+    from peng_geo.refine.relative import RelativeObservation, ScaleObservation
+    from peng_geo.refine.satellite import RegistrationResult
+
+    true_xy = np.column_stack([np.arange(11) * 10.0, np.zeros(11)])
+    drift = 1.5 * np.sin(np.linspace(0.0, np.pi, 11)) + 0.3
+    stored_xy = true_xy + np.column_stack([drift, np.zeros(11)])
+    frame = LocalFrame(52.52, 13.40)
+    lat, lon = frame.to_latlon(stored_xy)
+    graph = CityGraph.from_chains(node_ids=[f"n{i}" for i in range(11)], lat=lat, lon=lon,
+                                  chains=[list(range(11))], yaw_deg=np.full(11, 90.0), frame=frame,
+                                  metadata={"gnss_sigma_m": 1.5, "yaw_sigma_deg": 2.0})
+    stored_xy = graph.xy
+    registrations = {i: RegistrationResult(true_xy[i] - stored_xy[i], np.eye(2) * 1e-4, 0.0, float("nan"), 1.0,
+                                           3.0, True, "") for i in (0, 10)}
+    R_cam = _rotations(np.array([90.0]))[0]
+    relative = [RelativeObservation(f"n{i}", f"n{i + 1}", i, i + 1, 90.0, 90.0, np.eye(3),
+                                    R_cam @ np.array([1.0, 0.0, 0.0]), 200, "edge") for i in range(10)]
+    scales = [ScaleObservation(i, i + 1, i + 2, 0.0, 0.003, 50) for i in range(9)]
+    problem = Problem(graph, stored_xy, registrations, relative, 2.5, AdjustOptions(use_scale=use_scale), scales)
+    solution = problem.solve()
+    return true_xy, stored_xy + solution.dxy
+
+
+def test_spacing_ratios_carry_the_junction_fixes_along_a_straight_road():
+    # Directions of collinear cameras say nothing about their spacing: without the ratios the mid-block drift stays.
+    true_xy, without = _straight_road_problem(use_scale=False)
+    assert np.max(np.hypot(*(without - true_xy).T)) > 0.5
+    true_xy, with_ratios = _straight_road_problem(use_scale=True)
+    assert np.max(np.hypot(*(with_ratios - true_xy).T)) < 0.1      # the GNSS prior still pulls a little
+
+
+def test_spacing_ratios_measured_from_the_store_match_the_true_spacing(tiny_store):  # noqa: F811
+    from peng_geo.references.store import ReferenceStore
+    from peng_geo.refine.relative import edge_scale_observations
+
+    city, store_dir, _ = tiny_store
+    store = ReferenceStore.open(city, store_dir)
+    truth = load_synth_city(city)
+    true_xy = np.array([n.pose.center[:2] for n in truth.nodes])
+    obs = [o for e in range(len(store.graph.edges)) for o in edge_scale_observations(store, e)]
+    assert len(obs) >= 20
+    true_log = np.array([np.log(np.linalg.norm(true_xy[o.node_c] - true_xy[o.node_b])
+                                / np.linalg.norm(true_xy[o.node_b] - true_xy[o.node_a])) for o in obs])
+    error = np.abs(np.array([o.log_ratio for o in obs]) - true_log)
+    # The stored positions are metres off (ratios up to ~30 % wrong); the measured ones are within about 1 %.
+    stored_log = np.array([np.log(np.linalg.norm(store.graph.xy[o.node_c] - store.graph.xy[o.node_b])
+                                  / np.linalg.norm(store.graph.xy[o.node_b] - store.graph.xy[o.node_a])) for o in obs])
+    assert np.median(np.abs(stored_log - true_log)) > 0.05
+    assert np.median(error) < 0.01 and np.mean(error < 3 * 1.5 * np.array([o.sigma for o in obs])) >= 0.8

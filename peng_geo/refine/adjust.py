@@ -14,6 +14,9 @@ each in units of its own standard deviation:
 * **Relative poses** (robust): per observation, the rotation error of the predicted relative rotation (3 components,
   degrees) and the difference of the predicted and measured unit directions (3 components); sigmas grow as
   ``sqrt(reference_inliers / inliers)`` when fewer inliers support a pose.
+* **Scale ratios** (robust): per consecutive triplet (a, b, c) of an edge, ``log|C_c - C_b| - log|C_b - C_a|`` against
+  the measured log ratio, over its sigma times ``scale_sigma_factor``; the metric link along a straight road that the
+  directions cannot give (see :mod:`peng_geo.refine.relative`).
 
 The robust rows use a Cauchy loss with scale ``robust_scale`` (in sigmas): an outlier's pull fades instead of growing,
 so a wrong tile or a wrong relative pose loses to the rest; the priors stay quadratic. The Cauchy loss is not convex,
@@ -32,7 +35,7 @@ import numpy as np
 from scipy import sparse
 
 from peng_geo.graph.model import CityGraph
-from peng_geo.refine.relative import RelativeObservation
+from peng_geo.refine.relative import RelativeObservation, ScaleObservation
 from peng_geo.refine.satellite import RefineError, RegistrationResult
 
 
@@ -51,12 +54,15 @@ class AdjustOptions:
     use_satellite: bool = True
     use_relative: bool = True
     use_satellite_yaw: bool = True
+    use_scale: bool = True
+    scale_sigma_factor: float = 1.5   # the per-point spread understates the error (points share a pose pair)
     graduated_floors: tuple[float, ...] = (0.6, 0.2, 0.0)   # satellite sigma floors (m; x 2 in deg for yaw) per pass
 
     def __post_init__(self) -> None:
         if not self.graduated_floors or self.graduated_floors[-1] != 0.0 or min(self.graduated_floors) < 0:
             raise RefineError(f"graduated_floors must be >= 0 and end with 0, got {self.graduated_floors!r}")
-        for name in ("relative_rotation_sigma_deg", "relative_direction_sigma_deg", "robust_scale"):
+        for name in ("relative_rotation_sigma_deg", "relative_direction_sigma_deg", "robust_scale",
+                     "scale_sigma_factor"):
             if not float(getattr(self, name)) > 0:
                 raise RefineError(f"adjust option {name} must be > 0, got {getattr(self, name)!r}")
         for name in ("gnss_sigma_m", "yaw_sigma_deg"):
@@ -81,8 +87,8 @@ class AdjustOptions:
 class Solution:
     """Per node (N,): corrections ``dxy`` (N, 2) metres and ``dyaw`` (N,) degrees, standard deviations ``sigma_xy``
     (N,) metres (the larger semi-axis of the 2 x 2 covariance) and ``sigma_yaw`` (N,) degrees; per observation the
-    robust weight in [0, 1] (``satellite_weight`` (N,), NaN where none was used; ``relative_weight`` (K,)); and
-    solver information."""
+    robust weight in [0, 1] (``satellite_weight`` (N,), NaN where none was used; ``relative_weight`` (K,);
+    ``scale_weight`` (S,)); and solver information."""
 
     dxy: np.ndarray
     dyaw: np.ndarray
@@ -90,6 +96,7 @@ class Solution:
     sigma_yaw: np.ndarray
     satellite_weight: np.ndarray
     relative_weight: np.ndarray
+    scale_weight: np.ndarray
     info: dict[str, Any]
 
 
@@ -123,10 +130,12 @@ def gnss_prior_operator(graph: CityGraph, correlation_m: float) -> sparse.csr_ma
 
 class Problem:
     """The adjustment problem of one city (see the module docstring). ``tile_xy`` (N, 2): the local position each
-    node's tile is centred on; ``registrations``: node -> accepted RegistrationResult."""
+    node's tile is centred on; ``registrations``: node -> accepted RegistrationResult; ``scales``: the spacing
+    ratios (used when ``opts.use_relative`` and ``opts.use_scale``)."""
 
     def __init__(self, graph: CityGraph, tile_xy: np.ndarray, registrations: dict[int, RegistrationResult],
-                 observations: list[RelativeObservation], camera_height_m: float, opts: AdjustOptions) -> None:
+                 observations: list[RelativeObservation], camera_height_m: float, opts: AdjustOptions,
+                 scales: list[ScaleObservation] | None = None) -> None:
         self.graph, self.opts, self.h = graph, opts, float(camera_height_m)
         self.n = graph.num_nodes
         self.xy = graph.xy.copy()
@@ -155,6 +164,13 @@ class Problem:
         factor = np.sqrt(np.maximum(1.0, opts.reference_inliers / inl)) if len(obs) else np.zeros(0)
         self.rot_sigma = opts.relative_rotation_sigma_deg * factor
         self.dir_sigma = math.radians(opts.relative_direction_sigma_deg) * factor
+        self.scales = list(scales or []) if opts.use_relative and opts.use_scale else []
+        self.abc = np.array([(o.node_a, o.node_b, o.node_c) for o in self.scales], int).reshape(-1, 3)
+        self.log_ratio = np.array([o.log_ratio for o in self.scales], float)
+        self.ratio_sigma0 = np.array([o.sigma for o in self.scales], float) * opts.scale_sigma_factor
+        self.ratio_sigma = self.ratio_sigma0.copy()
+        a, b, cc = (self.xy[self.abc[:, k]] for k in range(3))
+        self.spacing = np.maximum(0.5 * (np.linalg.norm(b - a, axis=1) + np.linalg.norm(cc - b, axis=1)), 1.0)
         self.n_prior = 3 * self.n
         self.max_nfev, self.verbose = 100, 0
 
@@ -164,9 +180,12 @@ class Problem:
         return np.array([np.linalg.cholesky(np.linalg.inv(c)).T for c in cov]).reshape(-1, 2, 2)
 
     def set_floor(self, floor_m: float) -> None:
-        """Floor the satellite sigmas (one pass of the graduated solve)."""
+        """Floor the satellite sigmas (one pass of the graduated solve), and the scale ratios' as the same distance
+        over the triplet's spacing: at full strength from metre-off positions, the ratios would fold a chain onto
+        one end (a local minimum) before the tiles have pulled it into place."""
         self.sat_white = self._whitening(floor_m)
         self.yaw_sigma = np.hypot(self.yaw_sigma0, 2.0 * floor_m)
+        self.ratio_sigma = np.hypot(self.ratio_sigma0, floor_m / self.spacing)
 
     # ------------------------------------------------------------------ residuals
     def residuals(self, x: np.ndarray) -> np.ndarray:
@@ -181,7 +200,17 @@ class Problem:
             parts.append((c[self.yaw_nodes, 2] - self.yaw_target) / self.yaw_sigma)
         if len(self.obs):
             parts.append(self._relative(c).ravel())
+        if len(self.scales):
+            parts.append(self._scale(c))
         return np.concatenate(parts)
+
+    def _scale(self, c: np.ndarray) -> np.ndarray:
+        """(S,): predicted minus measured log spacing ratio per triplet, over its sigma."""
+        xy = self.xy + c[:, :2]
+        a, b, cc = xy[self.abc[:, 0]], xy[self.abc[:, 1]], xy[self.abc[:, 2]]
+        ab = np.maximum(np.linalg.norm(b - a, axis=1), 1e-6)
+        bc = np.maximum(np.linalg.norm(cc - b, axis=1), 1e-6)
+        return (np.log(bc / ab) - self.log_ratio) / self.ratio_sigma
 
     def _relative(self, c: np.ndarray) -> np.ndarray:
         """(K, 6): rotation error (degrees / sigma) and direction difference (/ sigma) per observation."""
@@ -221,6 +250,11 @@ class Problem:
                     rows += [r + k] * 3
                     cols += [3 * node, 3 * node + 1, 3 * node + 2]
             r += 6
+        for triplet in self.abc:
+            for node in triplet:
+                rows += [r, r]
+                cols += [3 * node, 3 * node + 1]
+            r += 1
         return sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(r, 3 * n))
 
     def loss(self, z: np.ndarray) -> np.ndarray:
@@ -260,15 +294,17 @@ class Problem:
             sat_w[self.sat_nodes] = w
             k0 += 2 * len(self.sat_nodes)
         k0 += len(self.yaw_nodes)
-        rel_w = weight[k0:].reshape(-1, 6).min(axis=1) if len(self.obs) else np.zeros(0)
+        rel_w = weight[k0: k0 + 6 * len(self.obs)].reshape(-1, 6).min(axis=1)
+        scale_w = weight[k0 + 6 * len(self.obs):]
         info = {"success": bool(sol.success), "message": str(sol.message), "nfev": int(nfev),
                 "cost_before": float(0.5 * np.sum(self.loss(self.residuals(x0) ** 2)[0])),
                 "cost_after": float(sol.cost), "unknowns": int(3 * self.n), "residuals": int(len(r)),
-                "satellite_nodes": int(len(self.sat_nodes)), "relative_observations": int(len(self.obs))}
+                "satellite_nodes": int(len(self.sat_nodes)), "relative_observations": int(len(self.obs)),
+                "scale_observations": int(len(self.scales))}
         if sol.status < 0:
             raise RefineError(f"the joint adjustment did not converge ({sol.message}); rerun with --no-relative or "
                               "check the inputs")
-        return Solution(c[:, :2].copy(), c[:, 2].copy(), sigma_xy, sigma_yaw, sat_w, rel_w, info)
+        return Solution(c[:, :2].copy(), c[:, 2].copy(), sigma_xy, sigma_yaw, sat_w, rel_w, scale_w, info)
 
 
 def marginal_sigmas(J: sparse.csr_matrix, n: int, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:

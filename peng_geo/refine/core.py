@@ -39,7 +39,8 @@ from peng_geo.graph.io import graph_to_dict, load_graph
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import load_image
 from peng_geo.refine.adjust import AdjustOptions, Problem, Solution
-from peng_geo.refine.relative import RelativeObservation, edge_observations, junction_observations
+from peng_geo.refine.relative import (RelativeObservation, ScaleObservation, edge_observations,
+                                      edge_scale_observations, junction_observations)
 from peng_geo.refine.satellite import RefineError, RegistrationResult, SatelliteOptions, register_to_tile
 
 FORMAT = "peng-geo/refine"
@@ -213,13 +214,14 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
     # Phase 2: relative poses (edges from the store, junction crossings computed here).
     t = time.perf_counter()
     observations = _relative_evidence(store, out, opts, workers, scheduler, progress, failures)
+    scales = _scale_evidence(store, opts)
     timings["relative_s"] = time.perf_counter() - t
 
     # Phase 3: the joint adjustment.
     t = time.perf_counter()
     tiles = tile_centres_xy(graph)
     accepted = {i: r for i, r in registrations.items() if r.accepted}
-    problem = Problem(graph, tiles, accepted, observations, height, opts.adjust)
+    problem = Problem(graph, tiles, accepted, observations, height, opts.adjust, scales)
     solution = problem.solve()
     timings["adjust_s"] = time.perf_counter() - t
 
@@ -276,6 +278,13 @@ def _relative_evidence(store, out: Path, opts: RefineOptions, workers: int, sche
         if p.is_file():
             obs += [RelativeObservation.from_dict(d) for d in json.loads(p.read_text(encoding="utf-8"))]
     return obs
+
+
+def _scale_evidence(store, opts: RefineOptions) -> list[ScaleObservation]:
+    """The spacing ratios along every edge (from the store's triangulated points; no matching)."""
+    if store is None or not (opts.adjust.use_relative and opts.adjust.use_scale):
+        return []
+    return [o for e in range(len(store.graph.edges)) for o in edge_scale_observations(store, e)]
 
 
 # ---------------------------------------------------------------------------------------------------- outputs
@@ -339,6 +348,9 @@ def _report(graph: CityGraph, sol: Solution, regs: dict[int, RegistrationResult]
         for node in (o.node_a, o.node_b):
             rel_count[node] += 1
             rel_down[node] += int(w < 0.25)
+    scale_count = np.zeros(n, int)
+    for o in problem.scales:
+        scale_count[[o.node_a, o.node_b, o.node_c]] += 1
     nodes = []
     for i in range(n):
         r = regs.get(i)
@@ -358,7 +370,8 @@ def _report(graph: CityGraph, sol: Solution, regs: dict[int, RegistrationResult]
                       "shift_m": float(np.hypot(*sol.dxy[i])), "dyaw_deg": float(sol.dyaw[i]),
                       "sigma_xy_m": float(sol.sigma_xy[i]), "sigma_yaw_deg": float(sol.sigma_yaw[i]),
                       "satellite": sat, "relative": {"observations": int(rel_count[i]),
-                                                     "down_weighted": int(rel_down[i])},
+                                                     "down_weighted": int(rel_down[i]),
+                                                     "scale_ratios": int(scale_count[i])},
                       "prior_fallback": not used})
     shift = np.hypot(sol.dxy[:, 0], sol.dxy[:, 1])
     status = [nd["satellite"]["status"] for nd in nodes]
@@ -367,7 +380,9 @@ def _report(graph: CityGraph, sol: Solution, regs: dict[int, RegistrationResult]
             "prior_sigmas": dict(zip(("gnss_sigma_m", "yaw_sigma_deg"), problem.opts.sigmas(graph))),
             "satellite": {s: status.count(s) for s in ("used", "rejected", "outlier", "missing")},
             "relative": {"edge": sources.count("edge"), "junction": sources.count("junction"),
-                         "down_weighted": int(np.sum(sol.relative_weight < 0.25))},
+                         "down_weighted": int(np.sum(sol.relative_weight < 0.25)),
+                         "scale_ratios": len(problem.scales),
+                         "scale_down_weighted": int(np.sum(sol.scale_weight < 0.25))},
             "shift_m": {"median": float(np.median(shift)), "p90": float(np.percentile(shift, 90)),
                         "max": float(shift.max())},
             "sigma_xy_m": {"median": float(np.median(sol.sigma_xy)), "p90": float(np.percentile(sol.sigma_xy, 90))},

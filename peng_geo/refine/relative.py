@@ -10,6 +10,14 @@
 
 An observation says: the centre of view b, seen from view a, lies along ``direction`` (unit, camera a's frame), and
 b's rotation is ``R`` times a's (``R_b = R R_a``); ``inliers`` weighs it.
+
+Directions alone leave the spacing of the references along a straight road free (every pairwise direction of
+collinear cameras is the same), and a satellite tile mid-block constrains a node only across the road. The metric
+link along the road is a **scale ratio** per consecutive triplet (a, b, c) of an edge's chain: the points that view b
+shares with both of its pairs were triangulated once from (a, b) and once from (b, c); a point's depth in b, divided
+by the pair's baseline, is its depth in units of that baseline, so the ratio of the two unit depths is
+``|C_c - C_b| / |C_b - C_a|`` whatever the baselines used to triangulate (:class:`ScaleObservation`). Chained along an
+edge, the ratios carry the junctions' well-registered positions into the middle of the block.
 """
 from __future__ import annotations
 
@@ -67,6 +75,67 @@ def edge_observations(store: ReferenceStore, edge: int) -> list[RelativeObservat
             va, vb = store.view(p.view_a), store.view(p.view_b)
             out.append(_observation(va, vb, p.relative.R, p.relative.t, p.num_inliers, "edge"))
     return out
+
+
+@dataclass(frozen=True)
+class ScaleObservation:
+    """The measured spacing ratio ``|C_c - C_b| / |C_b - C_a|`` of three consecutive references (nodes ``node_a``,
+    ``node_b``, ``node_c`` of one edge, views facing one way) as ``log_ratio``, with its standard error
+    ``sigma`` (from the spread of the per-point ratios) and the number of shared points ``points``."""
+
+    node_a: int
+    node_b: int
+    node_c: int
+    log_ratio: float
+    sigma: float
+    points: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"node_a": self.node_a, "node_b": self.node_b, "node_c": self.node_c, "log_ratio": self.log_ratio,
+                "sigma": self.sigma, "points": self.points}
+
+
+def edge_scale_observations(store: ReferenceStore, edge: int, min_points: int = 12,
+                            sigma_floor: float = 0.003) -> list[ScaleObservation]:
+    """The spacing ratios of every consecutive triplet along ``edge``, both directions of travel, from the store's
+    triangulated points (see the module docstring). ``sigma``: 1.4826 MAD / sqrt(points) of the per-point log ratios,
+    floored at ``sigma_floor`` (the points share one pair of poses, so they are not fully independent)."""
+    prior = store.edge_prior(edge)
+    if prior is None:
+        return []
+    out = []
+    for d in DIRECTIONS:
+        pairs = prior.pairs[d]
+        for first, second in zip(pairs[:-1], pairs[1:]):
+            obs = _scale_ratio(store, prior.poses, first, second, min_points, sigma_floor)
+            if obs is not None:
+                out.append(obs)
+    return out
+
+
+def _scale_ratio(store: ReferenceStore, poses: dict, first, second, min_points: int,
+                 sigma_floor: float) -> ScaleObservation | None:
+    """One triplet's ratio from the points view b shares with its pairs ``first`` (a, b) and ``second`` (b, c)."""
+    if first.view_b != second.view_a:
+        return None
+    _, i1, i2 = np.intersect1d(first.index_b, second.index_a, return_indices=True)
+    if len(i1) < min_points:
+        return None
+    pa, pb, pc = poses[first.view_a], poses[first.view_b], poses[second.view_b]
+    base_ab = float(np.linalg.norm(pb.center - pa.center))
+    base_bc = float(np.linalg.norm(pc.center - pb.center))
+    if min(base_ab, base_bc) < 1e-6:
+        return None
+    depth_ab = (first.points3D[i1] - pb.center) @ pb.R[2] / base_ab       # in units of |C_b - C_a|
+    depth_bc = (second.points3D[i2] - pb.center) @ pb.R[2] / base_bc      # in units of |C_c - C_b|
+    ok = (depth_ab > 0) & (depth_bc > 0)
+    if ok.sum() < min_points:
+        return None
+    log_ratios = np.log(depth_ab[ok] / depth_bc[ok])
+    centre = float(np.median(log_ratios))
+    spread = 1.4826 * float(np.median(np.abs(log_ratios - centre))) / math.sqrt(int(ok.sum()))
+    nodes = [store.view(name).node for name in (first.view_a, first.view_b, second.view_b)]
+    return ScaleObservation(*nodes, centre, max(spread, sigma_floor), int(ok.sum()))
 
 
 def _observation(va: View, vb: View, R: np.ndarray, t: np.ndarray, inliers: int, source: str) -> RelativeObservation:
