@@ -31,9 +31,13 @@ def int_type(minimum: int | None = None) -> Callable[[str], int]:
     return parse
 
 
-def float_type(minimum: float | None = None, *, exclusive: bool = False) -> Callable[[str], float]:
-    """An argparse ``type=`` for finite floats, optionally ``>= minimum`` (``> minimum`` when ``exclusive``)."""
+def float_type(minimum: float | None = None, *, exclusive: bool = False,
+               maximum: float | None = None) -> Callable[[str], float]:
+    """An argparse ``type=`` for finite floats, optionally ``>= minimum`` (``> minimum`` when ``exclusive``) and
+    ``<= maximum``."""
     bound = "" if minimum is None else f" {'>' if exclusive else '>='} {minimum:g}"
+    if maximum is not None:
+        bound += f"{' and' if bound else ''} <= {maximum:g}"
 
     def parse(text: str) -> float:
         try:
@@ -41,7 +45,8 @@ def float_type(minimum: float | None = None, *, exclusive: bool = False) -> Call
         except ValueError:
             raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
         too_small = minimum is not None and (value <= minimum if exclusive else value < minimum)
-        if not math.isfinite(value) or too_small:
+        too_large = maximum is not None and value > maximum
+        if not math.isfinite(value) or too_small or too_large:
             raise argparse.ArgumentTypeError(f"must be a finite number{bound}, got {text!r}")
         return value
     return parse

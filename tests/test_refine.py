@@ -153,6 +153,23 @@ def test_registration_recovers_a_known_tile_shift(tiny_dir):  # noqa: F811
     assert np.linalg.norm(base.offset_m - truth) < 0.3
 
 
+def test_a_perspective_photo_registers_to_its_tile(tiny_dir):  # noqa: F811
+    """A reference that is a perspective photo (cut here from the panorama, looking 20 deg down the road) sees only
+    the ground in its view; it still finds the camera on the tile, and a known tile shift moves it by exactly that."""
+    from peng_geo.imagery import perspective_crop
+
+    city = load_synth_city(tiny_dir)
+    n, yaw = city.nodes[5], float(city.graph.yaw_deg[5])
+    photo = perspective_crop(load_image(n.panorama), yaw, 90.0, yaw, -20.0, (640, 480)).image
+    tile = load_image(n.satellite)
+    opts = SatelliteOptions(yaw_range_deg=0, photo_hfov_deg=90.0, photo_pitch_deg=-20.0)
+    base = register_to_tile(photo, tile, yaw, 2.5, opts)
+    shifted = register_to_tile(photo, np.roll(tile, (10, -15), axis=(0, 1)), yaw, 2.5, opts)
+    assert base.accepted and shifted.accepted
+    assert np.allclose(shifted.offset_m - base.offset_m, [-3.0, -2.0], atol=0.1)
+    assert np.linalg.norm(base.offset_m - (n.pose.center[:2] - n.satellite_centre_xy)) < 0.3
+
+
 def test_bad_options_and_folders_are_refused(tiny_store, tmp_path):  # noqa: F811
     city, store, _ = tiny_store
     with pytest.raises(RefineError, match="yaw_step_deg"):

@@ -29,6 +29,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="prior sigma of the stored positions, metres (default: graph metadata, else 1.5)")
     p.add_argument("--yaw-sigma", type=float_type(minimum=0, exclusive=True), default=None,
                    help="prior sigma of the stored yaws, degrees (default: graph metadata, else 2)")
+    p.add_argument("--photo-fov", type=float_type(minimum=10, maximum=170), default=90.0,
+                   help="perspective reference photos: horizontal field of view, degrees (default 90)")
+    p.add_argument("--photo-pitch", type=float_type(minimum=-80, maximum=30), default=0.0,
+                   help="perspective reference photos: tilt up, degrees (negative looks down; default 0)")
+    p.add_argument("--no-scale", action="store_true",
+                   help="leave out the spacing ratios along edges (the metric link along a road)")
     p.add_argument("--no-junctions", action="store_true", help="skip the relative poses across junctions")
     p.add_argument("--no-relative", action="store_true",
                    help="no relative poses at all (satellite and priors only; no store needed with --no-colmap)")
@@ -38,7 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from peng_geo.refine import AdjustOptions, RefineOptions, refine_city
+    from peng_geo.refine import AdjustOptions, RefineOptions, SatelliteOptions, refine_city
 
     city = input_folder(args.city, "CITY", "city folder")
     if not (city / "graph.json").is_file():
@@ -50,8 +56,9 @@ def _run(args: argparse.Namespace) -> int:
                          argument="out_dir")
     if args.store is not None:
         input_folder(args.store, "--store", "store folder")
-    opts = RefineOptions(adjust=AdjustOptions(gnss_sigma_m=args.gnss_sigma, yaw_sigma_deg=args.yaw_sigma,
-                                              use_relative=not args.no_relative),
+    opts = RefineOptions(satellite=SatelliteOptions(photo_hfov_deg=args.photo_fov, photo_pitch_deg=args.photo_pitch),
+                         adjust=AdjustOptions(gnss_sigma_m=args.gnss_sigma, yaw_sigma_deg=args.yaw_sigma,
+                                              use_relative=not args.no_relative, use_scale=not args.no_scale),
                          camera_height_m=args.camera_height, junctions=not args.no_junctions,
                          colmap=not args.no_colmap)
     r = refine_city(city, out, opts, store_dir=args.store, workers=args.workers, scheduler=args.scheduler,
@@ -59,7 +66,8 @@ def _run(args: argparse.Namespace) -> int:
     s = r["satellite"]
     print(f"wrote {out}: {r['nodes_total']} nodes refined in {r['timings']['total_s']:.1f} s; satellite used "
           f"{s['used']}, rejected {s['rejected']}, outliers {s['outlier']}, missing {s['missing']}; relative poses "
-          f"{r['relative']['edge']} along edges + {r['relative']['junction']} across junctions; shift median "
+          f"{r['relative']['edge']} along edges + {r['relative']['junction']} across junctions, "
+          f"{r['relative']['scale_ratios']} spacing ratios; shift median "
           f"{r['shift_m']['median']:.2f} m; sigma median {r['sigma_xy_m']['median']:.3f} m / "
           f"{r['sigma_yaw_deg']['median']:.3f} deg")
     return 0

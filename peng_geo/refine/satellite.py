@@ -1,7 +1,9 @@
-"""Absolute evidence per node: the panorama's ground plane registered to the node's satellite tile.
+"""Absolute evidence per node: the street image's ground plane registered to the node's satellite tile.
 
-The panorama is projected onto the ground plane (z = 0, the camera ``camera_height_m`` above it) as a north-up image
-with the tile's pixel size, centred on the camera; both images become gradient magnitudes, are windowed (an annulus
+The street image (an equirectangular panorama, W == 2 H, or a perspective photo: a pinhole of horizontal FOV
+``photo_hfov_deg`` pitched by ``photo_pitch_deg``, facing the node's yaw) is projected onto the ground plane (z = 0, the
+camera ``camera_height_m`` above it) as a north-up image with the tile's pixel size, centred on the camera (a photo
+covers only the part of the ground in its view; the rest is masked out, its border's gradients too); both images become gradient magnitudes, are windowed (an annulus
 of ``min_radius_m``-``max_radius_m`` around the camera for the ground, a Hann window for both) and phase-correlated.
 The correlation peak is the camera's offset from the tile centre. The search runs over the peak position (the whole
 tile, restricted to ``max_shift_m``) and over a small range of yaw corrections (the panorama re-projected for each);
@@ -51,13 +53,17 @@ class SatelliteOptions:
     min_sigma_m: float = 0.05
     min_sigma_yaw_deg: float = 0.1
     yaw_sigma_scale: float = 0.2      # peak-width sigma -> precision (calibrated on the tiny city, checked on demo)
+    photo_hfov_deg: float = 90.0      # perspective reference photos: horizontal FOV (as ViewOptions.photo_fov_deg)
+    photo_pitch_deg: float = 0.0      # and tilt up (negative: looking down at the road)
 
     def __post_init__(self) -> None:
         checks = {"m_per_px": self.m_per_px > 0, "max_radius_m": self.max_radius_m > self.min_radius_m >= 0,
                   "yaw_step_deg": self.yaw_step_deg > 0, "yaw_range_deg": self.yaw_range_deg >= 0,
                   "max_shift_m": self.max_shift_m > 0, "exclusion_m": self.exclusion_m > 0,
                   "min_ratio": self.min_ratio >= 1.0, "min_sigma_m": self.min_sigma_m > 0,
-                  "min_sigma_yaw_deg": self.min_sigma_yaw_deg > 0, "yaw_sigma_scale": self.yaw_sigma_scale > 0}
+                  "min_sigma_yaw_deg": self.min_sigma_yaw_deg > 0, "yaw_sigma_scale": self.yaw_sigma_scale > 0,
+                  "photo_hfov_deg": 10.0 <= self.photo_hfov_deg <= 170.0,
+                  "photo_pitch_deg": -80.0 <= self.photo_pitch_deg <= 30.0}
         for name, ok in checks.items():
             if not ok or not math.isfinite(float(getattr(self, name))):
                 raise RefineError(f"satellite option {name} = {getattr(self, name)!r} is out of range "
@@ -102,19 +108,44 @@ def grid_offsets_m(size_px: int, m_per_px: float) -> tuple[np.ndarray, np.ndarra
     return (j - c) * m_per_px, -(i - c) * m_per_px
 
 
-def ground_projection(pano_gray: np.ndarray, pano_yaw_deg: float, camera_height_m: float, size_px: int,
-                      m_per_px: float) -> np.ndarray:
-    """The panorama (H, W) float32, W == 2 H, projected onto the ground plane: a north-up (size, size) float32 image
-    centred on the camera, at ``m_per_px``; the panorama's centre column faces ``pano_yaw_deg``."""
-    h, w = pano_gray.shape[:2]
+def is_panorama(image: np.ndarray) -> bool:
+    """An equirectangular panorama (W == 2 H) rather than a perspective photo."""
+    return image.shape[1] == 2 * image.shape[0]
+
+
+def ground_projection(street_gray: np.ndarray, yaw_deg: float, camera_height_m: float, size_px: int,
+                      m_per_px: float, hfov_deg: float = 90.0, pitch_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """The street image (H, W) float32 projected onto the ground plane: a north-up (size, size) float32 image
+    centred on the camera at ``m_per_px``, and where it shows the ground (size, size) bool. A panorama (W == 2 H):
+    its centre column faces ``yaw_deg``, it sees every ground point. A perspective photo: a pinhole of horizontal
+    FOV ``hfov_deg`` looking along ``yaw_deg``, tilted up by ``pitch_deg``; it sees the ground points in its view."""
     dx, dy = grid_offsets_m(size_px, m_per_px)
-    r = np.maximum(np.hypot(dx, dy), 1e-3)
-    bearing = np.degrees(np.arctan2(dx, dy))
-    elevation = -np.degrees(np.arctan2(camera_height_m, r))
-    rel = (bearing - pano_yaw_deg + 180.0) % 360.0 - 180.0
-    u = ((rel / 360.0 + 0.5) * w - 0.5).astype(np.float32)
-    v = ((90.0 - elevation) / 180.0 * h - 0.5).astype(np.float32)
-    return cv2.remap(pano_gray, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    if is_panorama(street_gray):
+        h, w = street_gray.shape[:2]
+        r = np.maximum(np.hypot(dx, dy), 1e-3)
+        bearing = np.degrees(np.arctan2(dx, dy))
+        elevation = -np.degrees(np.arctan2(camera_height_m, r))
+        rel = (bearing - yaw_deg + 180.0) % 360.0 - 180.0
+        u = ((rel / 360.0 + 0.5) * w - 0.5).astype(np.float32)
+        v = ((90.0 - elevation) / 180.0 * h - 0.5).astype(np.float32)
+        image = cv2.remap(street_gray, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        return image, np.ones(image.shape, bool)
+    from peng_geo.imagery import camera_rotation
+    from solvers import Camera
+
+    h, w = street_gray.shape[:2]
+    camera = Camera.from_fov(hfov_deg, w, h)
+    ground = np.stack([dx, dy, np.full_like(dx, -camera_height_m)], axis=-1)      # camera at the origin
+    cam = ground @ camera_rotation(yaw_deg, pitch_deg).T
+    depth = cam[..., 2]
+    ahead = depth > 0.1
+    z = np.where(ahead, depth, 1.0)
+    u = camera.fx * cam[..., 0] / z + camera.cx
+    v = camera.fy * cam[..., 1] / z + camera.cy
+    seen = ahead & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+    image = cv2.remap(street_gray, np.where(seen, u, -1).astype(np.float32), np.where(seen, v, -1).astype(np.float32),
+                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return image, seen
 
 
 def _gradient(img: np.ndarray) -> np.ndarray:
@@ -168,20 +199,21 @@ def _peak(surface: np.ndarray, max_shift_px: float, exclusion_px: float) -> tupl
     return np.array([mx - c, my - c]), height, ratio, np.array([[cxx, cxy], [cxy, cyy]])
 
 
-def register_to_tile(pano_rgb: np.ndarray, tile_rgb: np.ndarray, pano_yaw_deg: float, camera_height_m: float,
+def register_to_tile(street_rgb: np.ndarray, tile_rgb: np.ndarray, yaw_deg: float, camera_height_m: float,
                      opts: SatelliteOptions) -> RegistrationResult:
-    """Register one panorama (H, W, 3) uint8 to its satellite tile (N, N, 3) uint8 (see the module docstring)."""
+    """Register one street image (H, W, 3) uint8 (a panorama, or a perspective photo facing ``yaw_deg``) to its
+    satellite tile (N, N, 3) uint8 (see the module docstring)."""
     if tile_rgb.ndim != 3 or tile_rgb.shape[0] != tile_rgb.shape[1]:
         return _rejected(f"the satellite tile is not square ({tile_rgb.shape[1]}x{tile_rgb.shape[0]})")
     n = tile_rgb.shape[0]
-    pano = cv2.cvtColor(pano_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    pano = cv2.cvtColor(street_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
     tile = cv2.cvtColor(tile_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
     hann, annulus = _windows(n, opts)
     tile_g = _gradient(tile) * hann
     if float(tile_g.std()) < 1e-3:
         return _rejected("the satellite tile is blank (no gradients)")
     tile_g -= tile_g.mean()
-    search = _YawSearch(pano, tile_g, annulus, pano_yaw_deg, camera_height_m, opts)
+    search = _YawSearch(pano, tile_g, annulus, yaw_deg, camera_height_m, opts)
     k, yaws, heights = search.run()
     shift_px, height, ratio, shape_cov = max(search.found.values(), key=lambda f: f[1])
     dyaw, sigma_yaw = _yaw_peak(yaws, heights, k, opts)
@@ -220,8 +252,11 @@ class _YawSearch:
         dyaw = float(round(dyaw, 6))
         if dyaw not in self.found:
             o, n = self.opts, self.tile_g.shape[0]
-            ground = _gradient(ground_projection(self.pano, self.yaw0 + dyaw, self.height, n, o.m_per_px))
-            ground = ground * self.annulus
+            image, seen = ground_projection(self.pano, self.yaw0 + dyaw, self.height, n, o.m_per_px,
+                                            o.photo_hfov_deg, o.photo_pitch_deg)
+            # Eroded so that the edge of a photo's view (image against the masked zeros) adds no gradient.
+            seen = cv2.erode(seen.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(np.float32)
+            ground = _gradient(image) * self.annulus * seen
             ground -= ground.mean()
             self.found[dyaw] = _peak(correlation_surface(ground, self.tile_g), o.max_shift_m / o.m_per_px,
                                      o.exclusion_m / o.m_per_px)
