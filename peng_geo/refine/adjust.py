@@ -270,6 +270,14 @@ class Problem:
 
     # ------------------------------------------------------------------ solving
     def solve(self) -> Solution:
+        """The graduated robust solve; BLAS held to one thread: lsmr's work is thousands of vector norms and dots,
+        which multi-threaded OpenBLAS runs 5x slower on a busy 2-core machine (manhattan: 99 s against 21 s)."""
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._solve()
+
+    def _solve(self) -> Solution:
         from scipy.optimize import least_squares
 
         x0 = np.zeros(3 * self.n)
