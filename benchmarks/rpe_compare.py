@@ -44,6 +44,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--limit", type=int, help="at most N items per real data set")
     ap.add_argument("--matchers", nargs="+", help="matcher names (default: every available one)")
     ap.add_argument("--paths", nargs="+", default=list(PATHS), choices=list(PATHS))
+    ap.add_argument("--solvers", nargs="+", help="only these absolute / relative solvers (default: every one)")
     return ap.parse_args(argv)
 
 
@@ -95,6 +96,8 @@ def select_methods(args: argparse.Namespace) -> tuple[list, dict[str, list[str]]
     if args.quick:
         solvers = {"absolute": [s for s in solvers["absolute"] if s in QUICK["absolute"]],
                    "relative": [s for s in solvers["relative"] if s in QUICK["relative"]]}
+    if args.solvers:
+        solvers = {kind: [s for s in names if s in args.solvers] for kind, names in solvers.items()}
     return specs, solvers, {"matchers": missing_m, "solvers": missing_s}
 
 

@@ -205,17 +205,159 @@ def test_tiny_city_end_to_end_rows_schema_and_accuracy(tiny_dir, tmp_path):
     from benchmarks.rpe.runner import run_dataset
     ds = datasets.load_synthetic(tiny_dir, "exact", limit=8)
     results = run_dataset(ds, [methods.MatcherSpec("sift", "sift")], {"absolute": ["pycolmap"], "relative": []},
-                          ("tri4",), tmp_path / "cache", log=lambda s: None)
+                          ("tri4", "mle", "map"), tmp_path / "cache", log=lambda s: None)
     rows = {r.row["path"]: r.row for r in results}
-    assert set(rows) == {"baseline", "tri4"} and rows["tri4"]["n"] == 6  # 2 of 8 items are validation
+    assert set(rows) == {"baseline", "tri4", "mle", "map"} and rows["tri4"]["n"] == 6  # 2 of 8 are validation
     # exact poses: wrongly labelled crops would put the query metres off, not decimetres
-    assert rows["tri4"]["median_pos_err_m"] < 0.5 and rows["tri4"]["success_rate"] >= 0.8
+    for path in ("tri4", "mle", "map"):
+        assert rows[path]["median_pos_err_m"] < 0.5 and rows[path]["success_rate"] >= 0.8, path
+    # reference-only work is offline: the 2D-3D path matches the query once, so it charges less online
+    assert rows["map"]["median_offline_s"] > 0 and rows["map"]["median_match_s"] < rows["tri4"]["median_match_s"]
     write_outputs(tmp_path / "out", results, {"matchers": {"loftr": "weights missing"}}, {})
     doc = json.loads((tmp_path / "out" / "results.json").read_text())
     assert set(JSON_FIELDS) <= set(doc["rows"][0]) and doc["unavailable"]["matchers"]["loftr"] == "weights missing"
-    assert (tmp_path / "out" / "results.csv").read_text().count("\n") == 3
+    assert (tmp_path / "out" / "results.csv").read_text().count("\n") == 5
     assert (tmp_path / "out" / "cdf_synthetic.png").stat().st_size > 1000
     # a rerun reads every match from the cache (nothing recomputed: same timings)
     again = run_dataset(ds, [methods.MatcherSpec("sift", "sift")], {"absolute": ["pycolmap"], "relative": []},
                         ("tri4",), tmp_path / "cache", log=lambda s: None)
-    assert [r.row["median_match_s"] for r in again] == [r.row["median_match_s"] for r in results]
+    assert [r.row["median_match_s"] for r in again] == [r.row["median_match_s"] for r in results[:2]]
+
+
+# ---------------------------------------------------------------------------------------------------- ML paths
+def _scene(seed: int, n_points: int = 150, noise_px: float = 0.5):
+    """Known geometry: points 8-40 m ahead, four references 5 m apart on the x axis looking +z, the query between
+    the middle two; every projection with Gaussian pixel noise. Returns (cam, ref poses, query pose, points,
+    noisy pixels per view (5, N, 2), the query last)."""
+    from solvers import Camera
+    rng = np.random.default_rng(seed)
+    cam = Camera(320.0, 320.0, 319.5, 239.5, 640, 480)
+    X = np.c_[rng.uniform(-12, 12, n_points), rng.uniform(-4, 3, n_points), rng.uniform(8, 40, n_points)]
+    refs = [Pose.from_center(np.eye(3), np.array([x, 0.0, 0.0])) for x in (-5.0, 0.0, 5.0, 10.0)]
+    yaw = Rotation.from_euler("y", 3, degrees=True).as_matrix()
+    query = Pose.from_center(yaw, np.array([2.1, 0.2, 0.4]))
+    px = np.stack([cam.project(p.transform(X)) for p in (*refs, query)])
+    return cam, refs, query, X, px + rng.normal(0, noise_px, px.shape)
+
+
+def test_triangulate_tracks_is_exact_without_noise_and_nan_for_single_observations():
+    from solvers.bundle import Observations, triangulate_tracks
+    cam, refs, _, X, _ = _scene(0)
+    px = np.stack([cam.project(p.transform(X)) for p in refs])
+    n = len(X)
+    # point i seen by views 0..(i % 4) (one to four views): the one-view points cannot be placed
+    obs = [(i, v) for i in range(n) for v in range(i % 4 + 1)]
+    o = Observations([i for i, _ in obs], [v for _, v in obs], np.array([px[v, i] for i, v in obs]))
+    got = triangulate_tracks(o, [(cam, p) for p in refs], n)
+    single = np.arange(n) % 4 == 0
+    assert np.all(np.isnan(got[single])) and np.allclose(got[~single], X[~single], atol=1e-6)
+
+
+def test_joint_refinement_beats_two_view_triangulation_plus_pnp():
+    """The ML estimate (all four references' and the query's observations, reference poses fixed) must be more
+    accurate than triangulating the two nearest references and running PnP on the same noisy pixels, and exact
+    without noise."""
+    from solvers import estimate_absolute_pose, triangulate
+    from solvers.bundle import Observations, refine_structure, triangulate_ml
+    plain, ml = [], []
+    for seed in range(6):
+        cam, refs, query, X, px = _scene(seed)
+        n = len(X)
+        X2, ok = triangulate(px[1], px[2], cam, refs[1], cam, refs[2], min_triangulation_angle_deg=0.0)
+        pnp = estimate_absolute_pose(px[4][ok], X2[ok], cam, "poselib", seed=0, max_error_px=2.0)
+        plain.append(np.linalg.norm(pnp.pose.center - query.center))
+        views = [(cam, p) for p in refs]
+        o = Observations(np.repeat(np.arange(n), 4), np.tile(np.arange(4), n), px[:4].transpose(1, 0, 2).reshape(-1, 2))
+        Xml, valid, _ = triangulate_ml(o, views, n, max_error_px=4.0, min_angle_deg=0.0)
+        idx = np.flatnonzero(valid)
+        local = np.full(n, -1)
+        local[idx] = np.arange(len(idx))
+        keep = valid[o.point]
+        joint = Observations(np.r_[local[o.point[keep]], np.arange(len(idx))], np.r_[o.view[keep], np.full(len(idx), 4)],
+                             np.r_[o.pixels[keep], px[4][idx]])
+        _, pose, _ = refine_structure(Xml[idx], joint, views + [(cam, pnp.pose)], free_view=4, scale_px=2.0)
+        ml.append(np.linalg.norm(pose.center - query.center))
+    assert np.median(ml) < 0.8 * np.median(plain) and sum(a < b for a, b in zip(ml, plain)) >= 4, (ml, plain)
+    # noise-free: back to the truth from a start about as far off as PnP's (a few pixels; the Cauchy loss has a
+    # basin, not a global guarantee: from 0.3 m off it stalls)
+    cam, refs, query, X, _ = _scene(0)
+    px = np.stack([cam.project(p.transform(X)) for p in (*refs, query)])
+    n = len(X)
+    o = Observations(np.repeat(np.arange(n), 5), np.tile(np.arange(5), n), px.transpose(1, 0, 2).reshape(-1, 2))
+    start = Pose.from_center(query.R @ Rotation.from_rotvec([0.002, -0.002, 0.001]).as_matrix(), query.center + 0.05)
+    _, pose, err = refine_structure(X + 0.02, o, [(cam, p) for p in refs] + [(cam, start)], free_view=4,
+                                    max_nfev=200)
+    assert np.linalg.norm(pose.center - query.center) < 1e-5 and np.max(err) < 1e-4
+
+
+def test_tracks_join_references_drop_inconsistent_ones_and_link_the_query():
+    from benchmarks.rpe.tracks import build_tracks, link_query, track_descriptors
+    cam, refs, _, X, px = _scene(1, n_points=6, noise_px=0.0)
+    views = [(cam, p) for p in refs[:3]]
+
+    def pm(a: int, b: int, idx: list[tuple[int, int]], kp_a: np.ndarray, kp_b: np.ndarray) -> PairMatches:
+        i = np.array(idx)
+        return PairMatches(kp_a[i[:, 0]], kp_b[i[:, 1]], np.ones(len(i)), i, 0.0)
+
+    # feature f of every reference is point f, plus reference 0's feature 6 that reference 2's feature 5 also
+    # matches (no mutual check): point 5's track then holds two features of one image, inconsistent, dropped
+    kp0 = np.r_[px[0], px[0][5:6] + 40.0]
+    pairs = [(0, 1, pm(0, 1, [(f, f) for f in range(6)], kp0, px[1])),
+             (2, 0, pm(2, 0, [(0, 0), (1, 1), (5, 5), (5, 6)], px[2], kp0))]
+    tm = build_tracks(pairs, views, max_error_px=2.0, min_angle_deg=0.0)
+    assert tm.num_valid == 5
+    valid_pts = tm.points[tm.valid]
+    assert np.allclose(np.sort(valid_pts[:, 2]), np.sort(X[:5, 2]), atol=1e-6)
+    # the query: features 10..12 match points 0..2 (feature 10 through two references); feature 13 matches
+    # point 4 in reference 0 and point 3 in reference 1 (a tie: the nearer reference, listed first, wins);
+    # feature 14 matches point 3 in reference 1 only
+    qpx = np.arange(30, dtype=float).reshape(15, 2)
+
+    def qm(idx: list[tuple[int, int]], kp_ref: np.ndarray) -> PairMatches:
+        i = np.array(idx)
+        return PairMatches(qpx[i[:, 0]], kp_ref[i[:, 1]], np.ones(len(i)), i, 0.0)
+
+    q0 = qm([(10, 0), (11, 1), (12, 2), (13, 4)], kp0)
+    q1 = qm([(10, 0), (13, 3), (14, 3)], px[1])
+    q_px, tid, keys = link_query(tm, [(0, q0), (1, q1)])
+    point_of = {int(k): int(np.argmin(np.linalg.norm(X - tm.points[t], axis=1))) for k, t in zip(keys, tid)}
+    assert point_of == {10: 0, 11: 1, 12: 2, 13: 4, 14: 3}
+    assert np.array_equal(q_px[list(keys).index(13)], qpx[13])
+    # one descriptor per valid track: the normalised mean (float), the bitwise majority (binary)
+    d = {v: np.eye(8, dtype=np.float32)[:7] * 512 for v in range(3)}
+    ids, desc = track_descriptors(tm, d)
+    assert list(ids) == list(np.flatnonzero(tm.valid)) and np.allclose(np.linalg.norm(desc, axis=1), 512)
+    b = {v: np.packbits(np.eye(8, dtype=bool)[:7] | (v == 0), axis=1) for v in range(3)}
+    _, bits = track_descriptors(tm, b)
+    assert bits.dtype == np.uint8 and bits.shape == (5, 1)
+
+
+def test_outer_references_pair_with_the_nearer_near_reference():
+    from benchmarks.rpe.mle import ref_pairs
+    cam = _scene(0)[0]
+
+    def item(xs: list[float]) -> datasets.Item:
+        views = [datasets.View(f"r{x}", Path("x.png"), cam, Pose.from_center(np.eye(3), np.array([x, 0, 0])),
+                               Pose.from_center(np.eye(3), np.array([x, 0, 0]))) for x in xs]
+        return datasets.Item("i", views[0], tuple(views), "test")
+
+    assert ref_pairs(item([0.0, 10.0, -10.0, 20.0])) == [(0, 1), (2, 0), (1, 3)]
+    assert ref_pairs(item([0.0, 10.0, 20.0])) == [(0, 1), (1, 2)]  # KITTI's first interval: no reference before
+
+
+def test_online_time_excludes_reference_only_matches():
+    cam = _scene(0)[0]
+    views = [datasets.View(n, Path("x.png"), cam, Pose(), Pose()) for n in ("q", "a", "b")]
+    it = datasets.Item("i", views[0], (views[1], views[2]), "test")
+    times = {("q", "a"): 0.1, ("q", "b"): 0.2, ("a", "b"): 0.4}
+
+    class Prov:
+        def get(self, a: str, b: str) -> PairMatches:
+            return PairMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), None, times[(a, b)])
+
+        def extract_s(self, name: str) -> float:
+            return 1.0 if name == "q" else 9.0
+
+    assert methods.match_seconds(it, Prov(), "tri2") == pytest.approx(1.3)
+    assert methods.offline_seconds(it, Prov(), "tri2") == pytest.approx(0.4)
+    assert methods.match_seconds(it, Prov(), "baseline") == pytest.approx(1.3)

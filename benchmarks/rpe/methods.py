@@ -12,12 +12,17 @@ Paths (every one runs on the same cached matches of its matcher):
   query's rotation and the bearing of its centre from that reference; the centre is the least-squares intersection
   of the two bearing rays (the relative poses scaled between the references' known positions), the rotation the
   chordal mean. With one reference (Strecha pairs) only the relative pose is evaluated.
+* ``mle`` / ``map``: maximum-likelihood tracks and joint refinement / 2D-3D matching (``benchmarks.rpe.mle``).
 * ``baseline`` (matcher ``baseline`` = OpenCV SIFT, brute force, 0.8 ratio, no mutual check):
-  ``cv2.triangulatePoints`` from the two references, no filtering, pycolmap absolute pose at its defaults.
+  ``cv2.triangulatePoints`` from the two references, no filtering, pycolmap absolute pose at its defaults; on
+  data with one reference per item (Strecha pairs) ``cv2.findEssentialMat`` (RANSAC, its defaults) +
+  ``cv2.recoverPose``.
 
-Timing per query: ``match_s`` = the query's feature extraction + every match the path uses (query-reference and
-reference-reference; reference features are precomputed offline and not counted); ``solve_s`` = triangulation,
-chaining and PnP, or the relative poses and the positioning.
+Timing per query, the same rule for every row: ``match_s`` = the query's feature extraction + every match that
+involves the query (online); ``solve_s`` = everything else computed per query (triangulation of the two
+references in the tri / baseline paths, chaining, PnP, refinement; or the relative poses and the positioning);
+``offline_s`` = work on the references alone that a deployed system precomputes once per reference set:
+reference-reference matches, and the tracks of ``mle`` / ``map`` (reference features are offline everywhere).
 """
 from __future__ import annotations
 
@@ -36,8 +41,12 @@ from benchmarks.rpe.metrics import FAILED, PoseErrors, relative_pose_errors
 from solvers import (ABSOLUTE_METHODS, RELATIVE_METHODS, Camera, Pose, estimate_absolute_pose,
                      estimate_relative_pose, rotation_error_deg, triangulate)
 
-PATHS = ("tri2", "tri4", "rel")
+PATHS = ("tri2", "tri4", "mle", "map", "map-ba", "rel")
 PNP_THRESHOLDS_PX = (1.0, 2.0, 4.0, 8.0)
+#: ``mle``'s PnP threshold is also its robust-loss scale and the gate of its query-only tracks: finer values matter.
+MLE_THRESHOLDS_PX = (0.5, 1.0, 2.0, 4.0)
+#: ``mle`` ends in the same joint refinement whatever PnP seeds it: one seed solver (PoseLib's LO-RANSAC).
+MLE_SOLVERS = ("poselib",)
 RELATIVE_THRESHOLDS_PX = (0.5, 1.0, 2.0, 4.0)
 SOLVER_PACKAGES = {"pycolmap": "pycolmap", "poselib": "poselib"}
 
@@ -50,13 +59,26 @@ class MatcherSpec:
     label: str
     name: str
     config: tuple[tuple[str, Any], ...] = ()
+    cache_label: str = ""  # the cache files' name ("" = label): specs with identical configs share one cache
+    query_config: tuple[tuple[str, Any], ...] = ()  # overrides for the query images only (references offline)
 
-    def create(self) -> Any:
+    @property
+    def cache_name(self) -> str:
+        return self.cache_label or self.label
+
+    def create(self, query: bool = False) -> Any:
         import matchers
-        return matchers.get_matcher(self.name, **dict(self.config))
+        return matchers.get_matcher(self.name, **dict(self.config), **(dict(self.query_config) if query else {}))
 
 
 BASELINE = MatcherSpec("baseline", "sift", (("matcher", "bf"), ("ratio", 0.8), ("mutual", False)))
+#: The baseline's own matches (the same config, the same cache) run through every other path: separates what the
+#: paths gain from what the matcher settings (FLANN, mutual check) cost.
+SIFT_BF = MatcherSpec("sift-bf", "sift", BASELINE.config, cache_label="baseline")
+#: References at full resolution (offline), the query downscaled to 480 px (SIFT's cost is its image pyramid, 0.56x
+#: the pixels of a 640x480 query): the fast online variant. Its descriptors still match the full-resolution ones
+#: because SIFT is scale-normalised; keypoints are mapped back to the query's own pixels.
+SIFT_SMALL_QUERY = MatcherSpec("sift-q480", "sift", (), query_config=(("resize_max", 480),))
 CANDIDATE_MATCHERS = ("sift", "rootsift", "orb", "akaze", "loftr", "disk_lightglue")
 
 
@@ -69,6 +91,8 @@ def matcher_availability() -> tuple[list[MatcherSpec], dict[str, str]]:
         answer = status.get(name, "not registered")
         if answer is True:
             ok.append(MatcherSpec(name, name))
+            if name == "sift":
+                ok += [SIFT_BF, SIFT_SMALL_QUERY]
         else:
             missing[name] = str(answer)
     if status.get("mast3r", "not registered") is not True:
@@ -100,15 +124,22 @@ class MatchProvider:
         from matchers import FeatureMatcher, FeatureStore
         self.spec = spec
         self.matcher = spec.create()
+        self.query_matcher = spec.create(query=True) if spec.query_config else self.matcher
+        self.queries: set[str] = set()
         self.feature_based = isinstance(self.matcher, FeatureMatcher)
-        self.store = FeatureStore(cache_dir / f"{spec.label}-features.h5")
-        self.cache = MatchCache(cache_dir / f"{spec.label}-matches.h5")
+        self.store = FeatureStore(cache_dir / f"{spec.cache_name}-features.h5")
+        self.cache = MatchCache(cache_dir / f"{spec.cache_name}-matches.h5")
 
-    def prepare(self, views: dict[str, View], pairs: list[tuple[str, str]], commit_every: int = 64) -> None:
-        """Extract every missing image and match every missing pair (name0, name1); persists both caches."""
+    def prepare(self, views: dict[str, View], pairs: list[tuple[str, str]], commit_every: int = 64,
+                queries: set[str] | frozenset = frozenset()) -> None:
+        """Extract every missing image (``queries`` with the spec's query config) and match every missing pair
+        (name0, name1); persists both caches."""
+        self.queries = set(queries)
         todo = [p for p in dict.fromkeys(pairs) if p not in self.cache]
         if self.feature_based:
-            self._extract([n for n in dict.fromkeys(x for p in todo for x in p)], views, commit_every)
+            # queries too: the 2D-3D paths match a query's features to no other image's
+            self._extract(list(dict.fromkeys([*(x for p in todo for x in p), *sorted(self.queries)])), views,
+                          commit_every)
         for k, (a, b) in enumerate(todo):
             self.cache.put(a, b, self._match(a, b, views))
             if (k + 1) % 256 == 0:
@@ -123,7 +154,8 @@ class MatchProvider:
             if name in present and name in self.cache.extract_s:
                 continue
             start = time.perf_counter()
-            pending[name] = self.matcher.extract(views[name].load())
+            matcher = self.query_matcher if name in self.queries else self.matcher
+            pending[name] = matcher.extract(views[name].load())
             self.cache.put_extract_time(name, time.perf_counter() - start)
             if len(pending) >= commit_every:
                 self.store.put_many(pending, overwrite=True, meta=meta)
@@ -157,8 +189,8 @@ def tri_pairs(item: Item, path: str) -> list[tuple[int, int]]:
 
 
 def applies(item: Item, path: str) -> bool:
-    """Whether ``path`` can run on ``item`` (tri paths need two references; tri4 at least three)."""
-    if path in ("tri2", "baseline"):
+    """Whether ``path`` can run on ``item`` (tri / mle / map need two references; tri4 at least three)."""
+    if path in ("tri2", "mle", "map", "map-ba"):
         return len(item.refs) >= 2
     if path == "tri4":
         return len(item.refs) >= 3
@@ -168,8 +200,12 @@ def applies(item: Item, path: str) -> bool:
 def needed_pairs(item: Item, path: str) -> list[tuple[str, str]]:
     """Image-name pairs (query first for query pairs; reference pairs as (refs[a], refs[b])) a path matches."""
     q = item.query.name
-    if path == "rel":
+    if path == "rel" or (path == "baseline" and len(item.refs) == 1):
         return [(q, r.name) for r in item.refs[:2]]
+    if path in ("mle", "map", "map-ba"):
+        from benchmarks.rpe.mle import ref_pairs
+        refs = [(item.refs[a].name, item.refs[b].name) for a, b in ref_pairs(item)]
+        return [(q, r.name) for r in item.refs] + refs if path == "mle" else refs
     pairs = tri_pairs(item, path)
     used = sorted({i for p in pairs for i in p})
     return [(q, item.refs[i].name) for i in used] + [(item.refs[a].name, item.refs[b].name) for a, b in pairs]
@@ -187,6 +223,7 @@ class Estimate:
     solve_s: float
     match_s: float
     num_points: int = 0
+    offline_s: float = 0.0
 
 
 def triangulate_plain(kp0: np.ndarray, kp1: np.ndarray, cam0: Camera, pose0: Pose, cam1: Camera,
@@ -238,8 +275,15 @@ def chain_points(item: Item, prov: MatchProvider, path: str, plain: bool = False
 
 
 def match_seconds(item: Item, prov: MatchProvider, path: str) -> float:
-    """The query's extraction plus every match the path uses."""
-    return prov.extract_s(item.query.name) + sum(prov.get(a, b).match_s for a, b in needed_pairs(item, path))
+    """Online: the query's extraction plus every match of the path that involves the query."""
+    q = item.query.name
+    return prov.extract_s(q) + sum(prov.get(a, b).match_s for a, b in needed_pairs(item, path) if q in (a, b))
+
+
+def offline_seconds(item: Item, prov: MatchProvider, path: str) -> float:
+    """Offline: every match of the path between two references."""
+    q = item.query.name
+    return sum(prov.get(a, b).match_s for a, b in needed_pairs(item, path) if q not in (a, b))
 
 
 def solve_tri(item: Item, prov: MatchProvider, path: str, solver: str, max_error_px: float | None) -> Estimate:
@@ -251,9 +295,55 @@ def solve_tri(item: Item, prov: MatchProvider, path: str, solver: str, max_error
     res = estimate_absolute_pose(p2d, p3d, item.query.camera, solver, **opts)
     solve_s = time.perf_counter() - start
     match_s = match_seconds(item, prov, "tri2" if plain else path)
-    if not res.success:
-        return Estimate(None, None, res.reason, solve_s, match_s, len(p2d))
-    return Estimate(res.pose, res.pose @ item.refs[0].pose.inverse(), "", solve_s, match_s, len(p2d))
+    off = offline_seconds(item, prov, "tri2" if plain else path)
+    return _estimate(item, res.pose if res.success else None, res.reason, solve_s, match_s, len(p2d), off)
+
+
+def _estimate(item: Item, pose: Pose | None, reason: str, solve_s: float, match_s: float, n: int,
+              offline_s: float) -> Estimate:
+    """An Estimate of an absolute query pose (None = failed, with ``reason``)."""
+    if pose is None:
+        return Estimate(None, None, reason, solve_s, match_s, n, offline_s)
+    return Estimate(pose, pose @ item.refs[0].pose.inverse(), "", solve_s, match_s, n, offline_s)
+
+
+def solve_ml_path(item: Item, prov: MatchProvider, path: str, solver: str, threshold: float | None) -> Estimate:
+    """``mle`` (tracks, PnP, joint refinement) or ``map`` (2D-3D matching, PnP); see ``benchmarks.rpe.mle``.
+    The tracks' build time is offline (memoised per reference set); a ``map`` query's match time is measured
+    here (its query features come from the store; their extraction is charged as for every path)."""
+    from benchmarks.rpe.mle import ref_model, solve_map, solve_mle
+    model = ref_model(item, prov, with_descriptors=path != "mle")  # offline, memoised: outside the clock
+    off = offline_seconds(item, prov, path) + model.build_s
+    start = time.perf_counter()
+    if path == "mle":
+        pose, reason, n = solve_mle(item, prov, solver, threshold)
+        match_s = match_seconds(item, prov, path)
+    else:
+        pose, reason, n, m2d3d = solve_map(item, prov, solver, threshold, refine=path == "map-ba")
+        match_s = prov.extract_s(item.query.name) + m2d3d
+        start += m2d3d  # the 2D-3D match is in match_s, not solve_s
+    return _estimate(item, pose, reason, time.perf_counter() - start, match_s, n, off)
+
+
+def solve_baseline_rel(item: Item, prov: MatchProvider) -> Estimate:
+    """The one-reference baseline: ``cv2.findEssentialMat`` (RANSAC, OpenCV's defaults) + ``cv2.recoverPose``
+    on the baseline matches (query pixels mapped into the reference's calibration when the two differ)."""
+    import cv2
+    start = time.perf_counter()
+    ref, q = item.refs[0], item.query
+    m = prov.get(q.name, ref.name)
+    match_s = match_seconds(item, prov, "baseline")
+    kq = q.camera.unproject(m.keypoints0) @ ref.camera.K.T  # same rays, the reference's K
+    kr = np.ascontiguousarray(m.keypoints1, np.float64)
+    kq = np.ascontiguousarray(kq[:, :2], np.float64)
+    if len(kr) < 5:
+        return Estimate(None, None, f"{len(kr)} matches: the 5-point solver needs 5", 0.0, match_s)
+    E, mask = cv2.findEssentialMat(kr, kq, ref.camera.K, method=cv2.RANSAC)
+    if E is None or E.shape != (3, 3):
+        return Estimate(None, None, "cv2.findEssentialMat found no unique essential matrix", 0.0, match_s)
+    _, R, t, _ = cv2.recoverPose(E, kr, kq, ref.camera.K, mask=mask)
+    rel = Pose(R, t.ravel())  # x_q = R x_ref + t: cam_q_from_cam_ref
+    return Estimate(None, rel, "", time.perf_counter() - start, match_s)
 
 
 def intersect_rays(centres: np.ndarray, directions: np.ndarray, damping: float = 1e-9) -> np.ndarray:
@@ -321,4 +411,8 @@ def solve(item: Item, prov: MatchProvider, path: str, solver: str, max_error_px:
     """Dispatch one (path, solver) on one item."""
     if path == "rel":
         return solve_rel(item, prov, solver, max_error_px)
+    if path == "baseline" and len(item.refs) == 1:
+        return solve_baseline_rel(item, prov)
+    if path in ("mle", "map", "map-ba"):
+        return solve_ml_path(item, prov, path, solver, max_error_px)
     return solve_tri(item, prov, path, solver, max_error_px)

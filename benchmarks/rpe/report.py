@@ -13,7 +13,7 @@ from benchmarks.rpe.runner import RowResult
 JSON_FIELDS = ("dataset", "matcher", "solver", "path", "n", "success_rate", "median_pos_err_m",
                "median_rot_err_deg", "auc5", "auc10", "auc20", "median_match_s", "median_solve_s")
 CSV_FIELDS = JSON_FIELDS[:6] + ("p90_pos_err_m", "top_025m", "top_1m", "top_5m") + JSON_FIELDS[6:] + \
-    ("threshold_px", "n_val")
+    ("median_offline_s", "threshold_px", "n_val")
 
 
 def _clean(value: object) -> object:
@@ -56,8 +56,8 @@ def markdown_table(rows: list[dict], dataset: str) -> str:
     key = (lambda r: (r["median_pos_err_m"] if r["median_pos_err_m"] is not None else math.inf, -r["auc10"])) \
         if positional else (lambda r: -r["auc10"])
     head = ("| method | n | success | median pos | p90 pos | Top-0.25m/1m/5m % | median rot | AUC@5/10/20 | "
-            "match s | solve s | err / baseline | speed-up |")
-    lines = [head, "|" + "---|" * 12]
+            "match s | solve s | offline s | err / baseline | speed-up |")
+    lines = [head, "|" + "---|" * 13]
     for r in sorted(mine, key=key):
         ratio = speed = "-"
         if base is not None and r["median_pos_err_m"] is not None and base["median_pos_err_m"] not in (None, 0.0):
@@ -69,7 +69,8 @@ def markdown_table(rows: list[dict], dataset: str) -> str:
         lines.append(f"| {method_label(r)} | {r['n']} | {100 * r['success_rate']:.0f} % | "
                      f"{_fmt_m(r['median_pos_err_m'])} | {_fmt_m(r['p90_pos_err_m'])} | {tops} | "
                      f"{r['median_rot_err_deg']:.3f} | {r['auc5']:.1f}/{r['auc10']:.1f}/{r['auc20']:.1f} | "
-                     f"{r['median_match_s']:.3f} | {r['median_solve_s']:.3f} | {ratio} | {speed} |")
+                     f"{r['median_match_s']:.3f} | {r['median_solve_s']:.3f} | "
+                     f"{r.get('median_offline_s', 0.0):.3f} | {ratio} | {speed} |")
     return "\n".join(lines)
 
 

@@ -11,8 +11,9 @@ from pathlib import Path
 from typing import Callable
 
 from benchmarks.rpe.datasets import Dataset, Item
-from benchmarks.rpe.methods import (BASELINE, PNP_THRESHOLDS_PX, RELATIVE_THRESHOLDS_PX, Estimate, MatchProvider,
-                                    MatcherSpec, applies, errors_of, needed_pairs, solve)
+from benchmarks.rpe.methods import (BASELINE, MLE_SOLVERS, MLE_THRESHOLDS_PX, PNP_THRESHOLDS_PX,
+                                    RELATIVE_THRESHOLDS_PX, Estimate, MatchProvider, MatcherSpec, applies, errors_of,
+                                    needed_pairs, solve)
 from benchmarks.rpe.metrics import PoseErrors, pose_auc, robust_quantile, summarise
 
 
@@ -52,10 +53,20 @@ def choose_threshold(val: list[Item], prov: MatchProvider, path: str, solver: st
     """The grid value with the best :func:`score` on the validation items (None = solver default when empty)."""
     if not val:
         return None
-    grid = RELATIVE_THRESHOLDS_PX if path == "rel" else PNP_THRESHOLDS_PX
+    grid = {"rel": RELATIVE_THRESHOLDS_PX, "mle": MLE_THRESHOLDS_PX, "map-ba": MLE_THRESHOLDS_PX}.get(
+        path, PNP_THRESHOLDS_PX)
     position = has_position(val)
     scored = [(score(evaluate(val, prov, path, solver, t)[1], position), t) for t in grid]
     return min(scored)[1]
+
+
+def path_solvers(path: str, solvers: dict[str, list[str]]) -> list[str]:
+    """The solvers a path runs with: relative ones for ``rel``, the seed solver(s) for ``mle``, else absolute."""
+    if path == "rel":
+        return solvers["relative"]
+    if path in ("mle", "map-ba"):
+        return [s for s in solvers["absolute"] if s in MLE_SOLVERS] or solvers["absolute"][:1]
+    return solvers["absolute"]
 
 
 def _median(values: list[float]) -> float:
@@ -71,15 +82,15 @@ def run_dataset(ds: Dataset, specs: list[MatcherSpec], solvers: dict[str, list[s
     position = has_position(ds.items)
     results = []
     for spec in [BASELINE, *specs]:
-        combos = [("baseline", "pycolmap")] if spec is BASELINE else \
-            [(p, s) for p in paths for s in solvers["relative" if p == "rel" else "absolute"]]
+        combos = [(("baseline", "pycolmap") if position else ("baseline", "opencv-essential"))] \
+            if spec is BASELINE else [(p, s) for p in paths for s in path_solvers(p, solvers)]
         combos = [(p, s) for p, s in combos if any(applies(it, p) for it in ds.items)]
         if not combos:
             continue
         start = time.perf_counter()
         prov = MatchProvider(spec, cache_dir)
         pairs = [pr for it in ds.items for p, _ in combos if applies(it, p) for pr in needed_pairs(it, p)]
-        prov.prepare(views, pairs)
+        prov.prepare(views, pairs, queries={it.query.name for it in ds.items})
         log(f"  [{ds.name}] {spec.label}: {len(set(pairs))} pairs ready in {time.perf_counter() - start:.1f} s")
         for path, solver in combos:
             val = [it for it in ds.split("val") if applies(it, path)]
@@ -90,6 +101,7 @@ def run_dataset(ds: Dataset, specs: list[MatcherSpec], solvers: dict[str, list[s
                    **summarise(errs, position),
                    "median_match_s": _median([e.match_s for e in ests]),
                    "median_solve_s": _median([e.solve_s for e in ests]),
+                   "median_offline_s": _median([e.offline_s for e in ests]),
                    "threshold_px": threshold, "n_val": len(val)}
             results.append(RowResult(row, errs))
     return results

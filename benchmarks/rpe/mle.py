@@ -1,0 +1,166 @@
+"""The maximum-likelihood paths of the relative pose benchmark (see ``methods`` for the others).
+
+* ``mle``: offline, the references' tracks (every cached reference pair) triangulated from all their observations
+  at once (``solvers.bundle.triangulate_ml``, no angle filter: the joint refinement weights a poorly
+  triangulated point by its own rays instead of dropping it); online, the query's matches to every reference link
+  its keypoints to tracks, PnP gives an initial pose, the query keypoints matched to references but to no track
+  become query + reference tracks triangulated with that pose, and one robust joint refinement of the query pose
+  and every involved point (reference poses fixed) over all their observations gives the estimate.
+* ``map``: 2D-3D matching. Offline, the same tracks with one descriptor each (``tracks.track_descriptors``);
+  online, the query's features are matched to those descriptors only (one match instead of one per reference),
+  then PnP. This is the fast path: nothing online depends on the number of references.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from benchmarks.rpe.datasets import Item
+from benchmarks.rpe.tracks import TrackMap, _keys, build_tracks, link_query, track_descriptors
+from solvers import Camera, Pose, estimate_absolute_pose
+from solvers.bundle import Observations, project_observations, refine_structure, triangulate_tracks
+
+#: Reference pairs (indices into item.refs) whose matches build the tracks: the near pair, then each outer
+#: reference with the near reference beside it (see ``ref_pairs``).
+NEAR_PAIR = (0, 1)
+#: Tracks are kept when every kept observation is within this (pixels) after their own refinement.
+TRACK_MAX_ERROR_PX = 8.0
+
+
+@dataclass
+class RefModel:
+    """Offline state of one reference set: tracks, their descriptors (``map`` only), seconds it took to build
+    (triangulation; the reference matches' own time is counted by the caller)."""
+
+    tracks: TrackMap
+    build_s: float
+    desc_ids: np.ndarray | None = None
+    descriptors: np.ndarray | None = None
+
+
+def ref_pairs(item: Item) -> list[tuple[int, int]]:
+    """(0, 1), then (k, j) for every outer reference k with j the nearer of refs[0] / refs[1] (a loader may put an
+    outer reference beyond either end). These are the pairs the ``tri4`` path matches too, where they coincide."""
+    pairs = [NEAR_PAIR]
+    near = [item.refs[0].pose.center, item.refs[1].pose.center]
+    for k in range(2, len(item.refs)):
+        c = item.refs[k].pose.center
+        j = int(np.argmin([np.linalg.norm(c - n) for n in near]))
+        pairs.append((k, j) if j == 0 else (j, k))
+    return pairs
+
+
+def ref_model(item: Item, prov, with_descriptors: bool) -> RefModel:
+    """The item's reference tracks, built once per reference set and matcher (memoised on the provider)."""
+    memo = prov.__dict__.setdefault("_ref_models", {})
+    key = tuple(r.name for r in item.refs)
+    model = memo.get(key)
+    if model is None:
+        start = time.perf_counter()
+        views = [(r.camera, r.pose) for r in item.refs]
+        pairs = [(a, b, prov.get(item.refs[a].name, item.refs[b].name)) for a, b in ref_pairs(item)]
+        model = RefModel(build_tracks(pairs, views, TRACK_MAX_ERROR_PX, 0.0), time.perf_counter() - start)
+        memo[key] = model
+    if with_descriptors and model.descriptors is None and prov.feature_based:
+        start = time.perf_counter()
+        feats = prov.store.get_many([r.name for r in item.refs])
+        model.desc_ids, model.descriptors = track_descriptors(
+            model.tracks, {v: feats[r.name].descriptors for v, r in enumerate(item.refs)})
+        model.build_s += time.perf_counter() - start
+    return model
+
+
+def _query_only_tracks(qm: list[tuple[int, object]], linked: set, n_refs: int, views: list,
+                       max_error_px: float) -> tuple[np.ndarray, Observations]:
+    """Query keypoints matched to references but to no track: one track per query feature (the query plus every
+    reference it matched), triangulated with the PnP pose; kept where every observation is within
+    ``max_error_px``. Returns points (K, 3) and their observations (point ids 0..K-1)."""
+    groups: dict = {}
+    for v, m in qm:
+        for qk, pq, pr in zip(_keys(m, 0), m.keypoints0, m.keypoints1):
+            if qk not in linked:
+                groups.setdefault(qk, [(n_refs, pq)]).append((v, pr))
+    if not groups:
+        return np.zeros((0, 3)), Observations([], [], np.zeros((0, 2)))
+    g = list(groups.values())
+    obs = Observations([i for i, o in enumerate(g) for _ in o], [v for o in g for v, _ in o],
+                       np.array([p for o in g for _, p in o]))
+    X = triangulate_tracks(obs, views, len(g))
+    ok = np.all(np.isfinite(X), axis=1)
+    err = np.linalg.norm(project_observations(np.where(ok[:, None], X, 0.0), obs, views), axis=1)
+    bad = np.zeros(len(g), bool)
+    np.logical_or.at(bad, obs.point, ~(err <= max_error_px))
+    ok &= ~bad
+    new_id = np.cumsum(ok) - 1
+    keep = ok[obs.point]
+    return X[ok], Observations(new_id[obs.point[keep]], obs.view[keep], obs.pixels[keep])
+
+
+def joint_refine(item: Item, model: RefModel, q_px: np.ndarray, q_track: np.ndarray, q_keys: list, pose0: Pose,
+                 inliers: np.ndarray, qm: list, scale_px: float) -> Pose:
+    """The ML query pose: PnP inliers' tracks (all their reference observations + the query's) plus the
+    query-only tracks, refined jointly with the query pose under a soft-L1 loss of scale ``scale_px``."""
+    tm, n = model.tracks, len(item.refs)
+    views = [(r.camera, r.pose) for r in item.refs] + [(item.query.camera, pose0)]
+    inliers = np.flatnonzero(inliers)
+    inliers = inliers[np.unique(q_track[inliers], return_index=True)[1]]  # a track observed once by the query
+    t_in = q_track[inliers]
+    local = np.full(len(tm.valid), -1)
+    local[t_in] = np.arange(len(t_in))
+    sel = tm.kept & (local[tm.obs.point] >= 0)
+    X_new, obs_new = _query_only_tracks(qm, set(q_keys), n, views, scale_px) if qm else \
+        (np.zeros((0, 3)), Observations([], [], np.zeros((0, 2))))
+    k = len(t_in)
+    obs = Observations(np.concatenate([local[tm.obs.point[sel]], np.arange(k), obs_new.point + k]),
+                       np.concatenate([tm.obs.view[sel], np.full(k, n), obs_new.view]),
+                       np.concatenate([tm.obs.pixels[sel], q_px[inliers], obs_new.pixels]))
+    _, pose, _ = refine_structure(np.concatenate([tm.points[t_in], X_new]), obs, views, free_view=n,
+                                  scale_px=scale_px)
+    return pose
+
+
+def solve_mle(item: Item, prov, solver: str, threshold: float | None) -> tuple[Pose | None, str, int]:
+    """``mle`` online part -> (pose or None, failure reason, correspondences)."""
+    model = ref_model(item, prov, with_descriptors=False)
+    qm = [(v, prov.get(item.query.name, r.name)) for v, r in enumerate(item.refs)]
+    q_px, q_track, q_keys = link_query(model.tracks, qm)
+    thr = 1.0 if threshold is None else threshold
+    res = estimate_absolute_pose(q_px, model.tracks.points[q_track], item.query.camera, solver, seed=0,
+                                 max_error_px=thr)
+    if not res.success:
+        return None, res.reason, len(q_px)
+    return joint_refine(item, model, q_px, q_track, q_keys, res.pose, res.inliers, qm, thr), "", len(q_px)
+
+
+def match_to_map(item: Item, prov, model: RefModel) -> tuple[np.ndarray, np.ndarray, float]:
+    """2D-3D matching of the query's cached features against the tracks' descriptors with the matcher's own
+    rule (ratio test, mutual check, FLANN or brute force) -> query pixels (K, 2), track ids (K,), seconds."""
+    from matchers import Features
+    q = prov.store.get_many([item.query.name])[item.query.name]
+    ids = model.desc_ids
+    if ids is None or len(ids) == 0:
+        return np.zeros((0, 2)), np.zeros(0, int), 0.0
+    points = Features(np.zeros((len(ids), 2)), model.descriptors, np.ones(len(ids)), q.image_size)
+    m = prov.matcher.match_features(q, points)
+    return m.keypoints0, ids[m.indices[:, 1]], float(m.timings["match_s"])
+
+
+def solve_map(item: Item, prov, solver: str, threshold: float | None,
+              refine: bool = False) -> tuple[Pose | None, str, int, float]:
+    """``map`` (``refine``: ``map-ba``) online part -> (pose or None, reason, correspondences, 2D-3D match
+    seconds). ``map-ba`` adds the joint refinement of the inliers' tracks and the query pose (no query-only
+    tracks: this path has no query-reference matches)."""
+    model = ref_model(item, prov, with_descriptors=True)
+    q_px, q_track, match_s = match_to_map(item, prov, model)
+    opts = {"seed": 0} if threshold is None else {"seed": 0, "max_error_px": threshold}
+    res = estimate_absolute_pose(q_px, model.tracks.points[q_track].reshape(-1, 3), item.query.camera, solver,
+                                 **opts)
+    if not res.success:
+        return None, res.reason, len(q_px), match_s
+    if not refine:
+        return res.pose, "", len(q_px), match_s
+    scale = opts.get("max_error_px", 1.0)
+    pose = joint_refine(item, model, q_px, q_track, [], res.pose, res.inliers, [], scale)
+    return pose, "", len(q_px), match_s

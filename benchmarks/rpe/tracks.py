@@ -1,0 +1,150 @@
+"""Feature tracks across posed references, their maximum-likelihood 3D points, and the query's links to them.
+
+A track is a connected component of the reference-reference matches (a feature of one reference matched to a
+feature of another, and so on); it becomes one 3D point triangulated from *all* its observations at once
+(``solvers.bundle.triangulate_ml``), so a point seen by four references is not four separately triangulated,
+naively pooled copies. A track holding two different features of one image is inconsistent and dropped.
+
+The query joins tracks through its own matches (to the references: ``link_query``; or to the tracks' descriptors
+directly: ``track_descriptors`` for 2D-3D matching).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from benchmarks.rpe.cache import PairMatches
+from solvers import Camera, Pose
+from solvers.bundle import Observations, triangulate_ml
+
+
+def _keys(m: PairMatches, side: int) -> list:
+    """Per match, the feature key of one side: its feature index, or its rounded pixel for dense matchers."""
+    if m.indices is not None:
+        return [int(k) for k in m.indices[:, side]]
+    return [tuple(np.round(k, 1)) for k in (m.keypoints0 if side == 0 else m.keypoints1)]
+
+
+class _UnionFind:
+    def __init__(self) -> None:
+        self.parent: dict = {}
+
+    def find(self, a: tuple) -> tuple:
+        self.parent.setdefault(a, a)
+        while self.parent[a] != a:
+            self.parent[a] = self.parent[self.parent[a]]  # path halving
+            a = self.parent[a]
+        return a
+
+    def union(self, a: tuple, b: tuple) -> None:
+        ra, rb = self.find(a), self.find(b)
+        if ra != rb:
+            self.parent[rb] = ra
+
+
+@dataclass
+class TrackMap:
+    """Reference tracks and their points.
+
+    ``obs`` (M observations, view = reference index), ``points`` (T, 3) NaN where invalid, ``valid`` (T,),
+    ``kept`` (M,) the observations that support a valid point, ``feature_track`` {(view, key): track},
+    ``obs_key`` (M,) the feature key of each observation."""
+
+    obs: Observations
+    obs_key: list
+    points: np.ndarray
+    valid: np.ndarray
+    kept: np.ndarray
+    feature_track: dict
+
+    @property
+    def num_valid(self) -> int:
+        return int(self.valid.sum())
+
+
+def build_tracks(pairs: list[tuple[int, int, PairMatches]], views: list[tuple[Camera, Pose]],
+                 max_error_px: float = 4.0, min_angle_deg: float = 1.0) -> TrackMap:
+    """Tracks from reference pairs ``(view a, view b, matches a->b)`` and their ML points (see module doc)."""
+    uf = _UnionFind()
+    pixel: dict = {}
+    for a, b, m in pairs:
+        for ka, kb, pa, pb in zip(_keys(m, 0), _keys(m, 1), m.keypoints0, m.keypoints1):
+            uf.union((a, ka), (b, kb))
+            pixel[(a, ka)], pixel[(b, kb)] = pa, pb
+    roots: dict = {}
+    members: dict = {}
+    for node in pixel:
+        members.setdefault(uf.find(node), []).append(node)
+    feature_track, point, view, px, keys = {}, [], [], [], []
+    for nodes in members.values():
+        seen_views = [v for v, _ in nodes]
+        if len(set(seen_views)) != len(seen_views):  # two features of one image in one track: inconsistent
+            continue
+        t = len(roots)
+        roots[t] = nodes
+        for v, k in nodes:
+            feature_track[(v, k)] = t
+            point.append(t)
+            view.append(v)
+            px.append(pixel[(v, k)])
+            keys.append(k)
+    obs = Observations(np.array(point, int), np.array(view, int), np.array(px, float).reshape(-1, 2))
+    X, valid, kept = triangulate_ml(obs, views, len(roots), max_error_px, min_angle_deg)
+    feature_track = {fk: t for fk, t in feature_track.items() if valid[t]}
+    return TrackMap(obs, keys, X, valid, kept, feature_track)
+
+
+def link_query(tracks: TrackMap,
+               query_matches: list[tuple[int, PairMatches]]) -> tuple[np.ndarray, np.ndarray, list]:
+    """The query's keypoints that match a valid track through ``(reference view, query->reference matches)``.
+
+    A query feature voted for by several references takes the track with most votes (ties: the first reference
+    listed, the nearest); a track takes at most one query feature (the best voted). Returns query pixels (K, 2),
+    track ids (K,) and the query features' keys (K,)."""
+    votes: dict = {}
+    pixel: dict = {}
+    for rank, (v, m) in enumerate(query_matches):
+        for qk, rk, pq in zip(_keys(m, 0), _keys(m, 1), m.keypoints0):
+            t = tracks.feature_track.get((v, rk))
+            if t is None:
+                continue
+            n, first = votes.get((qk, t), (0, rank))
+            votes[(qk, t)] = (n + 1, first)
+            pixel[qk] = pq
+    best_q: dict = {}
+    for (qk, t), (n, first) in votes.items():  # per query feature: most votes, then the nearest reference
+        if qk not in best_q or (-n, first) < best_q[qk][1]:
+            best_q[qk] = (t, (-n, first))
+    best_t: dict = {}
+    for qk, (t, s) in best_q.items():
+        if t not in best_t or s < best_t[t][1]:
+            best_t[t] = (qk, s)
+    q_keys = [qk for qk, _ in best_t.values()]
+    return (np.array([pixel[k] for k in q_keys], float).reshape(-1, 2),
+            np.array(list(best_t.keys()), int), q_keys)
+
+
+def track_descriptors(tracks: TrackMap, descriptors: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """One descriptor per valid track from its kept observations' descriptors (``descriptors[view]`` (F, D) of
+    each reference): the L2-normalised mean for float descriptors, the bitwise majority for packed binary ones.
+    Returns (track ids (T',), descriptors (T', D)). Needs feature-index keys (feature matchers)."""
+    ids = np.flatnonzero(tracks.valid)
+    if len(ids) == 0:
+        return ids, np.zeros((0, next(iter(descriptors.values())).shape[1]), np.float32)
+    rows = np.flatnonzero(tracks.kept)
+    desc = np.stack([descriptors[int(tracks.obs.view[i])][int(tracks.obs_key[i])] for i in rows])
+    owner = tracks.obs.point[rows]
+    counts = np.bincount(owner, minlength=len(tracks.valid))[ids]
+    if desc.dtype == np.uint8:  # packed bits: majority vote per bit
+        bits = np.unpackbits(desc, axis=1).astype(np.float64)
+        total = np.zeros((len(tracks.valid), bits.shape[1]))
+        np.add.at(total, owner, bits)
+        out = np.packbits((total[ids] / counts[:, None]) >= 0.5, axis=1)
+        return ids, out.astype(np.uint8)
+    total = np.zeros((len(tracks.valid), desc.shape[1]))
+    np.add.at(total, owner, desc.astype(np.float64))
+    mean = total[ids] / counts[:, None]
+    norm = np.linalg.norm(desc, axis=1).mean()  # keep the descriptors' own scale (SIFT ~512, RootSIFT 1)
+    mean *= norm / np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)
+    return ids, mean.astype(np.float32)

@@ -1,0 +1,314 @@
+"""Maximum-likelihood structure with known cameras: multi-view triangulation of tracks, and a joint refinement of
+3D points with at most one free camera pose (the query) while every other pose is held fixed.
+
+Both minimise the (robust) sum of squared pixel reprojection errors over every observation with
+``scipy.optimize.least_squares`` and a sparse Jacobian pattern (each point touches only its own observations; the
+free pose touches its view's observations), so a few thousand points cost milliseconds. Under Gaussian pixel
+noise this is the maximum-likelihood estimate: a point seen by far-apart views is pinned by all its rays, one
+seen by two close views mostly along their baseline, without any hand-chosen weights per view pair.
+
+Observations are flat arrays: ``point`` (M,) index into the points, ``view`` (M,) index into ``views`` (a list of
+(Camera, Pose) with world-to-camera poses), ``pixels`` (M, 2) in OpenCV pixel convention.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.spatial.transform import Rotation
+
+from solvers.camera import Camera
+from solvers.errors import SolverInputError
+from solvers.pose import Pose
+
+View = tuple[Camera, Pose]
+
+
+@dataclass(frozen=True)
+class Observations:
+    """M observations: ``point`` (M,) int, ``view`` (M,) int, ``pixels`` (M, 2) float."""
+
+    point: np.ndarray
+    view: np.ndarray
+    pixels: np.ndarray
+
+    def __post_init__(self) -> None:
+        point = np.asarray(self.point, dtype=np.int64).reshape(-1)
+        view = np.asarray(self.view, dtype=np.int64).reshape(-1)
+        pixels = np.asarray(self.pixels, dtype=float).reshape(-1, 2)
+        if not (len(point) == len(view) == len(pixels)):
+            raise SolverInputError(f"point, view and pixels must have the same length, got {len(point)}, "
+                                   f"{len(view)}, {len(pixels)}")
+        object.__setattr__(self, "point", point)
+        object.__setattr__(self, "view", view)
+        object.__setattr__(self, "pixels", pixels)
+
+    def __len__(self) -> int:
+        return len(self.point)
+
+    def subset(self, keep: np.ndarray) -> "Observations":
+        """The observations where the boolean mask (M,) ``keep`` is true."""
+        return Observations(self.point[keep], self.view[keep], self.pixels[keep])
+
+
+def _stack_views(views: list[View]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(V, 4) fx fy cx cy, (V, 3, 3) R, (V, 3) t."""
+    intr = np.array([[c.fx, c.fy, c.cx, c.cy] for c, _ in views], float)
+    return intr, np.stack([p.R for _, p in views]), np.stack([p.t for _, p in views])
+
+
+def project_observations(points: np.ndarray, obs: Observations, views: list[View]) -> np.ndarray:
+    """Pixel residuals (M, 2) = projection - observed; inf for points behind their camera."""
+    intr, R, t = _stack_views(views)
+    return _residuals(points, obs, intr, R, t)
+
+
+def _residuals(points: np.ndarray, obs: Observations, intr: np.ndarray, R: np.ndarray,
+               t: np.ndarray, clamp: bool = False) -> np.ndarray:
+    Xc = np.einsum("mij,mj->mi", R[obs.view], points[obs.point]) + t[obs.view]
+    z = Xc[:, 2]
+    if clamp:  # inside the optimiser: a point crossing z = 0 gets a large finite residual, not a division by zero
+        z = np.maximum(z, 1e-6)
+    else:
+        z = np.where(z > 0, z, np.nan)
+    k = intr[obs.view]
+    uv = np.stack([k[:, 0] * Xc[:, 0] / z + k[:, 2], k[:, 1] * Xc[:, 1] / z + k[:, 3]], axis=1)
+    r = uv - obs.pixels
+    return r if clamp else np.where(np.isfinite(r), r, np.inf)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(M, 3) vectors -> (M, 3, 3) cross-product matrices."""
+    out = np.zeros((len(v), 3, 3))
+    out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    out[:, 1, 0], out[:, 2, 0], out[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return out
+
+
+def _left_jacobian(w: np.ndarray) -> np.ndarray:
+    """SO(3) left Jacobian (3, 3) of the rotation vector w: d exp(w) y / dw = -[exp(w) y]x J_l(w)."""
+    theta = float(np.linalg.norm(w))
+    W = _skew(w[None])[0]
+    if theta < 1e-8:
+        return np.eye(3) + 0.5 * W
+    return (np.eye(3) + (1 - np.cos(theta)) / theta**2 * W + (theta - np.sin(theta)) / theta**3 * W @ W)
+
+
+class _InverseDepth:
+    """Points as (alpha, beta, rho) in an anchor view a: camera-frame point (alpha, beta, 1) / rho, so in any view v
+    the projected ray is h = R_v Y + rho t_v with Y = R_a^T ((alpha, beta, 1) - rho t_a) (the pixel is invariant to
+    the positive scale rho). A point far away has rho -> 0 instead of a coordinate -> infinity: the problem stays
+    well conditioned along the viewing ray, where Euclidean parameters make the optimiser crawl (measured: 50
+    evaluations left the query pose short of the optimum that took ~400 to reach)."""
+
+    def __init__(self, obs: Observations, anchor: np.ndarray, R: np.ndarray, t: np.ndarray) -> None:
+        self.obs, self.anchor = obs, anchor
+        Ra, ta = R[anchor], t[anchor]  # (N, 3, 3), (N, 3)
+        self.RaT = np.transpose(Ra, (0, 2, 1))
+        self.RaT_ta = np.einsum("nij,nj->ni", self.RaT, ta)
+
+    def from_points(self, X: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """(N, 3) world points -> (N, 3) parameters (rho clamped positive)."""
+        Xa = np.einsum("nij,nj->ni", R[self.anchor], X) + t[self.anchor]
+        z = np.maximum(Xa[:, 2], 1e-9)
+        return np.stack([Xa[:, 0] / z, Xa[:, 1] / z, 1.0 / z], axis=1)
+
+    def to_points(self, p: np.ndarray) -> np.ndarray:
+        """(N, 3) parameters -> world points (N, 3) (rho <= 0: at or beyond infinity, NaN)."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            Xa = np.c_[p[:, :2], np.ones(len(p))] / np.where(p[:, 2:] > 0, p[:, 2:], np.nan)
+        return np.einsum("nij,nj->ni", self.RaT, Xa) - self.RaT_ta
+
+    def rays(self, p: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per observation: Y (M, 3) and h (M, 3) = R_v Y + rho t_v."""
+        o = self.obs
+        Y = np.einsum("mij,mj->mi", self.RaT[o.point], np.c_[p[o.point, :2], np.ones(len(o))]) \
+            - p[o.point, 2:] * self.RaT_ta[o.point]
+        h = np.einsum("mij,mj->mi", R[o.view], Y) + p[o.point, 2:] * t[o.view]
+        return Y, h
+
+
+def _project_h(h: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (M, 2) of rays h (M, 3) (z clamped positive: a point crossing a camera's plane gets a large finite
+    residual) and d pixel / d h (M, 2, 3)."""
+    z = np.maximum(h[:, 2], 1e-9)
+    uv = np.stack([k[:, 0] * h[:, 0] / z + k[:, 2], k[:, 1] * h[:, 1] / z + k[:, 3]], axis=1)
+    D = np.zeros((len(h), 2, 3))
+    D[:, 0, 0], D[:, 0, 2] = k[:, 0] / z, -k[:, 0] * h[:, 0] / z**2
+    D[:, 1, 1], D[:, 1, 2] = k[:, 1] / z, -k[:, 1] * h[:, 1] / z**2
+    return uv, D
+
+
+def _jacobian(param: _InverseDepth, p: np.ndarray, R: np.ndarray, t: np.ndarray, k: np.ndarray,
+              free_view: int | None, w: np.ndarray | None) -> csr_matrix:
+    """Analytic sparse Jacobian (2M, [6] + 3N) of the residuals in (free pose: rotation vector, t; points)."""
+    o = param.obs
+    Y, h = param.rays(p, R, t)
+    _, D = _project_h(h, k)
+    dY = np.concatenate([param.RaT[o.point][:, :, :2], -param.RaT_ta[o.point][:, :, None]], axis=2)  # (M, 3, 3)
+    dh = np.einsum("mij,mjk->mik", R[o.view], dY)
+    dh[:, :, 2] += t[o.view]
+    off = 6 if free_view is not None else 0
+    rows = (2 * np.arange(len(o)))[:, None, None] + np.arange(2)[None, :, None]  # (M, 2, 1)
+    blocks = [(D @ dh, rows, off + 3 * o.point[:, None, None] + np.arange(3)[None, None, :])]
+    if free_view is not None:
+        mine = np.flatnonzero(o.view == free_view)
+        RY = np.einsum("ij,mj->mi", R[free_view], Y[mine])
+        d_w = -D[mine] @ _skew(RY) @ _left_jacobian(w)
+        d_t = D[mine] * p[o.point[mine], 2][:, None, None]
+        cols = np.arange(3)[None, None, :]
+        blocks += [(d_w, rows[mine], cols), (d_t, rows[mine], cols + 3)]
+    vals = np.concatenate([b[0].ravel() for b in blocks])
+    r_idx = np.concatenate([np.broadcast_to(b[1], b[0].shape).ravel() for b in blocks])
+    c_idx = np.concatenate([np.broadcast_to(b[2], b[0].shape).ravel() for b in blocks])
+    return coo_matrix((vals, (r_idx, c_idx)), shape=(2 * len(o), off + 3 * len(p))).tocsr()
+
+
+def _anchors(obs: Observations, n_points: int, free_view: int | None) -> np.ndarray:
+    """Per point, the view of its first observation in a fixed view (SolverInputError if it has none)."""
+    fixed = obs.view != free_view if free_view is not None else np.ones(len(obs), bool)
+    anchor = np.full(n_points, -1)
+    idx = np.flatnonzero(fixed)[::-1]  # reversed: the first observation is written last
+    anchor[obs.point[idx]] = obs.view[idx]
+    if np.any(anchor < 0):
+        raise SolverInputError("every point needs an observation in a view whose pose is fixed")
+    return anchor
+
+
+def refine_structure(points: np.ndarray, obs: Observations, views: list[View], free_view: int | None = None,
+                     loss: str = "soft_l1", scale_px: float = 1.0,
+                     max_nfev: int = 50) -> tuple[np.ndarray, Pose | None, np.ndarray]:
+    """Jointly refine points (N, 3) and, if ``free_view`` is given, that view's pose; other poses stay fixed.
+
+    Points are parametrised by inverse depth in their first fixed view (see ``_InverseDepth``), the free pose by
+    a rotation vector (applied on the left of its initial rotation) and its translation; the Jacobian is analytic.
+
+    Args:
+        points: (N, 3) initial world points, each in front of its anchor view and with an observation in a fixed
+            view. obs: the M observations. views: (Camera, world-to-camera Pose) per view index (the free view's
+            pose is the initial value).
+        free_view: index of the one view whose pose is estimated too (None: structure only).
+        loss, scale_px: ``least_squares``' robust loss and its soft inlier scale in pixels. ``soft_l1`` (convex):
+            with ``cauchy`` or ``huber`` scipy's trust region stalled on the free pose when most residuals start
+            above the scale (measured on noise-free data from a 5 cm / 0.2 deg start: the pose did not move).
+        max_nfev: cap on residual evaluations.
+
+    Returns:
+        refined points (N, 3) (NaN for a point driven to or past infinity), the free view's refined pose (None
+        without one), per-observation pixel error (M,) (inf for a point behind a camera).
+    """
+    points = np.asarray(points, float).reshape(-1, 3)
+    if len(obs) == 0 or len(points) == 0:
+        return points, (views[free_view][1] if free_view is not None else None), np.zeros(len(obs))
+    if obs.point.max() >= len(points) or obs.view.max() >= len(views):
+        raise SolverInputError("observation indices exceed the points or views given")
+    intr, R, t = _stack_views(views)
+    k = intr[obs.view]
+    param = _InverseDepth(obs, _anchors(obs, len(points), free_view), R, t)
+    R0 = R[free_view].copy() if free_view is not None else None
+    off = 6 if free_view is not None else 0
+
+    def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        Rv, tv = R, t
+        if free_view is not None:
+            Rv, tv = R.copy(), t.copy()
+            Rv[free_view] = Rotation.from_rotvec(x[:3]).as_matrix() @ R0
+            tv[free_view] = x[3:6]
+        return x[off:].reshape(-1, 3), Rv, tv
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        p, Rv, tv = unpack(x)
+        return (_project_h(param.rays(p, Rv, tv)[1], k)[0] - obs.pixels).ravel()
+
+    def jac(x: np.ndarray) -> csr_matrix:
+        p, Rv, tv = unpack(x)
+        return _jacobian(param, p, Rv, tv, k, free_view, x[:3] if free_view is not None else None)
+
+    x0 = param.from_points(points, R, t).ravel()
+    if free_view is not None:
+        x0 = np.concatenate([np.zeros(3), t[free_view], x0])
+    res = least_squares(fun, x0, jac=jac, loss=loss, f_scale=scale_px, method="trf", x_scale="jac",
+                        max_nfev=max_nfev)
+    p, Rv, tv = unpack(res.x)
+    X = param.to_points(p)
+    pose = Pose(Rv[free_view], tv[free_view]) if free_view is not None else None
+    errors = np.linalg.norm(_residuals(np.nan_to_num(X, nan=0.0), obs, intr, Rv, tv), axis=1)
+    errors[~np.all(np.isfinite(X), axis=1)[obs.point]] = np.inf
+    return X, pose, errors
+
+
+def triangulate_tracks(obs: Observations, views: list[View], n_points: int) -> np.ndarray:
+    """Linear (DLT) triangulation of every track from all its observations: (n_points, 3), NaN where a track has
+    fewer than two observations or its system is degenerate. Solved in a frame centred on the cameras (as
+    ``solvers.triangulate``: conditions the system)."""
+    intr, R, t = _stack_views(views)
+    centre = np.mean([p.center for _, p in views], axis=0)
+    P = np.concatenate([R, (t + np.einsum("vij,j->vi", R, centre))[:, :, None]], axis=2)  # (V, 3, 4)
+    n = (obs.pixels - intr[obs.view][:, 2:]) / intr[obs.view][:, :2]  # normalised coordinates (M, 2)
+    rows = np.concatenate([n[:, :1] * P[obs.view, 2] - P[obs.view, 0],
+                           n[:, 1:] * P[obs.view, 2] - P[obs.view, 1]], axis=0)  # (2M, 4)
+    owner = np.concatenate([obs.point, obs.point])
+    counts = np.bincount(obs.point, minlength=n_points)
+    X = np.full((n_points, 3), np.nan)
+    order = np.argsort(owner, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(2 * counts)])
+    for k in np.unique(counts[counts >= 2]):  # one batched SVD per track length
+        ids = np.flatnonzero(counts == k)
+        idx = starts[ids][:, None] + np.arange(2 * k)[None, :]
+        A = rows[order[idx]]  # (T, 2k, 4)
+        h = np.linalg.svd(A)[2][:, -1, :]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            X[ids] = h[:, :3] / h[:, 3:] + centre
+    return X
+
+
+def max_ray_angle_deg(points: np.ndarray, obs: Observations, views: list[View]) -> np.ndarray:
+    """Per point (N,), the largest angle between any two of its observing views' rays (0 with one view)."""
+    centres = np.stack([p.center for _, p in views])
+    rays = centres[obs.view] - points[obs.point]
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    best = np.zeros(len(points))
+    for v in np.unique(obs.view):  # the angle of every ray against view v's ray of the same point, if any
+        mine = obs.view == v
+        ref = np.full((len(points), 3), np.nan)
+        ref[obs.point[mine]] = rays[mine]
+        cos = np.einsum("mi,mi->m", rays, ref[obs.point])
+        ang = np.degrees(np.arccos(np.clip(np.nan_to_num(cos, nan=1.0), -1.0, 1.0)))
+        np.maximum.at(best, obs.point, ang)
+    return best
+
+
+def triangulate_ml(obs: Observations, views: list[View], n_points: int, max_error_px: float = 4.0,
+                   min_angle_deg: float = 1.0, scale_px: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Tracks -> maximum-likelihood points with fixed views: DLT, robust joint refinement, then per-observation
+    outlier removal (error > ``max_error_px``) and a check of what is left.
+
+    Returns:
+        points (n_points, 3) with NaN rows for rejected tracks; valid (n_points,) bool; kept (M,) bool, the
+        observations that support a valid point (a track keeps >= 2 observations within the error, in front of
+        every camera, with a ray angle >= ``min_angle_deg``).
+    """
+    X = triangulate_tracks(obs, views, n_points)
+    ok_init = np.all(np.isfinite(X), axis=1)
+    use = ok_init[obs.point]
+    kept = np.zeros(len(obs), bool)
+    valid = np.zeros(n_points, bool)
+    if not use.any():
+        return np.full((n_points, 3), np.nan), valid, kept
+    ids = np.flatnonzero(ok_init)  # refine only the tracks DLT could place (compact indices)
+    compact = np.full(n_points, -1)
+    compact[ids] = np.arange(len(ids))
+    sub = obs.subset(use)
+    Xr, _, err = refine_structure(X[ids], Observations(compact[sub.point], sub.view, sub.pixels), views, None,
+                                  scale_px=scale_px)
+    X1 = np.full((n_points, 3), np.nan)
+    X1[ids] = Xr
+    good = np.isfinite(err) & (err <= max_error_px)
+    kept[np.flatnonzero(use)[good]] = True
+    support = np.bincount(obs.point[kept], minlength=n_points)
+    angle = max_ray_angle_deg(X1, obs.subset(kept), views) if kept.any() else np.zeros(n_points)
+    valid = ok_init & (support >= 2) & (angle >= min_angle_deg) & np.all(np.isfinite(X1), axis=1)
+    kept &= valid[obs.point]
+    return np.where(valid[:, None], X1, np.nan), valid, kept
