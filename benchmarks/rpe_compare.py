@@ -28,7 +28,7 @@ from benchmarks.rpe.report import highlights, markdown_table, write_outputs
 from benchmarks.rpe.runner import run_dataset
 
 QUICK = {"synthetic": 8, "kitti": 8, "strecha": 4, "matchers": ("sift",),
-         "absolute": ("pycolmap", "opencv-sqpnp"), "relative": ("opencv-magsac", "poselib")}
+         "absolute": ("pycolmap", "poselib"), "relative": ("poselib",)}
 DEFAULT_SYNTH_QUERIES = 60
 
 

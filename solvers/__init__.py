@@ -1,5 +1,6 @@
 """Correspondences -> geometry. Knows nothing of images or cities; imports no other project package."""
 from solvers.absolute import ABSOLUTE_METHODS, estimate_absolute_pose
+from solvers.bundle import Observations, refine_structure, triangulate_ml, triangulate_tracks
 from solvers.camera import Camera
 from solvers.errors import SolverInputError
 from solvers.pose import (PENG_ROTATION_WEIGHTS, Pose, rotation_error_deg, rotation_to_pitch_roll_yaw_deg,
@@ -12,4 +13,5 @@ __all__ = ["Camera", "Pose", "SolverInputError", "PENG_ROTATION_WEIGHTS", "rotat
            "rotation_to_pitch_roll_yaw_deg", "translation_direction_error_deg", "weighted_rotation_error_deg",
            "estimate_relative_pose", "RELATIVE_METHODS", "RelativePoseResult",
            "estimate_absolute_pose", "ABSOLUTE_METHODS", "AbsolutePoseResult",
-           "triangulate", "reprojection_errors_px", "triangulation_angles_deg"]
+           "triangulate", "reprojection_errors_px", "triangulation_angles_deg",
+           "Observations", "refine_structure", "triangulate_ml", "triangulate_tracks"]
