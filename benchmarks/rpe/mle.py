@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from benchmarks.rpe.datasets import Item
-from benchmarks.rpe.tracks import TrackMap, _keys, build_tracks, link_query, track_descriptors
-from solvers import Camera, Pose, estimate_absolute_pose
+from benchmarks.rpe.tracks import TrackMap, feature_keys, build_tracks, link_query, track_descriptors
+from solvers import Pose, estimate_absolute_pose
 from solvers.bundle import Observations, project_observations, refine_structure, triangulate_tracks
 
 #: Reference pairs (indices into item.refs) whose matches build the tracks: the near pair, then each outer
@@ -79,7 +79,7 @@ def _query_only_tracks(qm: list[tuple[int, object]], linked: set, n_refs: int, v
     ``max_error_px``. Returns points (K, 3) and their observations (point ids 0..K-1)."""
     groups: dict = {}
     for v, m in qm:
-        for qk, pq, pr in zip(_keys(m, 0), m.keypoints0, m.keypoints1):
+        for qk, pq, pr in zip(feature_keys(m, 0), m.keypoints0, m.keypoints1):
             if qk not in linked:
                 groups.setdefault(qk, [(n_refs, pq)]).append((v, pr))
     if not groups:

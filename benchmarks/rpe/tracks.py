@@ -19,7 +19,7 @@ from solvers import Camera, Pose
 from solvers.bundle import Observations, triangulate_ml
 
 
-def _keys(m: PairMatches, side: int) -> list:
+def feature_keys(m: PairMatches, side: int) -> list:
     """Per match, the feature key of one side: its feature index, or its rounded pixel for dense matchers."""
     if m.indices is not None:
         return [int(k) for k in m.indices[:, side]]
@@ -69,7 +69,7 @@ def build_tracks(pairs: list[tuple[int, int, PairMatches]], views: list[tuple[Ca
     uf = _UnionFind()
     pixel: dict = {}
     for a, b, m in pairs:
-        for ka, kb, pa, pb in zip(_keys(m, 0), _keys(m, 1), m.keypoints0, m.keypoints1):
+        for ka, kb, pa, pb in zip(feature_keys(m, 0), feature_keys(m, 1), m.keypoints0, m.keypoints1):
             uf.union((a, ka), (b, kb))
             pixel[(a, ka)], pixel[(b, kb)] = pa, pb
     roots: dict = {}
@@ -105,7 +105,7 @@ def link_query(tracks: TrackMap,
     votes: dict = {}
     pixel: dict = {}
     for rank, (v, m) in enumerate(query_matches):
-        for qk, rk, pq in zip(_keys(m, 0), _keys(m, 1), m.keypoints0):
+        for qk, rk, pq in zip(feature_keys(m, 0), feature_keys(m, 1), m.keypoints0):
             t = tracks.feature_track.get((v, rk))
             if t is None:
                 continue
