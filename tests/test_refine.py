@@ -168,6 +168,10 @@ def test_a_perspective_photo_registers_to_its_tile(tiny_dir):  # noqa: F811
     assert base.accepted and shifted.accepted
     assert np.allclose(shifted.offset_m - base.offset_m, [-3.0, -2.0], atol=0.1)
     assert np.linalg.norm(base.offset_m - (n.pose.center[:2] - n.satellite_centre_xy)) < 0.3
+    # Looking up at the sky it sees no ground: rejected, saying which settings to check.
+    skyward = register_to_tile(photo, tile, yaw, 2.5, SatelliteOptions(yaw_range_deg=0, photo_hfov_deg=40.0,
+                                                                     photo_pitch_deg=30.0))
+    assert not skyward.accepted and "no ground" in skyward.reason and "--photo-pitch" in skyward.reason
 
 
 def test_bad_options_and_folders_are_refused(tiny_store, tmp_path):  # noqa: F811
@@ -186,7 +190,7 @@ def test_bad_options_and_folders_are_refused(tiny_store, tmp_path):  # noqa: F81
 
 def _straight_road_problem(use_scale: bool):
     """A straight east-bound road of 11 references 10 m apart whose stored positions drift along the road by up to
-    1.5 m; only the two junctions have (exact) satellite fixes; relative poses and spacing ratios are exact. Returns
+    1.8 m; only the two junctions have (exact) satellite fixes; relative poses and spacing ratios are exact. Returns
     the true positions (11, 2) and the solved ones."""
     from peng_geo.geo import LocalFrame
     from peng_geo.graph.model import CityGraph

@@ -29,8 +29,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="prior sigma of the stored positions, metres (default: graph metadata, else 1.5)")
     p.add_argument("--yaw-sigma", type=float_type(minimum=0, exclusive=True), default=None,
                    help="prior sigma of the stored yaws, degrees (default: graph metadata, else 2)")
-    p.add_argument("--photo-fov", type=float_type(minimum=10, maximum=170), default=90.0,
-                   help="perspective reference photos: horizontal field of view, degrees (default 90)")
+    p.add_argument("--photo-fov", type=float_type(minimum=10, maximum=170), default=None,
+                   help="perspective reference photos: horizontal field of view, degrees (default: the store's "
+                   "photo FOV, else 90)")
     p.add_argument("--photo-pitch", type=float_type(minimum=-80, maximum=30), default=0.0,
                    help="perspective reference photos: tilt up, degrees (negative looks down; default 0)")
     p.add_argument("--no-scale", action="store_true",

@@ -27,7 +27,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -180,6 +180,9 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
         raise RefineError(f"{city} is not a city folder: it holds no graph.json")
     graph = load_graph(graph_path)
     store = _open_store(city, store_dir, opts)
+    if opts.satellite.photo_hfov_deg is None:   # photos: the FOV the store assumed for them (one setting, not two)
+        fov = store.config.views.photo_fov_deg if store is not None else 90.0
+        opts = replace(opts, satellite=replace(opts.satellite, photo_hfov_deg=fov))
     height = float(opts.camera_height_m if opts.camera_height_m is not None
                    else graph.metadata.get("camera_height_m", 2.5))
     sha = hashlib.sha256(graph_path.read_bytes()).hexdigest()
@@ -195,7 +198,7 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
     for i in range(graph.num_nodes):
         pano, tile = _resolve(city, graph.street_images[i]), _resolve(city, graph.satellite_images[i])
         if pano is None or tile is None:
-            missing[i] = "no panorama" if pano is None else "no satellite tile"
+            missing[i] = "no street image" if pano is None else "no satellite tile"
             continue
         sat_files[i] = sat_dir / f"{_safe(graph.node_ids[i])}.json"
         if not sat_files[i].is_file():

@@ -3,10 +3,11 @@
 The street image (an equirectangular panorama, W == 2 H, or a perspective photo: a pinhole of horizontal FOV
 ``photo_hfov_deg`` pitched by ``photo_pitch_deg``, facing the node's yaw) is projected onto the ground plane (z = 0, the
 camera ``camera_height_m`` above it) as a north-up image with the tile's pixel size, centred on the camera (a photo
-covers only the part of the ground in its view; the rest is masked out, its border's gradients too); both images become gradient magnitudes, are windowed (an annulus
-of ``min_radius_m``-``max_radius_m`` around the camera for the ground, a Hann window for both) and phase-correlated.
+covers only the part of the ground in its view; the rest is masked out, its border's gradients too); both images
+become gradient magnitudes, are windowed (an annulus of ``min_radius_m``-``max_radius_m`` around the camera for the
+ground, a Hann window for both) and phase-correlated.
 The correlation peak is the camera's offset from the tile centre. The search runs over the peak position (the whole
-tile, restricted to ``max_shift_m``) and over a small range of yaw corrections (the panorama re-projected for each);
+tile, restricted to ``max_shift_m``) and over a small range of yaw corrections (the street image re-projected for each);
 the yaw is the parabolic peak of the correlation strength over the finest yaw samples around the best.
 
 Quality (``RegistrationResult``): ``peak`` (the correlation peak height; 1 for identical images, ~0.01 for noise),
@@ -37,7 +38,8 @@ class RefineError(PengGeoError, ValueError):
 
 @dataclass(frozen=True)
 class SatelliteOptions:
-    """How a panorama is registered to its satellite tile (see the module docstring)."""
+    """How a street image is registered to its satellite tile (see the module docstring). ``photo_hfov_deg`` None:
+    the precompute store's ``ViewOptions.photo_fov_deg`` (``refine_city`` fills it in), else 90 deg."""
 
     m_per_px: float = 0.2
     min_radius_m: float = 2.0
@@ -53,8 +55,8 @@ class SatelliteOptions:
     min_sigma_m: float = 0.05
     min_sigma_yaw_deg: float = 0.1
     yaw_sigma_scale: float = 0.2      # peak-width sigma -> precision (calibrated on the tiny city, checked on demo)
-    photo_hfov_deg: float = 90.0      # perspective reference photos: horizontal FOV (as ViewOptions.photo_fov_deg)
-    photo_pitch_deg: float = 0.0      # and tilt up (negative: looking down at the road)
+    photo_hfov_deg: float | None = None   # perspective reference photos: horizontal FOV, [10, 170] deg
+    photo_pitch_deg: float = 0.0          # and tilt up, [-80, 30] deg (negative: looking down at the road)
 
     def __post_init__(self) -> None:
         checks = {"m_per_px": self.m_per_px > 0, "max_radius_m": self.max_radius_m > self.min_radius_m >= 0,
@@ -62,12 +64,15 @@ class SatelliteOptions:
                   "max_shift_m": self.max_shift_m > 0, "exclusion_m": self.exclusion_m > 0,
                   "min_ratio": self.min_ratio >= 1.0, "min_sigma_m": self.min_sigma_m > 0,
                   "min_sigma_yaw_deg": self.min_sigma_yaw_deg > 0, "yaw_sigma_scale": self.yaw_sigma_scale > 0,
-                  "photo_hfov_deg": 10.0 <= self.photo_hfov_deg <= 170.0,
+                  "photo_hfov_deg": self.photo_hfov_deg is None or 10.0 <= self.photo_hfov_deg <= 170.0,
                   "photo_pitch_deg": -80.0 <= self.photo_pitch_deg <= 30.0}
+        ranges = {"photo_hfov_deg": " (allowed: 10 to 170 degrees, or None)",
+                  "photo_pitch_deg": " (allowed: -80 to 30 degrees)"}
         for name, ok in checks.items():
-            if not ok or not math.isfinite(float(getattr(self, name))):
-                raise RefineError(f"satellite option {name} = {getattr(self, name)!r} is out of range "
-                                  "(see SatelliteOptions' docstring)")
+            value = getattr(self, name)
+            if not ok or (value is not None and not math.isfinite(float(value))):
+                raise RefineError(f"satellite option {name} = {value!r} is out of range"
+                                  f"{ranges.get(name, ' (see SatelliteOptions docstring)')}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -206,14 +211,21 @@ def register_to_tile(street_rgb: np.ndarray, tile_rgb: np.ndarray, yaw_deg: floa
     if tile_rgb.ndim != 3 or tile_rgb.shape[0] != tile_rgb.shape[1]:
         return _rejected(f"the satellite tile is not square ({tile_rgb.shape[1]}x{tile_rgb.shape[0]})")
     n = tile_rgb.shape[0]
-    pano = cv2.cvtColor(street_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    street = cv2.cvtColor(street_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
     tile = cv2.cvtColor(tile_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
     hann, annulus = _windows(n, opts)
     tile_g = _gradient(tile) * hann
     if float(tile_g.std()) < 1e-3:
         return _rejected("the satellite tile is blank (no gradients)")
     tile_g -= tile_g.mean()
-    search = _YawSearch(pano, tile_g, annulus, yaw_deg, camera_height_m, opts)
+    if not is_panorama(street):
+        _, seen = ground_projection(street, yaw_deg, camera_height_m, n, opts.m_per_px, _photo_fov(opts),
+                                    opts.photo_pitch_deg)
+        if float((seen * annulus).sum()) < 0.02 * float(annulus.sum()):
+            return _rejected(f"the photo shows (almost) no ground {opts.min_radius_m:g}-{opts.max_radius_m:g} m from "
+                             f"the camera at pitch {opts.photo_pitch_deg:g} deg and FOV {_photo_fov(opts):g} deg; "
+                             "check --photo-pitch / --photo-fov")
+    search = _YawSearch(street, tile_g, annulus, yaw_deg, camera_height_m, opts)
     k, yaws, heights = search.run()
     shift_px, height, ratio, shape_cov = max(search.found.values(), key=lambda f: f[1])
     dyaw, sigma_yaw = _yaw_peak(yaws, heights, k, opts)
@@ -253,7 +265,7 @@ class _YawSearch:
         if dyaw not in self.found:
             o, n = self.opts, self.tile_g.shape[0]
             image, seen = ground_projection(self.pano, self.yaw0 + dyaw, self.height, n, o.m_per_px,
-                                            o.photo_hfov_deg, o.photo_pitch_deg)
+                                            _photo_fov(o), o.photo_pitch_deg)
             # Eroded so that the edge of a photo's view (image against the masked zeros) adds no gradient.
             seen = cv2.erode(seen.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(np.float32)
             ground = _gradient(image) * self.annulus * seen
@@ -296,6 +308,10 @@ def _yaw_peak(yaws: np.ndarray, heights: np.ndarray, k: int, opts: SatelliteOpti
     rel = -curv / max(b, 1e-9) / opts.yaw_step_deg ** 2
     sigma = opts.yaw_sigma_scale * math.sqrt(0.5 / rel) if rel > 0 else opts.yaw_range_deg
     return float(yaws[k] + delta * opts.yaw_step_deg), float(max(sigma, opts.min_sigma_yaw_deg))
+
+
+def _photo_fov(opts: SatelliteOptions) -> float:
+    return 90.0 if opts.photo_hfov_deg is None else float(opts.photo_hfov_deg)
 
 
 def _rejected(reason: str) -> RegistrationResult:
