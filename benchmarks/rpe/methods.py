@@ -68,7 +68,8 @@ class MatcherSpec:
 
     def create(self, query: bool = False) -> Any:
         import matchers
-        return matchers.get_matcher(self.name, **dict(self.config), **(dict(self.query_config) if query else {}))
+        config = {**dict(self.config), **(dict(self.query_config) if query else {})}   # the query's override
+        return matchers.get_matcher(self.name, **config)
 
 
 BASELINE = MatcherSpec("baseline", "sift", (("matcher", "bf"), ("ratio", 0.8), ("mutual", False)))

@@ -79,10 +79,20 @@ def run_dataset(ds: Dataset, specs: list[MatcherSpec], solvers: dict[str, list[s
     views = {v.name: v for it in ds.items for v in (it.query, *it.refs)}
     cache_dir = cache_root / _safe(ds.notes.get("cache", ds.name))
     test_items = ds.split("test")
+    # The baseline's solver follows its dispatch (solve_baseline): one reference -> relative pose, else PnP.
+    one_reference = all(len(it.refs) == 1 for it in ds.items)
     position = has_position(ds.items)
+    queries = {it.query.name for it in ds.items}
+    references = {r.name for it in ds.items for r in it.refs}
     results = []
     for spec in [BASELINE, *specs]:
-        combos = [(("baseline", "pycolmap") if position else ("baseline", "opencv-essential"))] \
+        if spec.query_config and queries & references:
+            # The feature store holds one version per image name: a query-only config cannot hold for an image
+            # that is also some other item's reference (Strecha's triplets and pairs).
+            log(f"  [{ds.name}] {spec.label}: skipped (its queries are also references here, and it extracts "
+                "queries differently)")
+            continue
+        combos = [(("baseline", "opencv-essential") if one_reference else ("baseline", "pycolmap"))] \
             if spec is BASELINE else [(p, s) for p in paths for s in path_solvers(p, solvers)]
         combos = [(p, s) for p, s in combos if any(applies(it, p) for it in ds.items)]
         if not combos:
@@ -90,7 +100,7 @@ def run_dataset(ds: Dataset, specs: list[MatcherSpec], solvers: dict[str, list[s
         start = time.perf_counter()
         prov = MatchProvider(spec, cache_dir)
         pairs = [pr for it in ds.items for p, _ in combos if applies(it, p) for pr in needed_pairs(it, p)]
-        prov.prepare(views, pairs, queries={it.query.name for it in ds.items})
+        prov.prepare(views, pairs, queries=queries)
         log(f"  [{ds.name}] {spec.label}: {len(set(pairs))} pairs ready in {time.perf_counter() - start:.1f} s")
         for path, solver in combos:
             val = [it for it in ds.split("val") if applies(it, path)]
