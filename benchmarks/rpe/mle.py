@@ -72,15 +72,17 @@ def ref_model(item: Item, prov, with_descriptors: bool) -> RefModel:
     return model
 
 
-def _query_only_tracks(qm: list[tuple[int, object]], linked: set, n_refs: int, views: list,
+def _query_only_tracks(qm: list[tuple[int, object]], linked: set, in_track: dict, n_refs: int, views: list,
                        max_error_px: float) -> tuple[np.ndarray, Observations]:
     """Query keypoints matched to references but to no track: one track per query feature (the query plus every
-    reference it matched), triangulated with the PnP pose; kept where every observation is within
-    ``max_error_px``. Returns points (K, 3) and their observations (point ids 0..K-1)."""
+    reference keypoint it matched that is in no reference track: a pixel already in a track must not enter the
+    likelihood twice, e.g. through a query feature that lost its track to a better-voted one), triangulated with
+    the PnP pose; kept where every observation is within ``max_error_px``. ``in_track``: (reference view, feature
+    key) -> track. Returns points (K, 3) and their observations (point ids 0..K-1)."""
     groups: dict = {}
     for v, m in qm:
-        for qk, pq, pr in zip(feature_keys(m, 0), m.keypoints0, m.keypoints1):
-            if qk not in linked:
+        for qk, rk, pq, pr in zip(feature_keys(m, 0), feature_keys(m, 1), m.keypoints0, m.keypoints1):
+            if qk not in linked and (v, rk) not in in_track:
                 groups.setdefault(qk, [(n_refs, pq)]).append((v, pr))
     if not groups:
         return np.zeros((0, 3)), Observations([], [], np.zeros((0, 2)))
@@ -110,7 +112,7 @@ def joint_refine(item: Item, model: RefModel, q_px: np.ndarray, q_track: np.ndar
     local = np.full(len(tm.valid), -1)
     local[t_in] = np.arange(len(t_in))
     sel = tm.kept & (local[tm.obs.point] >= 0)
-    X_new, obs_new = _query_only_tracks(qm, set(q_keys), n, views, scale_px) if qm else \
+    X_new, obs_new = _query_only_tracks(qm, set(q_keys), tm.feature_track, n, views, scale_px) if qm else \
         (np.zeros((0, 3)), Observations([], [], np.zeros((0, 2))))
     k = len(t_in)
     obs = Observations(np.concatenate([local[tm.obs.point[sel]], np.arange(k), obs_new.point + k]),
