@@ -38,6 +38,7 @@ def export_colmap(store: ReferenceStore, xy: np.ndarray, dyaw: np.ndarray, camer
     rec = pycolmap.Reconstruction()
     views = store.all_views()
     cam_ids: dict[tuple, int] = {}
+    camera_of: dict[str, int] = {}           # view -> camera id
     image_ids: dict[str, int] = {}
     poses: dict[str, Pose] = {}
     used: dict[str, dict[int, int]] = {}     # view -> keypoint index -> point2D index in the image
@@ -49,18 +50,15 @@ def export_colmap(store: ReferenceStore, xy: np.ndarray, dyaw: np.ndarray, camer
             cam.camera_id = len(cam_ids) + 1
             rec.add_camera_with_trivial_rig(cam)
             cam_ids[key] = cam.camera_id
+        camera_of[v.name] = cam_ids[key]
         image_ids[v.name] = len(image_ids) + 1
         poses[v.name] = refined_view_pose(v, xy[v.node], float(dyaw[v.node]), camera_height_m)
         used[v.name], obs_points[v.name] = {}, []
     tracks = _triangulate_pairs(store, poses, used, obs_points)
-    by_name = {v.name: v for v in views}
     for name, iid in image_ids.items():
-        v = by_name[name]
         kp = np.array(obs_points[name]).reshape(-1, 2)
         image = pycolmap.Image(name=store.crop_file(name).relative_to(store.root).as_posix(),
-                               keypoints=to_colmap_pixels(kp),
-                               camera_id=cam_ids[(v.camera.fx, v.camera.fy, v.camera.cx, v.camera.cy,
-                                                  v.camera.width, v.camera.height)], image_id=iid)
+                               keypoints=to_colmap_pixels(kp), camera_id=camera_of[name], image_id=iid)
         p = poses[name]
         rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(p.R), p.t))
     n_obs = 0

@@ -27,7 +27,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -35,9 +35,10 @@ from typing import Any
 import numpy as np
 
 from peng_geo.fileio import atomic_write_json
-from peng_geo.graph.io import graph_to_dict, load_graph
+from peng_geo.graph.io import load_graph
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import load_image
+from peng_geo.references.store import safe_name
 from peng_geo.refine.adjust import AdjustOptions, Problem, Solution
 from peng_geo.refine.relative import (RelativeObservation, ScaleObservation, edge_observations,
                                       edge_scale_observations, junction_observations)
@@ -67,11 +68,6 @@ class RefineOptions:
 # ---------------------------------------------------------------------------------------------------- tasks
 def _digest(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:12]
-
-
-def _safe(name: str) -> str:
-    from peng_geo.references.store import safe_name
-    return safe_name(name)
 
 
 def satellite_task(pano: str, tile: str, yaw_deg: float, height_m: float, opts: dict, cache: str,
@@ -200,7 +196,7 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
         if pano is None or tile is None:
             missing[i] = "no street image" if pano is None else "no satellite tile"
             continue
-        sat_files[i] = sat_dir / f"{_safe(graph.node_ids[i])}.json"
+        sat_files[i] = sat_dir / f"{safe_name(graph.node_ids[i])}.json"
         if not sat_files[i].is_file():
             sat_args.append((str(pano), str(tile), float(graph.yaw_deg[i]), height, opts.satellite.to_dict(),
                              str(sat_files[i]), i))
@@ -216,8 +212,8 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
 
     # Phase 2: relative poses (edges from the store, junction crossings computed here).
     t = time.perf_counter()
-    observations = _relative_evidence(store, out, opts, workers, scheduler, progress, failures)
-    scales = _scale_evidence(store, opts)
+    observations, scales = _edge_evidence(store, opts)
+    observations += _junction_evidence(store, out, opts, workers, scheduler, progress, failures)
     timings["relative_s"] = time.perf_counter() - t
 
     # Phase 3: the joint adjustment.
@@ -260,34 +256,39 @@ def _open_store(city: Path, store_dir: str | Path | None, opts: RefineOptions):
                           cli_hint="or pass --no-relative --no-colmap") from None
 
 
-def _relative_evidence(store, out: Path, opts: RefineOptions, workers: int, scheduler: str | None, progress: bool,
+def _edge_evidence(store, opts: RefineOptions) -> tuple[list[RelativeObservation], list[ScaleObservation]]:
+    """Along every edge, from the store (no matching): its relative poses and its spacing ratios, both from one
+    read of the edge's priors."""
+    if store is None or not opts.adjust.use_relative:
+        return [], []
+    observations, scales = [], []
+    for e in range(len(store.graph.edges)):
+        observations += edge_observations(store, e)
+        if opts.adjust.use_scale:
+            scales += edge_scale_observations(store, e)      # the store's cached prior of the same edge
+    return observations, scales
+
+
+def _junction_evidence(store, out: Path, opts: RefineOptions, workers: int, scheduler: str | None, progress: bool,
                        failures: dict) -> list[RelativeObservation]:
+    """The crossing relative poses of every junction (matched here; one cache file per junction)."""
     from peng_geo.references.precompute import run_tasks
 
-    if store is None or not opts.adjust.use_relative:
+    if store is None or not opts.adjust.use_relative or not opts.junctions:
         return []
     g = store.graph
-    obs = [o for e in range(len(g.edges)) for o in edge_observations(store, e)]
-    if not opts.junctions:
-        return obs
     jdir = out / "cache" / f"junctions-{_digest([store.meta['graph_sha256'], store.meta['config']])}"
     jdir.mkdir(parents=True, exist_ok=True)
-    files = {int(j): jdir / f"{_safe(g.node_ids[int(j)])}.json" for j in g.primary_indices()}
+    files = {int(j): jdir / f"{safe_name(g.node_ids[int(j)])}.json" for j in g.primary_indices()}
     args = [(str(store.city), str(store.root), str(p), j) for j, p in files.items() if not p.is_file()]
     for _, j, _, err in run_tasks(junction_task, args, workers, scheduler, progress, "junctions"):
         if err:
             failures["junctions"][g.node_ids[j]] = err
+    obs = []
     for p in files.values():
         if p.is_file():
             obs += [RelativeObservation.from_dict(d) for d in json.loads(p.read_text(encoding="utf-8"))]
     return obs
-
-
-def _scale_evidence(store, opts: RefineOptions) -> list[ScaleObservation]:
-    """The spacing ratios along every edge (from the store's triangulated points; no matching)."""
-    if store is None or not (opts.adjust.use_relative and opts.adjust.use_scale):
-        return []
-    return [o for e in range(len(store.graph.edges)) for o in edge_scale_observations(store, e)]
 
 
 # ---------------------------------------------------------------------------------------------------- outputs
