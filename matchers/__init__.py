@@ -7,6 +7,8 @@ Quick start::
     matches = m.match("a.jpg", "b.jpg")          # Matches: keypoints0/1 (N, 2) in original pixels, scores, timings
     f0 = m.extract("a.jpg")                       # separable features, cacheable in matchers.FeatureStore
     matchers.available()                          # {"sift": True, "loftr": "weights not found: put ...", ...}
+    index = matchers.FeatureIndex([f1, f2, f3])   # references indexed once; one search per query:
+    per_ref, seconds = index.match(f0)            # [Matches to f1, to f2, to f3]
 
 ``import matchers`` loads only numpy: OpenCV, torch, kornia and h5py load when a matcher or the store that needs
 them is first used.
@@ -17,6 +19,7 @@ from typing import Any
 
 from matchers.base import FeatureMatcher, Features, ImageLike, Matcher, Matches, Resize, load_image, plan_resize
 from matchers.errors import MatcherError, MatchersBaseError, MatcherUnavailable
+from matchers.index import FeatureIndex
 from matchers.registry import ENTRY_POINT_GROUP, available, get_matcher, names, register
 
 _LAZY = {"FeatureStore": "matchers.store", "extract_to_store": "matchers.store"}
@@ -31,6 +34,6 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'matchers' has no attribute {name!r}")
 
 
-__all__ = ["Features", "Matches", "Matcher", "FeatureMatcher", "ImageLike", "Resize", "plan_resize", "load_image",
+__all__ = ["Features", "Matches", "FeatureIndex", "Matcher", "FeatureMatcher", "ImageLike", "Resize", "plan_resize", "load_image",
            "MatcherError", "MatcherUnavailable", "MatchersBaseError", "ENTRY_POINT_GROUP", "available",
            "get_matcher", "names", "register", "FeatureStore", "extract_to_store"]

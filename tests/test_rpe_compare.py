@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from benchmarks.rpe import datasets, methods, metrics
 from benchmarks.rpe.cache import MatchCache, PairMatches
-from solvers import Pose
+from solvers import Pose, SolverInputError
 from synth_fixtures import tiny_dir  # noqa: F401  (pytest fixture)
 
 INF = math.inf
@@ -205,23 +205,28 @@ def test_tiny_city_end_to_end_rows_schema_and_accuracy(tiny_dir, tmp_path):
     from benchmarks.rpe.runner import run_dataset
     ds = datasets.load_synthetic(tiny_dir, "exact", limit=8)
     results = run_dataset(ds, [methods.MatcherSpec("sift", "sift")], {"absolute": ["pycolmap"], "relative": []},
-                          ("tri4", "mle", "map"), tmp_path / "cache", log=lambda s: None)
+                          ("tri4", "mle", "mle-index", "map"), tmp_path / "cache", log=lambda s: None)
     rows = {r.row["path"]: r.row for r in results}
-    assert set(rows) == {"baseline", "tri4", "mle", "map"} and rows["tri4"]["n"] == 6  # 2 of 8 are validation
+    assert set(rows) == {"baseline", "tri4", "mle", "mle-index", "map"} and rows["tri4"]["n"] == 6  # 2 are val
     # exact poses: wrongly labelled crops would put the query metres off, not decimetres
-    for path in ("tri4", "mle", "map"):
+    for path in ("tri4", "mle", "mle-index", "map"):
         assert rows[path]["median_pos_err_m"] < 0.5 and rows[path]["success_rate"] >= 0.8, path
     # reference-only work is offline: the 2D-3D path matches the query once, so it charges less online
     assert rows["map"]["median_offline_s"] > 0 and rows["map"]["median_match_s"] < rows["tri4"]["median_match_s"]
     write_outputs(tmp_path / "out", results, {"matchers": {"loftr": "weights missing"}}, {})
     doc = json.loads((tmp_path / "out" / "results.json").read_text())
     assert set(JSON_FIELDS) <= set(doc["rows"][0]) and doc["unavailable"]["matchers"]["loftr"] == "weights missing"
-    assert (tmp_path / "out" / "results.csv").read_text().count("\n") == 5
+    assert (tmp_path / "out" / "results.csv").read_text().count("\n") == 6
     assert (tmp_path / "out" / "cdf_synthetic.png").stat().st_size > 1000
-    # a rerun reads every match from the cache (nothing recomputed: same timings)
+    # a rerun reads every match from the cache (the files are not rewritten, the same matches give the same
+    # errors); only the online seconds are measured again, side by side
+    caches = sorted((tmp_path / "cache").rglob("*.h5"))
+    stamps = [p.stat().st_mtime_ns for p in caches]
     again = run_dataset(ds, [methods.MatcherSpec("sift", "sift")], {"absolute": ["pycolmap"], "relative": []},
                         ("tri4",), tmp_path / "cache", log=lambda s: None)
-    assert [r.row["median_match_s"] for r in again] == [r.row["median_match_s"] for r in results[:2]]
+    assert [p.stat().st_mtime_ns for p in caches] == stamps and len(caches) == 4
+    assert [r.row["median_pos_err_m"] for r in again] == [r.row["median_pos_err_m"] for r in results[:2]]
+    assert all(r.row["median_match_s"] > 0 for r in again)
 
 
 # ---------------------------------------------------------------------------------------------------- ML paths
@@ -290,6 +295,38 @@ def test_joint_refinement_beats_two_view_triangulation_plus_pnp():
     assert np.linalg.norm(pose.center - query.center) < 1e-5 and np.max(err) < 1e-4
 
 
+def test_joint_refinement_reaches_the_robust_minimum_that_scipy_reaches():
+    """Independent check of the Schur-complement LM: scipy's least_squares (trf, its own soft_l1 loss) on the same
+    cost, from the same start, with outliers among the pixels, ends at no lower cost than ours, and both poses
+    agree to a millimetre."""
+    from scipy.optimize import least_squares
+    from solvers.bundle import Observations, refine_structure
+    cam, refs, query, X, px = _scene(2, n_points=80, noise_px=0.7)
+    px[4, :8] += 25.0                                              # outliers in the query
+    n = len(X)
+    o = Observations(np.repeat(np.arange(n), 5), np.tile(np.arange(5), n), px.transpose(1, 0, 2).reshape(-1, 2))
+    start = Pose.from_center(query.R @ Rotation.from_rotvec([0.003, 0.002, -0.001]).as_matrix(), query.center + 0.08)
+    views = [(cam, p) for p in refs] + [(cam, start)]
+    X0 = X + np.random.default_rng(0).normal(0, 0.05, X.shape)
+    Xr, pose, _ = refine_structure(X0, o, views, free_view=4, scale_px=1.0, max_nfev=200)
+
+    def residuals(x):
+        R = Rotation.from_rotvec(x[:3]).as_matrix() @ start.R
+        P = [p for p in refs] + [Pose(R, x[3:6])]
+        Xs = x[6:].reshape(-1, 3)
+        return np.concatenate([cam.project(P[v].transform(Xs[o.point[o.view == v]])) - o.pixels[o.view == v]
+                               for v in range(5)]).ravel()
+
+    ref = least_squares(residuals, np.r_[np.zeros(3), start.t, X0.ravel()], loss="soft_l1", f_scale=1.0,
+                        method="trf", x_scale="jac", max_nfev=2000, ftol=1e-12, xtol=1e-12)
+    mine = np.r_[Rotation.from_matrix(pose.R @ start.R.T).as_rotvec(), pose.t, Xr.ravel()]
+    cost = lambda x: np.sum(2 * (np.sqrt(1 + residuals(x) ** 2) - 1))
+    assert cost(mine) <= cost(ref.x) * (1 + 1e-6)
+    assert np.linalg.norm(pose.center - Pose(Rotation.from_rotvec(ref.x[:3]).as_matrix() @ start.R, ref.x[3:6]).center) < 1e-3
+    with pytest.raises(SolverInputError, match="loss must be one of"):
+        refine_structure(X0, o, views, free_view=4, loss="tukey")
+
+
 def test_tracks_join_references_drop_inconsistent_ones_and_link_the_query():
     from benchmarks.rpe.tracks import build_tracks, link_query, track_descriptors
     cam, refs, _, X, px = _scene(1, n_points=6, noise_px=0.0)
@@ -330,6 +367,11 @@ def test_tracks_join_references_drop_inconsistent_ones_and_link_the_query():
     b = {v: np.packbits(np.eye(8, dtype=bool)[:7] | (v == 0), axis=1) for v in range(3)}
     _, bits = track_descriptors(tm, b)
     assert bits.dtype == np.uint8 and bits.shape == (5, 1)
+    # points 0, 1 are seen by all three references (reference 0's all-ones against two single-bit copies: the
+    # single bit wins), points 2-4 by references 0 and 1 only (a 1-1 tie per bit counts as set: all ones)
+    point = [int(np.argmin(np.linalg.norm(X - tm.points[t], axis=1))) for t in ids]
+    expected = [np.packbits(np.eye(8, dtype=bool)[f])[0] if f < 2 else 0xFF for f in point]
+    assert bits[:, 0].tolist() == expected
 
 
 def test_outer_references_pair_with_the_nearer_near_reference():
@@ -354,6 +396,9 @@ def test_online_time_excludes_reference_only_matches():
     class Prov:
         def get(self, a: str, b: str) -> PairMatches:
             return PairMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), None, times[(a, b)])
+
+        def match_s(self, a: str, b: str) -> float:
+            return self.get(a, b).match_s
 
         def extract_s(self, name: str) -> float:
             return 1.0 if name == "q" else 9.0

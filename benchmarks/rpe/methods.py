@@ -12,7 +12,8 @@ Paths (every one runs on the same cached matches of its matcher):
   query's rotation and the bearing of its centre from that reference; the centre is the least-squares intersection
   of the two bearing rays (the relative poses scaled between the references' known positions), the rotation the
   chordal mean. With one reference (Strecha pairs) only the relative pose is evaluated.
-* ``mle`` / ``map``: maximum-likelihood tracks and joint refinement / 2D-3D matching (``benchmarks.rpe.mle``).
+* ``mle`` / ``map`` / ``mle-index``: maximum-likelihood tracks and joint refinement / 2D-3D matching / ``mle`` with
+  the query matched to every reference by one search in an offline feature index (``benchmarks.rpe.mle``).
 * ``baseline`` (matcher ``baseline`` = OpenCV SIFT, brute force, 0.8 ratio, no mutual check):
   ``cv2.triangulatePoints`` from the two references, no filtering, pycolmap absolute pose at its defaults; on
   data with one reference per item (Strecha pairs) ``cv2.findEssentialMat`` (RANSAC, its defaults) +
@@ -22,7 +23,8 @@ Timing per query, the same rule for every row: ``match_s`` = the query's feature
 involves the query (online); ``solve_s`` = everything else computed per query (triangulation of the two
 references in the tri / baseline paths, chaining, PnP, refinement; or the relative poses and the positioning);
 ``offline_s`` = work on the references alone that a deployed system precomputes once per reference set:
-reference-reference matches, and the tracks of ``mle`` / ``map`` (reference features are offline everywhere).
+reference-reference matches, the tracks of ``mle`` / ``map``, the feature index of ``mle-index`` (reference
+features are offline everywhere).
 """
 from __future__ import annotations
 
@@ -41,7 +43,11 @@ from benchmarks.rpe.metrics import FAILED, PoseErrors, relative_pose_errors
 from solvers import (ABSOLUTE_METHODS, RELATIVE_METHODS, Camera, Pose, estimate_absolute_pose,
                      estimate_relative_pose, rotation_error_deg, triangulate)
 
-PATHS = ("tri2", "tri4", "mle", "map", "map-ba", "rel")
+PATHS = ("tri2", "tri4", "mle", "mle-index", "map", "map-ba", "rel")
+#: Paths that need separable features (a descriptor per keypoint): not applicable to dense matchers.
+FEATURE_PATHS = ("mle-index", "map", "map-ba")
+#: Paths that end in the joint refinement (their threshold grid and seed solver are ``mle``'s).
+REFINED_PATHS = ("mle", "mle-index", "map-ba")
 PNP_THRESHOLDS_PX = (1.0, 2.0, 4.0, 8.0)
 #: ``mle``'s PnP threshold is also its robust-loss scale and the gate of its query-only tracks: finer values matter.
 MLE_THRESHOLDS_PX = (0.5, 1.0, 2.0, 4.0)
@@ -130,6 +136,9 @@ class MatchProvider:
         self.feature_based = isinstance(self.matcher, FeatureMatcher)
         self.store = FeatureStore(cache_dir / f"{spec.cache_name}-features.h5")
         self.cache = MatchCache(cache_dir / f"{spec.cache_name}-matches.h5")
+        #: online seconds re-measured in this run (``retime_online``), overriding the cached ones
+        self.online_extract_s: dict[str, float] = {}
+        self.online_match_s: dict[tuple[str, str], float] = {}
 
     def prepare(self, views: dict[str, View], pairs: list[tuple[str, str]], commit_every: int = 64,
                 queries: set[str] | frozenset = frozenset()) -> None:
@@ -176,7 +185,37 @@ class MatchProvider:
         return self.cache.pairs[(a, b)]
 
     def extract_s(self, name: str) -> float:
-        return self.cache.extract_s.get(name, 0.0)
+        """Seconds the image's feature extraction took: re-measured in this run where it was, else cached."""
+        return self.online_extract_s.get(name, self.cache.extract_s.get(name, 0.0))
+
+    def match_s(self, a: str, b: str) -> float:
+        """Seconds the pair's match took: re-measured in this run where it was, else cached."""
+        return self.online_match_s.get((a, b), self.get(a, b).match_s)
+
+    def query_features(self, name: str) -> Any:
+        """A query's stored features (read outside any clock: online they come straight from the extraction)."""
+        return self.store.get_many([name])[name]
+
+
+def retime_online(items: list[Item], work: list[tuple[MatchProvider, list[str]]], views: dict[str, View]) -> None:
+    """Re-measure the online work of every (provider, its paths) on ``items``, interleaved query by query: each
+    query image is decoded once (outside the clock: a camera delivers pixels), then every matcher in turn extracts
+    it and matches it to the references its paths use. The caches' times were measured whenever each cache was
+    built, possibly under a different machine load; measured side by side, no row is favoured by when its cache
+    was made. Results replace the cached times in memory (the caches are not rewritten)."""
+    for item in items:
+        from matchers import load_image
+        q = item.query.name
+        image = load_image(views[q].load())
+        for prov, paths in work:
+            if prov.feature_based:
+                matcher = prov.query_matcher if q in prov.queries else prov.matcher
+                start = time.perf_counter()
+                matcher.extract(image)
+                prov.online_extract_s[q] = time.perf_counter() - start
+            pairs = {p for path in paths if applies(item, path) for p in needed_pairs(item, path) if q in p}
+            for a, b in sorted(pairs):
+                prov.online_match_s[(a, b)] = prov._match(a, b, views).match_s
 
 
 def tri_pairs(item: Item, path: str) -> list[tuple[int, int]]:
@@ -191,7 +230,7 @@ def tri_pairs(item: Item, path: str) -> list[tuple[int, int]]:
 
 def applies(item: Item, path: str) -> bool:
     """Whether ``path`` can run on ``item`` (tri / mle / map need two references; tri4 at least three)."""
-    if path in ("tri2", "mle", "map", "map-ba"):
+    if path in ("tri2", "mle", "mle-index", "map", "map-ba"):
         return len(item.refs) >= 2
     if path == "tri4":
         return len(item.refs) >= 3
@@ -203,7 +242,7 @@ def needed_pairs(item: Item, path: str) -> list[tuple[str, str]]:
     q = item.query.name
     if path == "rel" or (path == "baseline" and len(item.refs) == 1):
         return [(q, r.name) for r in item.refs[:2]]
-    if path in ("mle", "map", "map-ba"):
+    if path in ("mle", "mle-index", "map", "map-ba"):
         from benchmarks.rpe.mle import ref_pairs
         refs = [(item.refs[a].name, item.refs[b].name) for a, b in ref_pairs(item)]
         return [(q, r.name) for r in item.refs] + refs if path == "mle" else refs
@@ -278,13 +317,13 @@ def chain_points(item: Item, prov: MatchProvider, path: str, plain: bool = False
 def match_seconds(item: Item, prov: MatchProvider, path: str) -> float:
     """Online: the query's extraction plus every match of the path that involves the query."""
     q = item.query.name
-    return prov.extract_s(q) + sum(prov.get(a, b).match_s for a, b in needed_pairs(item, path) if q in (a, b))
+    return prov.extract_s(q) + sum(prov.match_s(a, b) for a, b in needed_pairs(item, path) if q in (a, b))
 
 
 def offline_seconds(item: Item, prov: MatchProvider, path: str) -> float:
     """Offline: every match of the path between two references."""
     q = item.query.name
-    return sum(prov.get(a, b).match_s for a, b in needed_pairs(item, path) if q not in (a, b))
+    return sum(prov.match_s(a, b) for a, b in needed_pairs(item, path) if q not in (a, b))
 
 
 def solve_tri(item: Item, prov: MatchProvider, path: str, solver: str, max_error_px: float | None) -> Estimate:
@@ -309,18 +348,24 @@ def _estimate(item: Item, pose: Pose | None, reason: str, solve_s: float, match_
 
 
 def solve_ml_path(item: Item, prov: MatchProvider, path: str, solver: str, threshold: float | None) -> Estimate:
-    """``mle`` (tracks, PnP, joint refinement) or ``map`` (2D-3D matching, PnP); see ``benchmarks.rpe.mle``.
-    The tracks' build time is offline (memoised per reference set); a ``map`` query's match time is measured
-    here (its query features come from the store; their extraction is charged as for every path)."""
-    from benchmarks.rpe.mle import ref_model, solve_map, solve_mle
-    model = ref_model(item, prov, with_descriptors=path != "mle")  # offline, memoised: outside the clock
-    off = offline_seconds(item, prov, path) + model.build_s
+    """``mle`` (tracks, PnP, joint refinement), ``mle-index`` (the same, the query matched by one index search) or
+    ``map`` (2D-3D matching, PnP); see ``benchmarks.rpe.mle``. The tracks' and the index's build time is offline
+    (memoised per reference set); a ``map`` / ``mle-index`` query's match time is measured here (its query features come from the store; their extraction is charged as for every path)."""
+    from benchmarks.rpe.mle import ref_model, solve_map, solve_mle, solve_mle_index
+    # offline, memoised: outside the clock
+    model = ref_model(item, prov, with_descriptors=path in ("map", "map-ba"), with_index=path == "mle-index")
+    off = offline_seconds(item, prov, path) + model.build_s(path)
+    query = prov.query_features(item.query.name) if path != "mle" and prov.feature_based else None
     start = time.perf_counter()
     if path == "mle":
         pose, reason, n = solve_mle(item, prov, solver, threshold)
         match_s = match_seconds(item, prov, path)
+    elif path == "mle-index":
+        pose, reason, n, search_s = solve_mle_index(item, prov, query, solver, threshold)
+        match_s = prov.extract_s(item.query.name) + search_s
+        start += search_s  # the one search is in match_s, not solve_s
     else:
-        pose, reason, n, m2d3d = solve_map(item, prov, solver, threshold, refine=path == "map-ba")
+        pose, reason, n, m2d3d = solve_map(item, prov, query, solver, threshold, refine=path == "map-ba")
         match_s = prov.extract_s(item.query.name) + m2d3d
         start += m2d3d  # the 2D-3D match is in match_s, not solve_s
     return _estimate(item, pose, reason, time.perf_counter() - start, match_s, n, off)
@@ -414,6 +459,6 @@ def solve(item: Item, prov: MatchProvider, path: str, solver: str, max_error_px:
         return solve_rel(item, prov, solver, max_error_px)
     if path == "baseline" and len(item.refs) == 1:
         return solve_baseline_rel(item, prov)
-    if path in ("mle", "map", "map-ba"):
+    if path in ("mle", "mle-index", "map", "map-ba"):
         return solve_ml_path(item, prov, path, solver, max_error_px)
     return solve_tri(item, prov, path, solver, max_error_px)

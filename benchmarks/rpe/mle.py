@@ -9,6 +9,11 @@
 * ``map``: 2D-3D matching. Offline, the same tracks with one descriptor each (``tracks.track_descriptors``);
   online, the query's features are matched to those descriptors only (one match instead of one per reference),
   then PnP. This is the fast path: nothing online depends on the number of references.
+* ``mle-index``: ``mle`` with the query's matches to every reference found by ONE search in a FLANN index of all
+  the references' features (``matchers.FeatureIndex``, built offline with the tracks) instead of one match per
+  reference: the online cost of ``map`` (one search) with the evidence of ``mle`` (query-reference matches, so the
+  query-only tracks too). Per reference the index applies the matcher's ratio test; one-to-one replaces the mutual
+  check (see ``matchers.index``).
 """
 from __future__ import annotations
 
@@ -19,6 +24,7 @@ import numpy as np
 
 from benchmarks.rpe.datasets import Item
 from benchmarks.rpe.tracks import TrackMap, feature_keys, build_tracks, link_query, track_descriptors
+from matchers import FeatureIndex
 from solvers import Pose, estimate_absolute_pose
 from solvers.bundle import Observations, project_observations, refine_structure, triangulate_tracks
 
@@ -31,13 +37,23 @@ TRACK_MAX_ERROR_PX = 8.0
 
 @dataclass
 class RefModel:
-    """Offline state of one reference set: tracks, their descriptors (``map`` only), seconds it took to build
-    (triangulation; the reference matches' own time is counted by the caller)."""
+    """Offline state of one reference set: tracks, their descriptors (``map`` only), the references' feature
+    index (``mle-index`` only), and the seconds each took to build (the reference matches' own time is counted by
+    the caller)."""
 
     tracks: TrackMap
-    build_s: float
+    tracks_s: float
     desc_ids: np.ndarray | None = None
     descriptors: np.ndarray | None = None
+    descriptors_s: float = 0.0
+    index: FeatureIndex | None = None
+
+    def build_s(self, path: str) -> float:
+        """Offline seconds of what ``path`` uses: the tracks, plus the descriptors or the index (whichever paths
+        built them first: the same figure for every path, whatever order they ran in)."""
+        extra = {"map": self.descriptors_s, "map-ba": self.descriptors_s,
+                 "mle-index": self.index.build_s if self.index is not None else 0.0}
+        return self.tracks_s + extra.get(path, 0.0)
 
 
 def ref_pairs(item: Item) -> list[tuple[int, int]]:
@@ -52,8 +68,9 @@ def ref_pairs(item: Item) -> list[tuple[int, int]]:
     return pairs
 
 
-def ref_model(item: Item, prov, with_descriptors: bool) -> RefModel:
-    """The item's reference tracks, built once per reference set and matcher (memoised on the provider)."""
+def ref_model(item: Item, prov, with_descriptors: bool, with_index: bool = False) -> RefModel:
+    """The item's reference tracks (+ the tracks' descriptors, + the references' feature index), each built once
+    per reference set and matcher (memoised on the provider)."""
     memo = prov.__dict__.setdefault("_ref_models", {})
     key = tuple(r.name for r in item.refs)
     model = memo.get(key)
@@ -68,7 +85,10 @@ def ref_model(item: Item, prov, with_descriptors: bool) -> RefModel:
         feats = prov.store.get_many([r.name for r in item.refs])
         model.desc_ids, model.descriptors = track_descriptors(
             model.tracks, {v: feats[r.name].descriptors for v, r in enumerate(item.refs)})
-        model.build_s += time.perf_counter() - start
+        model.descriptors_s = time.perf_counter() - start
+    if with_index and model.index is None and prov.feature_based:
+        feats = prov.store.get_many([r.name for r in item.refs])
+        model.index = FeatureIndex([feats[r.name] for r in item.refs])
     return model
 
 
@@ -127,6 +147,25 @@ def solve_mle(item: Item, prov, solver: str, threshold: float | None) -> tuple[P
     """``mle`` online part -> (pose or None, failure reason, correspondences)."""
     model = ref_model(item, prov, with_descriptors=False)
     qm = [(v, prov.get(item.query.name, r.name)) for v, r in enumerate(item.refs)]
+    return _solve_linked(item, model, qm, solver, threshold)
+
+
+def solve_mle_index(item: Item, prov, query, solver: str,
+                    threshold: float | None) -> tuple[Pose | None, str, int, float]:
+    """``mle-index`` online part (``query``: the query's Features) -> (pose or None, failure reason,
+    correspondences, seconds of the one search)."""
+    model = ref_model(item, prov, with_descriptors=False, with_index=True)
+    if model.index is None:
+        return None, f"{prov.spec.label} has no separable features to index", 0, 0.0
+    per_ref, search_s = model.index.match(query, ratio=prov.matcher.config.get("ratio", 0.8))
+    qm = [(v, m) for v, m in enumerate(per_ref)]
+    return (*_solve_linked(item, model, qm, solver, threshold), search_s)
+
+
+def _solve_linked(item: Item, model: RefModel, qm: list, solver: str,
+                  threshold: float | None) -> tuple[Pose | None, str, int]:
+    """The query's matches to the references ``qm`` [(reference view, matches)] -> tracks, PnP, joint
+    refinement -> (pose or None, failure reason, correspondences)."""
     q_px, q_track, q_keys = link_query(model.tracks, qm)
     thr = 1.0 if threshold is None else threshold
     res = estimate_absolute_pose(q_px, model.tracks.points[q_track], item.query.camera, solver, seed=0,
@@ -136,11 +175,10 @@ def solve_mle(item: Item, prov, solver: str, threshold: float | None) -> tuple[P
     return joint_refine(item, model, q_px, q_track, q_keys, res.pose, res.inliers, qm, thr), "", len(q_px)
 
 
-def match_to_map(item: Item, prov, model: RefModel) -> tuple[np.ndarray, np.ndarray, float]:
-    """2D-3D matching of the query's cached features against the tracks' descriptors with the matcher's own
+def match_to_map(q, prov, model: RefModel) -> tuple[np.ndarray, np.ndarray, float]:
+    """2D-3D matching of the query's features ``q`` against the tracks' descriptors with the matcher's own
     rule (ratio test, mutual check, FLANN or brute force) -> query pixels (K, 2), track ids (K,), seconds."""
     from matchers import Features
-    q = prov.store.get_many([item.query.name])[item.query.name]
     ids = model.desc_ids
     if ids is None or len(ids) == 0:
         return np.zeros((0, 2)), np.zeros(0, int), 0.0
@@ -149,13 +187,13 @@ def match_to_map(item: Item, prov, model: RefModel) -> tuple[np.ndarray, np.ndar
     return m.keypoints0, ids[m.indices[:, 1]], float(m.timings["match_s"])
 
 
-def solve_map(item: Item, prov, solver: str, threshold: float | None,
+def solve_map(item: Item, prov, query, solver: str, threshold: float | None,
               refine: bool = False) -> tuple[Pose | None, str, int, float]:
-    """``map`` (``refine``: ``map-ba``) online part -> (pose or None, reason, correspondences, 2D-3D match
-    seconds). ``map-ba`` adds the joint refinement of the inliers' tracks and the query pose (no query-only
+    """``map`` (``refine``: ``map-ba``) online part (``query``: the query's Features) -> (pose or None, reason,
+    correspondences, 2D-3D match seconds). ``map-ba`` adds the joint refinement of the inliers' tracks and the query pose (no query-only
     tracks: this path has no query-reference matches)."""
     model = ref_model(item, prov, with_descriptors=True)
-    q_px, q_track, match_s = match_to_map(item, prov, model)
+    q_px, q_track, match_s = match_to_map(query, prov, model)
     opts = {"seed": 0} if threshold is None else {"seed": 0, "max_error_px": threshold}
     res = estimate_absolute_pose(q_px, model.tracks.points[q_track].reshape(-1, 3), item.query.camera, solver,
                                  **opts)

@@ -1,5 +1,6 @@
-"""Run every method on one data set: match once per matcher (cached), choose each solver's threshold on the
-validation split, evaluate on the test split, summarise into rows."""
+"""Run every method on one data set: match once per matcher (cached), re-time the test queries' online work side
+by side (``methods.retime_online``), choose each solver's threshold on the validation split, evaluate on the test
+split, summarise into rows."""
 from __future__ import annotations
 
 import math
@@ -11,9 +12,9 @@ from pathlib import Path
 from typing import Callable
 
 from benchmarks.rpe.datasets import Dataset, Item
-from benchmarks.rpe.methods import (BASELINE, MLE_SOLVERS, MLE_THRESHOLDS_PX, PNP_THRESHOLDS_PX,
-                                    RELATIVE_THRESHOLDS_PX, Estimate, MatchProvider, MatcherSpec, applies, errors_of,
-                                    needed_pairs, solve)
+from benchmarks.rpe.methods import (BASELINE, FEATURE_PATHS, MLE_SOLVERS, MLE_THRESHOLDS_PX, PNP_THRESHOLDS_PX,
+                                    REFINED_PATHS, RELATIVE_THRESHOLDS_PX, Estimate, MatchProvider, MatcherSpec,
+                                    applies, errors_of, needed_pairs, retime_online, solve)
 from benchmarks.rpe.metrics import PoseErrors, pose_auc, robust_quantile, summarise
 
 
@@ -53,8 +54,8 @@ def choose_threshold(val: list[Item], prov: MatchProvider, path: str, solver: st
     """The grid value with the best :func:`score` on the validation items (None = solver default when empty)."""
     if not val:
         return None
-    grid = {"rel": RELATIVE_THRESHOLDS_PX, "mle": MLE_THRESHOLDS_PX, "map-ba": MLE_THRESHOLDS_PX}.get(
-        path, PNP_THRESHOLDS_PX)
+    grid = RELATIVE_THRESHOLDS_PX if path == "rel" else MLE_THRESHOLDS_PX if path in REFINED_PATHS \
+        else PNP_THRESHOLDS_PX
     position = has_position(val)
     scored = [(score(evaluate(val, prov, path, solver, t)[1], position), t) for t in grid]
     return min(scored)[1]
@@ -64,7 +65,7 @@ def path_solvers(path: str, solvers: dict[str, list[str]]) -> list[str]:
     """The solvers a path runs with: relative ones for ``rel``, the seed solver(s) for ``mle``, else absolute."""
     if path == "rel":
         return solvers["relative"]
-    if path in ("mle", "map-ba"):
+    if path in REFINED_PATHS:
         return [s for s in solvers["absolute"] if s in MLE_SOLVERS] or solvers["absolute"][:1]
     return solvers["absolute"]
 
@@ -84,7 +85,7 @@ def run_dataset(ds: Dataset, specs: list[MatcherSpec], solvers: dict[str, list[s
     position = has_position(ds.items)
     queries = {it.query.name for it in ds.items}
     references = {r.name for it in ds.items for r in it.refs}
-    results = []
+    work = []
     for spec in [BASELINE, *specs]:
         if spec.query_config and queries & references:
             # The feature store holds one version per image name: a query-only config cannot hold for an image
@@ -95,13 +96,24 @@ def run_dataset(ds: Dataset, specs: list[MatcherSpec], solvers: dict[str, list[s
         combos = [(("baseline", "opencv-essential") if one_reference else ("baseline", "pycolmap"))] \
             if spec is BASELINE else [(p, s) for p in paths for s in path_solvers(p, solvers)]
         combos = [(p, s) for p, s in combos if any(applies(it, p) for it in ds.items)]
-        if not combos:
-            continue
         start = time.perf_counter()
         prov = MatchProvider(spec, cache_dir)
+        if not prov.feature_based and any(p in FEATURE_PATHS for p, _ in combos):
+            log(f"  [{ds.name}] {spec.label}: {', '.join(p for p in FEATURE_PATHS if p in paths)} not applicable "
+                "(a dense matcher has no descriptors per keypoint)")
+            combos = [(p, s) for p, s in combos if p not in FEATURE_PATHS]
+        if not combos:
+            continue
         pairs = [pr for it in ds.items for p, _ in combos if applies(it, p) for pr in needed_pairs(it, p)]
         prov.prepare(views, pairs, queries=queries)
         log(f"  [{ds.name}] {spec.label}: {len(set(pairs))} pairs ready in {time.perf_counter() - start:.1f} s")
+        work.append((spec, prov, combos))
+    start = time.perf_counter()
+    retime_online(test_items, [(prov, sorted({p for p, _ in combos})) for _, prov, combos in work], views)
+    log(f"  [{ds.name}] online work of {len(test_items)} test queries re-timed side by side in "
+        f"{time.perf_counter() - start:.1f} s")
+    results = []
+    for spec, prov, combos in work:
         for path, solver in combos:
             val = [it for it in ds.split("val") if applies(it, path)]
             test = [it for it in test_items if applies(it, path)]
