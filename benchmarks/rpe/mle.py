@@ -6,9 +6,9 @@
   its keypoints to tracks, PnP gives an initial pose, the query keypoints matched to references but to no track
   become query + reference tracks triangulated with that pose, and one robust joint refinement of the query pose
   and every involved point (reference poses fixed) over all their observations gives the estimate.
-* ``map``: 2D-3D matching. Offline, the same tracks with one descriptor each (``tracks.track_descriptors``);
-  online, the query's features are matched to those descriptors only (one match instead of one per reference),
-  then PnP. This is the fast path: nothing online depends on the number of references.
+* ``map``: 2D-3D matching. Offline, the same tracks with one descriptor each (``tracks.track_descriptors``) and a
+  FLANN index over them (``matchers.FeatureIndex``); online, the query's features are searched in it once (ratio
+  test, one-to-one), then PnP. This is the fast path: nothing online depends on the number of references.
 * ``mle-index``: ``mle`` with the query's matches to every reference found by ONE search in a FLANN index of all
   the references' features (``matchers.FeatureIndex``, built offline with the tracks) instead of one match per
   reference: the online cost of ``map`` (one search) with the evidence of ``mle`` (query-reference matches, so the
@@ -24,7 +24,7 @@ import numpy as np
 
 from benchmarks.rpe.datasets import Item
 from benchmarks.rpe.tracks import TrackMap, feature_keys, build_tracks, link_query, track_descriptors
-from matchers import FeatureIndex
+from matchers import FeatureIndex, Features
 from solvers import Pose, estimate_absolute_pose
 from solvers.bundle import Observations, project_observations, refine_structure, triangulate_tracks
 
@@ -46,6 +46,7 @@ class RefModel:
     desc_ids: np.ndarray | None = None
     descriptors: np.ndarray | None = None
     descriptors_s: float = 0.0
+    track_index: FeatureIndex | None = None
     index: FeatureIndex | None = None
 
     def build_s(self, path: str) -> float:
@@ -85,6 +86,10 @@ def ref_model(item: Item, prov, with_descriptors: bool, with_index: bool = False
         feats = prov.store.get_many([r.name for r in item.refs])
         model.desc_ids, model.descriptors = track_descriptors(
             model.tracks, {v: feats[r.name].descriptors for v, r in enumerate(item.refs)})
+        if len(model.desc_ids):
+            size = feats[item.refs[0].name].image_size
+            model.track_index = FeatureIndex([Features(np.zeros((len(model.desc_ids), 2)), model.descriptors,
+                                                       np.ones(len(model.desc_ids)), size)])
         model.descriptors_s = time.perf_counter() - start
     if with_index and model.index is None and prov.feature_based:
         feats = prov.store.get_many([r.name for r in item.refs])
@@ -176,15 +181,13 @@ def _solve_linked(item: Item, model: RefModel, qm: list, solver: str,
 
 
 def match_to_map(q, prov, model: RefModel) -> tuple[np.ndarray, np.ndarray, float]:
-    """2D-3D matching of the query's features ``q`` against the tracks' descriptors with the matcher's own
-    rule (ratio test, mutual check, FLANN or brute force) -> query pixels (K, 2), track ids (K,), seconds."""
-    from matchers import Features
-    ids = model.desc_ids
-    if ids is None or len(ids) == 0:
+    """2D-3D matching of the query's features ``q`` against the tracks' descriptors, one search in their offline
+    index (the matcher's ratio test, one-to-one; as ``mle-index`` searches the references' features) -> query
+    pixels (K, 2), track ids (K,), seconds."""
+    if model.track_index is None:
         return np.zeros((0, 2)), np.zeros(0, int), 0.0
-    points = Features(np.zeros((len(ids), 2)), model.descriptors, np.ones(len(ids)), q.image_size)
-    m = prov.matcher.match_features(q, points)
-    return m.keypoints0, ids[m.indices[:, 1]], float(m.timings["match_s"])
+    (m,), seconds = model.track_index.match(q, ratio=prov.matcher.config.get("ratio", 0.8))
+    return m.keypoints0, model.desc_ids[m.indices[:, 1]], seconds
 
 
 def solve_map(item: Item, prov, query, solver: str, threshold: float | None,
