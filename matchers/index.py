@@ -138,17 +138,18 @@ class FeatureIndex:
         rows, dist = self.search(query.descriptors, k)
         owner = np.where(rows >= 0, self.owner[np.maximum(rows, 0)], -1)
         farthest = dist[:, -1] if dist.shape[1] else np.zeros(len(rows))
-        out = [self._image_matches(query, v, rows, dist, owner, farthest, ratio) for v in range(len(self.features))]
+        found = [self._image_matches(v, rows, dist, owner, farthest, ratio) for v in range(len(self.features))]
         elapsed = time.perf_counter() - start
-        return [Matches(m.keypoints0, m.keypoints1, m.scores, {"match_s": elapsed}, indices=m.indices)
-                for m in out], elapsed
+        return [Matches(query.keypoints[ij[:, 0]], f.keypoints[ij[:, 1]], scores, {"match_s": elapsed}, indices=ij)
+                for f, (ij, scores) in zip(self.features, found)], elapsed
 
-    def _image_matches(self, query: Features, image: int, rows: np.ndarray, dist: np.ndarray, owner: np.ndarray,
-                       farthest: np.ndarray, ratio: float | None) -> Matches:
-        """The query's matches to one indexed image from the shared neighbour lists (see the module notes)."""
+    def _image_matches(self, image: int, rows: np.ndarray, dist: np.ndarray, owner: np.ndarray,
+                       farthest: np.ndarray, ratio: float | None) -> tuple[np.ndarray, np.ndarray]:
+        """The query's matches to one indexed image from the shared neighbour lists (see the module notes) ->
+        (indices (M, 2) int64 into the query's and the image's features, sorted by query feature; scores (M,))."""
         mine = owner == image                                       # (Q, k)
         if mine.shape[1] == 0:                                      # an index of no features at all
-            return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), indices=np.zeros((0, 2), np.int64))
+            return np.zeros((0, 2), np.int64), np.zeros(0)
         has = mine.any(axis=1)
         first = np.argmax(mine, axis=1)                             # nearest neighbour in this image
         rest = mine.copy()
@@ -169,10 +170,8 @@ class FeatureIndex:
         order = np.lexsort((q, d1))                                 # closest first (ties: query order)
         q, ref, r = q[order], ref[order], r[order]
         _, unique = np.unique(ref, return_index=True)               # one-to-one: the closest query per feature
-        unique = np.sort(unique)
         q, ref, r = q[unique], ref[unique], r[unique]
-        order = np.argsort(q, kind="stable")
+        order = np.argsort(q)                                       # each query feature appears once: no ties
         q, ref, r = q[order], ref[order], r[order]
-        indices = np.stack([q, ref], axis=1).astype(np.int64)
         scores = 1.0 - r if ratio is not None else np.ones(len(q))
-        return Matches(query.keypoints[q], self.features[image].keypoints[ref], scores, indices=indices)
+        return np.stack([q, ref], axis=1).astype(np.int64), scores

@@ -44,6 +44,8 @@ from solvers import (ABSOLUTE_METHODS, RELATIVE_METHODS, Camera, Pose, estimate_
                      estimate_relative_pose, rotation_error_deg, triangulate)
 
 PATHS = ("tri2", "tri4", "mle", "mle-index", "map", "map-ba", "rel")
+#: Paths built on the references' feature tracks (``benchmarks.rpe.mle``).
+TRACK_PATHS = ("mle", "mle-index", "map", "map-ba")
 #: Paths that need separable features (a descriptor per keypoint): not applicable to dense matchers.
 FEATURE_PATHS = ("mle-index", "map", "map-ba")
 #: Paths that end in the joint refinement (their threshold grid and seed solver are ``mle``'s).
@@ -164,8 +166,7 @@ class MatchProvider:
             if name in present and name in self.cache.extract_s:
                 continue
             start = time.perf_counter()
-            matcher = self.query_matcher if name in self.queries else self.matcher
-            pending[name] = matcher.extract(views[name].load())
+            pending[name] = self.matcher_for(name).extract(views[name].load())
             self.cache.put_extract_time(name, time.perf_counter() - start)
             if len(pending) >= commit_every:
                 self.store.put_many(pending, overwrite=True, meta=meta)
@@ -183,6 +184,10 @@ class MatchProvider:
 
     def get(self, a: str, b: str) -> PairMatches:
         return self.cache.pairs[(a, b)]
+
+    def matcher_for(self, name: str) -> Any:
+        """The matcher that extracts image ``name``: the query config for queries, else the spec's."""
+        return self.query_matcher if name in self.queries else self.matcher
 
     def extract_s(self, name: str) -> float:
         """Seconds the image's feature extraction took: re-measured in this run where it was, else cached."""
@@ -203,13 +208,13 @@ def retime_online(items: list[Item], work: list[tuple[MatchProvider, list[str]]]
     it and matches it to the references its paths use. The caches' times were measured whenever each cache was
     built, possibly under a different machine load; measured side by side, no row is favoured by when its cache
     was made. Results replace the cached times in memory (the caches are not rewritten)."""
+    from matchers import load_image
     for item in items:
-        from matchers import load_image
         q = item.query.name
         image = load_image(views[q].load())
         for prov, paths in work:
             if prov.feature_based:
-                matcher = prov.query_matcher if q in prov.queries else prov.matcher
+                matcher = prov.matcher_for(q)
                 start = time.perf_counter()
                 matcher.extract(image)
                 prov.online_extract_s[q] = time.perf_counter() - start
@@ -230,7 +235,7 @@ def tri_pairs(item: Item, path: str) -> list[tuple[int, int]]:
 
 def applies(item: Item, path: str) -> bool:
     """Whether ``path`` can run on ``item`` (tri / mle / map need two references; tri4 at least three)."""
-    if path in ("tri2", "mle", "mle-index", "map", "map-ba"):
+    if path == "tri2" or path in TRACK_PATHS:
         return len(item.refs) >= 2
     if path == "tri4":
         return len(item.refs) >= 3
@@ -242,7 +247,7 @@ def needed_pairs(item: Item, path: str) -> list[tuple[str, str]]:
     q = item.query.name
     if path == "rel" or (path == "baseline" and len(item.refs) == 1):
         return [(q, r.name) for r in item.refs[:2]]
-    if path in ("mle", "mle-index", "map", "map-ba"):
+    if path in TRACK_PATHS:
         from benchmarks.rpe.mle import ref_pairs
         refs = [(item.refs[a].name, item.refs[b].name) for a, b in ref_pairs(item)]
         return [(q, r.name) for r in item.refs] + refs if path == "mle" else refs
@@ -350,7 +355,8 @@ def _estimate(item: Item, pose: Pose | None, reason: str, solve_s: float, match_
 def solve_ml_path(item: Item, prov: MatchProvider, path: str, solver: str, threshold: float | None) -> Estimate:
     """``mle`` (tracks, PnP, joint refinement), ``mle-index`` (the same, the query matched by one index search) or
     ``map`` (2D-3D matching, PnP); see ``benchmarks.rpe.mle``. The tracks' and the index's build time is offline
-    (memoised per reference set); a ``map`` / ``mle-index`` query's match time is measured here (its query features come from the store; their extraction is charged as for every path)."""
+    (memoised per reference set); a ``map`` / ``mle-index`` query's search time is measured here (its query
+    features come from the store; their extraction is charged as for every path)."""
     from benchmarks.rpe.mle import ref_model, solve_map, solve_mle, solve_mle_index
     # offline, memoised: outside the clock
     model = ref_model(item, prov, with_descriptors=path in ("map", "map-ba"), with_index=path == "mle-index")
@@ -459,6 +465,6 @@ def solve(item: Item, prov: MatchProvider, path: str, solver: str, max_error_px:
         return solve_rel(item, prov, solver, max_error_px)
     if path == "baseline" and len(item.refs) == 1:
         return solve_baseline_rel(item, prov)
-    if path in ("mle", "mle-index", "map", "map-ba"):
+    if path in TRACK_PATHS:
         return solve_ml_path(item, prov, path, solver, max_error_px)
     return solve_tri(item, prov, path, solver, max_error_px)

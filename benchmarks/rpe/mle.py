@@ -81,9 +81,12 @@ def ref_model(item: Item, prov, with_descriptors: bool, with_index: bool = False
         pairs = [(a, b, prov.get(item.refs[a].name, item.refs[b].name)) for a, b in ref_pairs(item)]
         model = RefModel(build_tracks(pairs, views, TRACK_MAX_ERROR_PX, 0.0), time.perf_counter() - start)
         memo[key] = model
-    if with_descriptors and model.descriptors is None and prov.feature_based:
-        start = time.perf_counter()
+    need_descriptors = with_descriptors and model.descriptors is None and prov.feature_based
+    need_index = with_index and model.index is None and prov.feature_based
+    start = time.perf_counter()  # the descriptors' time includes reading the features, as it always did
+    if need_descriptors or need_index:
         feats = prov.store.get_many([r.name for r in item.refs])
+    if need_descriptors:
         model.desc_ids, model.descriptors = track_descriptors(
             model.tracks, {v: feats[r.name].descriptors for v, r in enumerate(item.refs)})
         if len(model.desc_ids):
@@ -91,8 +94,7 @@ def ref_model(item: Item, prov, with_descriptors: bool, with_index: bool = False
             model.track_index = FeatureIndex([Features(np.zeros((len(model.desc_ids), 2)), model.descriptors,
                                                        np.ones(len(model.desc_ids)), size)])
         model.descriptors_s = time.perf_counter() - start
-    if with_index and model.index is None and prov.feature_based:
-        feats = prov.store.get_many([r.name for r in item.refs])
+    if need_index:
         model.index = FeatureIndex([feats[r.name] for r in item.refs])
     return model
 
@@ -148,6 +150,11 @@ def joint_refine(item: Item, model: RefModel, q_px: np.ndarray, q_track: np.ndar
     return pose
 
 
+def _ratio(prov) -> float | None:
+    """The matcher's own ratio-test threshold, which the index searches apply too."""
+    return prov.matcher.config.get("ratio", 0.8)
+
+
 def solve_mle(item: Item, prov, solver: str, threshold: float | None) -> tuple[Pose | None, str, int]:
     """``mle`` online part -> (pose or None, failure reason, correspondences)."""
     model = ref_model(item, prov, with_descriptors=False)
@@ -162,7 +169,7 @@ def solve_mle_index(item: Item, prov, query, solver: str,
     model = ref_model(item, prov, with_descriptors=False, with_index=True)
     if model.index is None:
         return None, f"{prov.spec.label} has no separable features to index", 0, 0.0
-    per_ref, search_s = model.index.match(query, ratio=prov.matcher.config.get("ratio", 0.8))
+    per_ref, search_s = model.index.match(query, ratio=_ratio(prov))
     qm = [(v, m) for v, m in enumerate(per_ref)]
     return (*_solve_linked(item, model, qm, solver, threshold), search_s)
 
@@ -186,15 +193,15 @@ def match_to_map(q, prov, model: RefModel) -> tuple[np.ndarray, np.ndarray, floa
     pixels (K, 2), track ids (K,), seconds."""
     if model.track_index is None:
         return np.zeros((0, 2)), np.zeros(0, int), 0.0
-    (m,), seconds = model.track_index.match(q, ratio=prov.matcher.config.get("ratio", 0.8))
+    (m,), seconds = model.track_index.match(q, ratio=_ratio(prov))
     return m.keypoints0, model.desc_ids[m.indices[:, 1]], seconds
 
 
 def solve_map(item: Item, prov, query, solver: str, threshold: float | None,
               refine: bool = False) -> tuple[Pose | None, str, int, float]:
     """``map`` (``refine``: ``map-ba``) online part (``query``: the query's Features) -> (pose or None, reason,
-    correspondences, 2D-3D match seconds). ``map-ba`` adds the joint refinement of the inliers' tracks and the query pose (no query-only
-    tracks: this path has no query-reference matches)."""
+    correspondences, 2D-3D match seconds). ``map-ba`` adds the joint refinement of the inliers' tracks and the
+    query pose (no query-only tracks: this path has no query-reference matches)."""
     model = ref_model(item, prov, with_descriptors=True)
     q_px, q_track, match_s = match_to_map(query, prov, model)
     opts = {"seed": 0} if threshold is None else {"seed": 0, "max_error_px": threshold}
