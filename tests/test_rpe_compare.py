@@ -229,6 +229,54 @@ def test_tiny_city_end_to_end_rows_schema_and_accuracy(tiny_dir, tmp_path):
     assert all(r.row["median_match_s"] > 0 for r in again)
 
 
+
+# ---------------------------------------------------------------------------------------------------- query-size sweep
+def test_query_size_sweep_candidates_follow_the_query_native_size():
+    for long_side, sizes in ((640, [320, 400, 480, 640]), (1241, [620, 776, 931, 1241])):
+        members = methods.SIFT_QUERY_SWEEP.sweep_members(long_side)
+        assert [m.query_px for m in members] == sizes and all(m.family == "sift-qval" for m in members)
+        for m in members[:-1]:  # downscaled queries: own caches (their query features differ)
+            assert dict(m.query_config) == {"resize_max": m.query_px} and m.cache_name == f"sift-q{m.query_px}"
+        full = members[-1]  # the full-size query is the plain sift matcher: it shares that row's cache
+        assert full.query_config == () and full.cache_name == methods.MatcherSpec("sift", "sift").cache_name
+
+
+def test_pick_query_size_takes_the_smallest_query_within_the_baseline_validation_error():
+    from benchmarks.rpe.runner import pick_query_size
+    budget = (0.025, -1.0)  # baseline: 2.5 cm median on validation, all solved
+    assert pick_query_size([(0.031, -1.0), (0.024, -1.0), (0.020, -1.0)], budget) == 1
+    assert pick_query_size([(0.025, -1.0), (0.010, -1.0)], budget) == 0  # "no worse" includes equal
+    # the same median but fewer solved is worse than the baseline
+    assert pick_query_size([(0.025, -0.9), (0.030, -1.0), (0.020, -1.0)], budget) == 2
+    # none within the budget (or no budget): the most accurate on validation
+    assert pick_query_size([(0.05, -1.0), (0.03, -1.0), (0.04, -1.0)], budget) == 1
+    assert pick_query_size([(0.05, -1.0), (0.03, -1.0)], None) == 1
+    # no validation items: the full-size query
+    assert pick_query_size([None, None, None], budget) == 2
+
+
+def test_query_size_sweep_reports_the_member_chosen_on_validation_as_its_own_row(tiny_dir, tmp_path):
+    from dataclasses import replace
+
+    from benchmarks.rpe.runner import run_dataset
+    ds = datasets.load_synthetic(tiny_dir, "exact", limit=8)
+    solvers = {"absolute": ["pycolmap"], "relative": []}
+    logged: list[str] = []
+    rows = [r.row for r in run_dataset(ds, [methods.SIFT_QUERY_SWEEP], solvers, ("map",), tmp_path / "cache",
+                                       log=logged.append)]
+    assert [(r["matcher"], r["path"]) for r in rows] == [("baseline", "baseline"), ("sift-qval", "map")]
+    sweep = rows[1]
+    long_side = max(max(it.query.camera.width, it.query.camera.height) for it in ds.items)
+    members = {m.query_px: m for m in methods.SIFT_QUERY_SWEEP.sweep_members(long_side)}
+    assert sweep["query_px"] in members
+    assert any("sift-qval / map / pycolmap: query" in line and "baseline" in line for line in logged)
+    # the row is the chosen member's own test result: the same threshold, the same errors
+    alone = run_dataset(ds, [replace(members[sweep["query_px"]], family="")], solvers, ("map",),
+                        tmp_path / "cache", log=lambda s: None)[1].row
+    assert alone["threshold_px"] == sweep["threshold_px"]
+    assert alone["median_pos_err_m"] == sweep["median_pos_err_m"] and alone["auc10"] == sweep["auc10"]
+
+
 # ---------------------------------------------------------------------------------------------------- ML paths
 def _scene(seed: int, n_points: int = 150, noise_px: float = 0.5):
     """Known geometry: points 8-40 m ahead, four references 5 m apart on the x axis looking +z, the query between

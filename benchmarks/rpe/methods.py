@@ -31,7 +31,7 @@ from __future__ import annotations
 import importlib.util
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -69,10 +69,27 @@ class MatcherSpec:
     config: tuple[tuple[str, Any], ...] = ()
     cache_label: str = ""  # the cache files' name ("" = label): specs with identical configs share one cache
     query_config: tuple[tuple[str, Any], ...] = ()  # overrides for the query images only (references offline)
+    #: a query-size sweep: fractions of the query's native long side, expanded per data set (``sweep_members``)
+    query_scales: tuple[float, ...] = ()
+    family: str = ""  # a sweep member: the sweep row it may be reported as ("" = a row of its own)
+    query_px: int | None = None  # a sweep member: the query's long side in pixels
 
     @property
     def cache_name(self) -> str:
         return self.cache_label or self.label
+
+    def sweep_members(self, query_long_side: int) -> list["MatcherSpec"]:
+        """The candidates of a sweep spec for queries whose longest side is ``query_long_side`` px, smallest
+        first: the query downscaled to each of ``query_scales`` (the references stay at full resolution,
+        offline). The full-size candidate is the plain matcher and shares its cache."""
+        members = []
+        for scale in sorted(self.query_scales):
+            px = min(query_long_side, int(round(scale * query_long_side)))
+            full = px == query_long_side  # the plain matcher: with the default config, its cache is the plain row's
+            members.append(replace(self, label=f"{self.name}-q{px}", query_scales=(), family=self.label,
+                                   query_px=px, query_config=() if full else (("resize_max", px),),
+                                   cache_label=self.name if full and not self.config else ""))
+        return members
 
     def create(self, query: bool = False) -> Any:
         import matchers
@@ -84,10 +101,13 @@ BASELINE = MatcherSpec("baseline", "sift", (("matcher", "bf"), ("ratio", 0.8), (
 #: The baseline's own matches (the same config, the same cache) run through every other path: separates what the
 #: paths gain from what the matcher settings (FLANN, mutual check) cost.
 SIFT_BF = MatcherSpec("sift-bf", "sift", BASELINE.config, cache_label="baseline")
-#: References at full resolution (offline), the query downscaled to 480 px (SIFT's cost is its image pyramid, 0.56x
-#: the pixels of a 640x480 query): the fast online variant. Its descriptors still match the full-resolution ones
-#: because SIFT is scale-normalised; keypoints are mapped back to the query's own pixels.
-SIFT_SMALL_QUERY = MatcherSpec("sift-q480", "sift", (), query_config=(("resize_max", 480),))
+#: The cheap online front end: references at full resolution (offline), the query downscaled (SIFT's cost is its
+#: image pyramid: 0.25x the pixels at half size). Its descriptors still match the full-resolution ones because SIFT
+#: is scale-normalised; keypoints are mapped back to the query's own pixels. The size is chosen per (path, solver)
+#: on the validation split (``runner.pick_query_size``): the smallest whose validation error is no worse than the
+#: baseline's, i.e. the cheapest query that keeps the plain approach's accuracy.
+QUERY_SCALES = (0.5, 0.625, 0.75, 1.0)
+SIFT_QUERY_SWEEP = MatcherSpec("sift-qval", "sift", (), query_scales=QUERY_SCALES)
 CANDIDATE_MATCHERS = ("sift", "rootsift", "orb", "akaze", "loftr", "disk_lightglue")
 
 
@@ -101,7 +121,7 @@ def matcher_availability() -> tuple[list[MatcherSpec], dict[str, str]]:
         if answer is True:
             ok.append(MatcherSpec(name, name))
             if name == "sift":
-                ok += [SIFT_BF, SIFT_SMALL_QUERY]
+                ok += [SIFT_BF, SIFT_QUERY_SWEEP]
         else:
             missing[name] = str(answer)
     if status.get("mast3r", "not registered") is not True:

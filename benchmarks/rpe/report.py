@@ -12,7 +12,7 @@ from benchmarks.rpe.runner import RowResult
 JSON_FIELDS = ("dataset", "matcher", "solver", "path", "n", "success_rate", "median_pos_err_m",
                "median_rot_err_deg", "auc5", "auc10", "auc20", "median_match_s", "median_solve_s")
 CSV_FIELDS = JSON_FIELDS[:6] + ("p90_pos_err_m", "top_025m", "top_1m", "top_5m") + JSON_FIELDS[6:] + \
-    ("median_offline_s", "threshold_px", "n_val")
+    ("median_offline_s", "threshold_px", "n_val", "query_px")
 
 
 def _clean(value: object) -> object:
@@ -23,7 +23,11 @@ def _clean(value: object) -> object:
 
 
 def method_label(row: dict) -> str:
-    return "baseline" if row["matcher"] == "baseline" else f"{row['matcher']} / {row['path']} / {row['solver']}"
+    """``matcher / path / solver`` (a query-size sweep's matcher with the query size chosen: ``sift-qval@400``)."""
+    if row["matcher"] == "baseline":
+        return "baseline"
+    matcher = f"{row['matcher']}@{row['query_px']}" if row.get("query_px") else row["matcher"]
+    return f"{matcher} / {row['path']} / {row['solver']}"
 
 
 def baseline_of(rows: list[dict], dataset: str) -> dict | None:
