@@ -232,13 +232,16 @@ def test_tiny_city_end_to_end_rows_schema_and_accuracy(tiny_dir, tmp_path):
 
 # ---------------------------------------------------------------------------------------------------- query-size sweep
 def test_query_size_sweep_candidates_follow_the_query_native_size():
-    for long_side, sizes in ((640, [320, 400, 480, 640]), (1241, [620, 776, 931, 1241])):
-        members = methods.SIFT_QUERY_SWEEP.sweep_members(long_side)
-        assert [m.query_px for m in members] == sizes and all(m.family == "sift-qval" for m in members)
-        for m in members[:-1]:  # downscaled queries: own caches (their query features differ)
-            assert dict(m.query_config) == {"resize_max": m.query_px} and m.cache_name == f"sift-q{m.query_px}"
-        full = members[-1]  # the full-size query is the plain sift matcher: it shares that row's cache
-        assert full.query_config == () and full.cache_name == methods.MatcherSpec("sift", "sift").cache_name
+    for name in methods.QUERY_SWEEP_MATCHERS:
+        for long_side, sizes in ((640, [320, 400, 480, 640]), (1241, [620, 776, 931, 1241])):
+            members = methods.query_sweep(name).sweep_members(long_side)
+            assert [m.query_px for m in members] == sizes and all(m.family == f"{name}-qval" for m in members)
+            for m in members[:-1]:  # downscaled queries: own caches (their query features differ)
+                assert dict(m.query_config) == {"resize_max": m.query_px} and m.cache_name == f"{name}-q{m.query_px}"
+                assert m.create(query=True).config["resize_max"] == m.query_px and \
+                    m.create().config["resize_max"] is None  # references stay at full resolution
+            full = members[-1]  # the full-size query is the plain matcher: it shares that row's cache
+            assert full.query_config == () and full.cache_name == methods.MatcherSpec(name, name).cache_name
 
 
 def test_pick_query_size_takes_the_smallest_query_within_the_baseline_validation_error():

@@ -107,7 +107,16 @@ SIFT_BF = MatcherSpec("sift-bf", "sift", BASELINE.config, cache_label="baseline"
 #: on the validation split (``runner.pick_query_size``): the smallest whose validation error is no worse than the
 #: baseline's, i.e. the cheapest query that keeps the plain approach's accuracy.
 QUERY_SCALES = (0.5, 0.625, 0.75, 1.0)
-SIFT_QUERY_SWEEP = MatcherSpec("sift-qval", "sift", (), query_scales=QUERY_SCALES)
+#: The matchers that get a query-size sweep row (``<name>-qval``): the scale-normalised SIFT family.
+QUERY_SWEEP_MATCHERS = ("sift", "rootsift")
+
+
+def query_sweep(name: str) -> MatcherSpec:
+    """The query-size sweep spec of registry matcher ``name`` (its row label ``<name>-qval``)."""
+    return MatcherSpec(f"{name}-qval", name, (), query_scales=QUERY_SCALES)
+
+
+SIFT_QUERY_SWEEP = query_sweep("sift")
 CANDIDATE_MATCHERS = ("sift", "rootsift", "orb", "akaze", "loftr", "disk_lightglue")
 
 
@@ -120,8 +129,8 @@ def matcher_availability() -> tuple[list[MatcherSpec], dict[str, str]]:
         answer = status.get(name, "not registered")
         if answer is True:
             ok.append(MatcherSpec(name, name))
-            if name == "sift":
-                ok += [SIFT_BF, SIFT_QUERY_SWEEP]
+            ok += [SIFT_BF] if name == "sift" else []
+            ok += [query_sweep(name)] if name in QUERY_SWEEP_MATCHERS else []
         else:
             missing[name] = str(answer)
     if status.get("mast3r", "not registered") is not True:
