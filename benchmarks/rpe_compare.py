@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from benchmarks.rpe.datasets import (REPO_ROOT, Dataset, DatasetUnavailable, default_data_root, load_kitti,
-                                     load_strecha, load_synthetic)
+                                     load_strecha, load_synthetic, metadata_offset)
 from benchmarks.rpe.methods import PATHS, matcher_availability, solver_availability
 from benchmarks.rpe.report import highlights, markdown_table, write_outputs
 from benchmarks.rpe.runner import run_dataset
@@ -117,6 +117,11 @@ def main(argv: list[str] | None = None) -> int:
     rows = [r.row for r in results]
     for ds in datasets:
         print(f"\n### {ds.name}: {ds.description}\n\n{markdown_table(rows, ds.name)}")
+        offset = metadata_offset(ds)
+        if offset:
+            print(f"\nThe references' own metadata is off by {100 * offset['median_m']:.0f} cm median, "
+                  f"{100 * offset['p90_m']:.0f} cm p90 over the test items (norm of the mean of each item's "
+                  "reference offsets): a method that trusts it lands near there.")
         h = highlights(rows, ds.name)
         if h:
             print("\n" + json.dumps(h))
@@ -126,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.out:
         meta = {"argv": sys.argv[1:] if argv is None else argv, "runtime_s": runtime, "python": platform.python_version(),
                 "datasets": {d.name: {"description": d.description, "val": len(d.split("val")),
-                                      "test": len(d.split("test")), **d.notes} for d in datasets}}
+                                      "test": len(d.split("test")), "reference_metadata_offset": metadata_offset(d),
+                                      **d.notes} for d in datasets}}
         write_outputs(args.out, results, unavailable, meta)
     return 0
 

@@ -158,6 +158,27 @@ def test_synthetic_loader_crops_are_labelled_with_the_pose_they_were_cut_at(tiny
         assert 0.0 < np.dot(qc - a, b - a) / np.dot(b - a, b - a) < 1.0
 
 
+def test_reference_offset_is_the_norm_of_the_mean_horizontal_offset():
+    assert metrics.reference_offset_m(np.array([[1.0, 0.0], [3.0, 0.0]])) == pytest.approx(2.0)
+    # height ignored; offsets in opposite directions cancel (a shared shift is what a method inherits)
+    assert metrics.reference_offset_m(np.array([[1.0, 1.0, 5.0], [-1.0, 1.0, 0.0]])) == pytest.approx(1.0)
+    assert metrics.reference_offset_m(np.array([[2.0, 0.0], [-2.0, 0.0]])) == pytest.approx(0.0)
+    with pytest.raises(ValueError, match="reference offsets"):
+        metrics.reference_offset_m(np.zeros((0, 2)))
+
+
+def test_metadata_offset_of_the_stored_city_follows_the_manifest_errors(tiny_dir):
+    man = json.loads((tiny_dir / "manifest.json").read_text())
+    error_of = {n["id"]: np.array([n["error"]["east_m"], n["error"]["north_m"]]) for n in man["nodes"]}
+    assert datasets.metadata_offset(datasets.load_synthetic(tiny_dir, "exact", limit=8)) is None
+    stored = datasets.load_synthetic(tiny_dir, "stored", limit=8)
+    expected = [np.linalg.norm(np.mean([error_of[r.name.split("/")[-1]] for r in it.refs], axis=0))
+                for it in stored.split("test")]
+    got = datasets.metadata_offset(stored)
+    assert len(expected) == 6 and got["median_m"] == pytest.approx(np.median(expected), abs=1e-3)
+    assert got["p90_m"] == pytest.approx(np.percentile(expected, 90), abs=1e-3) and got["median_m"] > 0.1
+
+
 def test_missing_folders_are_reported_not_crashed(tmp_path):
     with pytest.raises(datasets.DatasetUnavailable, match="poses.txt"):
         datasets.load_kitti(tmp_path)

@@ -78,6 +78,18 @@ class Dataset:
         return [it for it in self.items if it.split == which]
 
 
+def metadata_offset(ds: Dataset, split: str = "test") -> dict[str, float] | None:
+    """The reference metadata's own error over one split: median and p90 (m) of each item's
+    :func:`~benchmarks.rpe.metrics.reference_offset_m`; None where the metadata is the truth (every offset 0).
+    Read beside the position errors of the rows: it is roughly where a method that trusts the metadata lands."""
+    from benchmarks.rpe.metrics import reference_offset_m
+    offsets = np.array([reference_offset_m(np.array([r.pose.center - r.true_pose.center for r in it.refs]))
+                        for it in ds.split(split)])
+    if len(offsets) == 0 or not np.any(offsets > 0):
+        return None
+    return {"median_m": float(np.median(offsets)), "p90_m": float(np.percentile(offsets, 90))}
+
+
 def split_of(index: int) -> str:
     """'val' for every ``VALIDATION_EVERY``-th item (index 0, 4, 8, ...), else 'test'."""
     return "val" if index % VALIDATION_EVERY == 0 else "test"

@@ -87,6 +87,17 @@ def relative_pose_errors(est_rel: Pose, true_rel: Pose) -> tuple[float, float]:
     return rot, d
 
 
+def reference_offset_m(ref_offsets: np.ndarray) -> float:
+    """How far an item's reference metadata is off as a whole: the norm of the mean of its references' horizontal
+    centre offsets (stored minus true), ref_offsets (R, 2 or 3), metres. A method that takes the metadata as truth
+    inherits this shift: with the synthetic city's correlated GNSS error (60 m along a drive) the references near a
+    query are off together, so pooling more of them does not average it away."""
+    d = np.asarray(ref_offsets, dtype=float)
+    if d.ndim != 2 or d.shape[0] == 0 or d.shape[1] < 2:
+        raise ValueError(f"reference offsets must be (R >= 1, 2 or 3), got shape {d.shape}")
+    return float(np.linalg.norm(d[:, :2].mean(axis=0)))
+
+
 def summarise(errors: list[PoseErrors], has_position: bool = True) -> dict[str, float | None]:
     """Per-row metrics of a list of item errors (failures included as FAILED).
 
