@@ -115,9 +115,10 @@ def main(argv: list[str] | None = None) -> int:
         results += run_dataset(ds, specs, solvers, tuple(args.paths), cache,
                                log=lambda s: print(s, file=sys.stderr))
     rows = [r.row for r in results]
+    offsets = {ds.name: metadata_offset(ds) for ds in datasets}
     for ds in datasets:
         print(f"\n### {ds.name}: {ds.description}\n\n{markdown_table(rows, ds.name)}")
-        offset = metadata_offset(ds)
+        offset = offsets[ds.name]
         if offset:
             print(f"\nThe references' own metadata is off by {100 * offset['median_m']:.0f} cm median, "
                   f"{100 * offset['p90_m']:.0f} cm p90 over the test items (norm of the mean of each item's "
@@ -131,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.out:
         meta = {"argv": sys.argv[1:] if argv is None else argv, "runtime_s": runtime, "python": platform.python_version(),
                 "datasets": {d.name: {"description": d.description, "val": len(d.split("val")),
-                                      "test": len(d.split("test")), "reference_metadata_offset": metadata_offset(d),
+                                      "test": len(d.split("test")), "reference_metadata_offset": offsets[d.name],
                                       **d.notes} for d in datasets}}
         write_outputs(args.out, results, unavailable, meta)
     return 0

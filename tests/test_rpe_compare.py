@@ -286,12 +286,12 @@ def test_query_size_sweep_reports_the_member_chosen_on_validation_as_its_own_row
     ds = datasets.load_synthetic(tiny_dir, "exact", limit=8)
     solvers = {"absolute": ["pycolmap"], "relative": []}
     logged: list[str] = []
-    rows = [r.row for r in run_dataset(ds, [methods.SIFT_QUERY_SWEEP], solvers, ("map",), tmp_path / "cache",
+    rows = [r.row for r in run_dataset(ds, [methods.query_sweep("sift")], solvers, ("map",), tmp_path / "cache",
                                        log=logged.append)]
     assert [(r["matcher"], r["path"]) for r in rows] == [("baseline", "baseline"), ("sift-qval", "map")]
     sweep = rows[1]
     long_side = max(max(it.query.camera.width, it.query.camera.height) for it in ds.items)
-    members = {m.query_px: m for m in methods.SIFT_QUERY_SWEEP.sweep_members(long_side)}
+    members = {m.query_px: m for m in methods.query_sweep("sift").sweep_members(long_side)}
     assert sweep["query_px"] in members
     assert any("sift-qval / map / pycolmap: query" in line and "baseline" in line for line in logged)
     # the row is the chosen member's own test result: the same threshold, the same errors

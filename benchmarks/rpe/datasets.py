@@ -24,6 +24,7 @@ from typing import Callable, Union
 
 import numpy as np
 
+from benchmarks.rpe.metrics import reference_offset_m
 from solvers import Camera, Pose
 
 VALIDATION_EVERY = 4
@@ -82,7 +83,6 @@ def metadata_offset(ds: Dataset, split: str = "test") -> dict[str, float] | None
     """The reference metadata's own error over one split: median and p90 (m) of each item's
     :func:`~benchmarks.rpe.metrics.reference_offset_m`; None where the metadata is the truth (every offset 0).
     Read beside the position errors of the rows: it is roughly where a method that trusts the metadata lands."""
-    from benchmarks.rpe.metrics import reference_offset_m
     offsets = np.array([reference_offset_m(np.array([r.pose.center - r.true_pose.center for r in it.refs]))
                         for it in ds.split(split)])
     if len(offsets) == 0 or not np.any(offsets > 0):

@@ -116,7 +116,6 @@ def query_sweep(name: str) -> MatcherSpec:
     return MatcherSpec(f"{name}-qval", name, (), query_scales=QUERY_SCALES)
 
 
-SIFT_QUERY_SWEEP = query_sweep("sift")
 CANDIDATE_MATCHERS = ("sift", "rootsift", "orb", "akaze", "loftr", "disk_lightglue")
 
 
