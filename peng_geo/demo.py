@@ -46,16 +46,20 @@ def demo_store_config(difficulty: str) -> StoreConfig:
 
 def run_demo(out: str | Path, difficulty: str = "realistic", n_queries: int | None = None, seed: int = 0,
              workers: int = 2, gnss_sigma_m: float = 30.0, heading_sigma_deg: float = 5.0, refine: bool = True,
-             crossview_weights: str | Path | None = None, progress: bool = True, log=print) -> dict[str, Any]:
-    """Run the demo into ``out``; returns the metrics written to ``out/metrics.json``."""
+             crossview_weights: str | Path | None = None, reference_photos: bool = False, progress: bool = True,
+             log=print) -> dict[str, Any]:
+    """Run the demo into ``out``; returns the metrics written to ``out/metrics.json``. ``reference_photos``: the
+    city's references are perspective photos (``peng_geo.synth.photos``: varied heading, pitch, roll, FOV and
+    principal point, a photo every 5 m) instead of panoramas."""
     from peng_geo.references.precompute import precompute
     from peng_geo.synth import generate_city, load_synth_city
 
     out = Path(out)
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    city_dir = out / f"city-{difficulty}"
-    generate_city(city_dir, preset="demo", seed=seed, difficulty_name=difficulty, workers=workers, progress=progress)
+    city_dir = out / (f"city-{difficulty}" + ("-photos" if reference_photos else ""))
+    generate_city(city_dir, preset="demo", seed=seed, difficulty_name=difficulty, workers=workers, progress=progress,
+                  reference_photos=reference_photos)
     timings["synth_s"] = time.perf_counter() - t
     log(f"city: {city_dir} ({timings['synth_s']:.0f} s)")
     t = time.perf_counter()
@@ -82,7 +86,7 @@ def run_demo(out: str | Path, difficulty: str = "realistic", n_queries: int | No
                                                                  log, timings)
         rows += refined_rows
         curves.update(refined_curves)
-    metrics = {"difficulty": difficulty, "n_queries": len(queries),
+    metrics = {"difficulty": difficulty, "reference_photos": bool(reference_photos), "n_queries": len(queries),
                "reference_position_error_median_m": float(np.median(ref_err)),
                "refined_reference_position_error_median_m": refined_err,
                "gnss_sigma_m": gnss_sigma_m, "heading_sigma_deg": heading_sigma_deg,
@@ -91,8 +95,9 @@ def run_demo(out: str | Path, difficulty: str = "realistic", n_queries: int | No
                                            "median_stage1_s", "median_stage2_s", "failures")} for r in rows],
                "timings": timings}
     atomic_write_json(out / "metrics.json", metrics, indent=1)
-    plot_cdf(curves, out / "cdf.png", title=f"demo city, {difficulty}, {len(queries)} queries, 90 deg FOV; references' "
-             f"own median error {metrics['reference_position_error_median_m']:.2f} m"
+    kind = "reference photos" if reference_photos else "panoramas"
+    plot_cdf(curves, out / "cdf.png", title=f"demo city ({kind}), {difficulty}, {len(queries)} queries, 90 deg FOV; "
+             f"references' own median error {metrics['reference_position_error_median_m']:.2f} m"
              + ("" if refined_err is None else f" (refined {refined_err:.2f} m)"))
     log(markdown_table(rows, RUN_COLUMNS))
     refined = "" if refined_err is None else f" (refined: {refined_err:.2f} m)"

@@ -383,8 +383,20 @@ def bundle_adjust_with_priors(points: np.ndarray, obs: Observations, views: list
     ``tolerance_deg``. (One joint trust-region problem over poses and points stalled: its steps were dominated by
     the far points' ill-conditioned depths, and it stopped on ``ftol`` with the poses unmoved, measured.)
 
+    BLAS is held to one thread: the poses step's dense SVD of a tall Jacobian (~8000 x 90) took 0.5-1.7 s with
+    multi-threaded OpenBLAS on a busy 2-core machine (precompute's workers) against 0.06 s on one thread.
+
     Returns refined points (N, 3), poses (V,), per-observation pixel error (M,) (inf behind a camera).
     """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _bundle_adjust_with_priors(points, obs, views, priors, scale_px, loss, rounds, tolerance_deg)
+
+
+def _bundle_adjust_with_priors(points: np.ndarray, obs: Observations, views: list[View], priors: PosePriors,
+                               scale_px: float, loss: str, rounds: int,
+                               tolerance_deg: float) -> tuple[np.ndarray, list[Pose], np.ndarray]:
     points = np.asarray(points, float).reshape(-1, 3).copy()
     poses = [p for _, p in views]
     cams = [c for c, _ in views]

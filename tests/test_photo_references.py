@@ -187,11 +187,11 @@ def test_precompute_announces_assumptions_once_and_records_them(tmp_path, photo_
 
 @pytest.mark.slow
 def test_stage2_on_photo_references_with_exact_metadata(photo_dir, tmp_path):
-    """Photos facing up to 90 deg off the road, pitched, rolled, with varied FOV and principal point: with exact
-    metadata every fix is placed to centimetres against the manifest's truth, and a query that shares too little
-    with the photos fails with its reason instead of being placed wrongly. (Measured: 4 of the tiny city's 12
-    queries are fixed, at 1-11 cm; the others share fewer than 12 points with one photo per node facing at random.
-    The success rate is the open problem this test pins from below.)"""
+    """Photos facing either way along the road or its side, pitched, rolled, with varied FOV and principal point:
+    with exact metadata nearly every query is fixed to centimetres against the manifest's truth, and a query that
+    shares too little with the photos fails with its reason instead of being placed wrongly. (Measured: 10 of the
+    tiny city's 12 queries fixed, median 4 cm, max 13 cm; the two failures face a stretch whose nearest photo facing
+    their way is 17-22 m off, the photos between facing the side.)"""
     from peng_geo import PEnG, PipelineConfig
     from peng_geo.evaluate import exact_metadata_city, synth_queries
     from peng_geo.references.precompute import precompute
@@ -208,9 +208,9 @@ def test_stage2_on_photo_references_with_exact_metadata(photo_dir, tmp_path):
         errors.append(np.linalg.norm(fix.position[:2] - q.truth.position[:2]) if fix.success else math.inf)
     errors = np.array(errors)
     fixed = errors[np.isfinite(errors)]
-    assert len(fixed) >= 3, np.round(errors, 2)
+    assert len(fixed) >= 9, np.round(errors, 2)
     assert np.all(fixed < 0.25), np.round(errors, 2)          # no fix is placed wrongly
-    assert np.median(fixed) < 0.1
+    assert np.median(fixed) < 0.08
 
 
 @pytest.mark.slow

@@ -92,19 +92,19 @@ def test_every_reference_is_a_perspective_photo_of_the_declared_camera(photo_dir
     graph = load_graph(photo_dir / "graph.json")
     man = json.loads((photo_dir / "manifest.json").read_text())
     opts = man["reference_photos"]
-    assert city.reference_photos and opts["size"] == [640, 480] and opts["attitude_sigma_deg"] == 1.0
-    assert len(city.nodes) == graph.num_nodes == 69
+    assert city.reference_photos and opts["size"] == [1024, 768] and opts["attitude_sigma_deg"] == 1.0
+    assert len(city.nodes) == graph.num_nodes == 141          # the tiny city's streets with a node every 5 m
     for n, cam_stored, street in zip(city.nodes, graph.cameras, graph.street_images):
         assert street.startswith("photos/") and n.image == photo_dir / street
         img = city.street_image(n.index)
-        assert img.shape == (480, 640, 3), "a perspective photo of the declared size, not a panorama"
+        assert img.shape == (768, 1024, 3), "a perspective photo of the declared size, not a panorama"
         c = n.camera
-        assert (c.width, c.height) == (640, 480) and c.fx == c.fy
+        assert (c.width, c.height) == (1024, 768) and c.fx == c.fy
         assert 60.0 - 1e-9 <= c.hfov_deg <= 100.0 + 1e-9
-        assert abs(c.cx - 319.5) <= 0.03 * 640 + 1e-9 and abs(c.cy - 239.5) <= 0.03 * 480 + 1e-9
+        assert abs(c.cx - 511.5) <= 0.03 * 1024 + 1e-9 and abs(c.cy - 383.5) <= 0.03 * 768 + 1e-9
         # graph.json: the declared intrinsics and height exactly, pitch/roll as the (noisy) stored metadata
         assert (cam_stored.fx, cam_stored.fy, cam_stored.cx, cam_stored.cy) == (c.fx, c.fy, c.cx, c.cy)
-        assert (cam_stored.width, cam_stored.height, cam_stored.height_m) == (640, 480, 2.5)
+        assert (cam_stored.width, cam_stored.height, cam_stored.height_m) == (1024, 768, 2.5)
         assert np.isclose(cam_stored.pitch_deg, n.stored_pitch_deg) and np.isclose(cam_stored.roll_deg,
                                                                                    n.stored_roll_deg)
         assert -5.0 <= n.pitch_deg <= 15.0 and -3.0 <= n.roll_deg <= 3.0
@@ -123,15 +123,16 @@ def test_every_reference_is_a_perspective_photo_of_the_declared_camera(photo_dir
 
 
 @pytest.mark.slow
-def test_headings_face_along_the_road_or_its_side(photo_dir):
-    """~70 % of the photos face along the road (either way) within +-60 deg, the rest the side, 60-90 deg off it."""
+def test_headings_follow_two_capture_passes_facing_along_the_road_or_its_side(photo_dir):
+    """Two passes, one each way: along an edge the photos' travel direction alternates node by node between the
+    road's two ways; ~75 % face it within +-30 deg, the rest the side, 60-90 deg off it, both sides."""
     city = load_synth_city(photo_dir)
     true = city.true_graph()
     side = []
     for n in city.nodes:
         p = n.photo
         assert float(angle_diff_deg(n.yaw_deg, p["road_deg"] + p["offset_deg"])) < 1e-9
-        # the road direction it was drawn against is a road at the node, one way or the other
+        # the travel direction is a road at the node, one way or the other
         if true.is_primary[n.index]:
             roads = [e.bearing_leaving(n.index) for e in true.edges_at(n.index)]
         else:
@@ -142,15 +143,19 @@ def test_headings_face_along_the_road_or_its_side(photo_dir):
         if p["side"]:
             assert 60.0 <= abs(p["offset_deg"]) <= 90.0
         else:
-            assert abs(p["offset_deg"]) <= 60.0
+            assert abs(p["offset_deg"]) <= 30.0
         side.append(p["side"])
     side = np.array(side)
-    assert 0.15 < side.mean() < 0.45, side.mean()
+    assert 0.12 < side.mean() < 0.38, side.mean()
     offsets = np.array([n.photo["offset_deg"] for n in city.nodes])
     assert (offsets[side] > 0).any() and (offsets[side] < 0).any(), "both sides of the road"
-    ways = np.array([float(angle_diff_deg(n.photo["road_deg"], n.pano_yaw_deg)) > 90 for n in city.nodes
-                     if not true.is_primary[n.index]])
-    assert 0.2 < ways.mean() < 0.8, "along the road both ways"
+    for e in true.edges:      # consecutive photos of an edge travel opposite ways
+        ways = [true.edge_direction_deg(e.index, off) for off in e.offsets_m]
+        back = [float(angle_diff_deg(city.nodes[k].photo["road_deg"], w)) > 90 for k, w in zip(e.secondary, ways)]
+        assert all(a != b for a, b in zip(back, back[1:])), e.index
+    firsts = [float(angle_diff_deg(city.nodes[e.secondary[0]].photo["road_deg"], true.edge_direction_deg(
+        e.index, e.offsets_m[0]))) > 90 for e in true.edges if e.secondary]
+    assert 0 < sum(firsts) < len(firsts), "the first photo's way is drawn per edge"
 
 
 @pytest.mark.slow
@@ -159,11 +164,12 @@ def test_photos_on_disk_show_what_their_true_camera_sees_in_the_panorama(photo_d
     pixel grid of each photo, with the manifest's truth: it matches the photo, and clearly better than with the
     stored (noisy) pitch/roll, with roll ignored, or with the principal point assumed at the centre."""
     city = load_synth_city(photo_dir)
-    u, v = np.meshgrid(np.arange(16, 640, 12), np.arange(16, 480, 12))
+    u, v = np.meshgrid(np.arange(24, 1024, 18), np.arange(24, 768, 18))
     uv = np.stack([u.ravel(), v.ravel()], 1).astype(float)
     err = {"truth": [], "stored": [], "no_roll": [], "centred": []}
     for n in city.nodes:
-        photo = cv2.GaussianBlur(city.street_image(n.index).astype(np.float32), (0, 0), 2.0)
+        # the photo has ~4x the panorama's pixels per degree: blurred to about the panorama's resolution
+        photo = cv2.GaussianBlur(city.street_image(n.index).astype(np.float32), (0, 0), 3.0)
         pano = cv2.GaussianBlur(city.panorama(n.index).astype(np.float32), (0, 0), 0.7)
         ph, pw = pano.shape[:2]
         seen = photo[uv[:, 1].astype(int), uv[:, 0].astype(int)]
@@ -230,16 +236,19 @@ def test_facade_points_project_where_the_photo_sees_them(photo_dir, tiny_model):
 
 
 @pytest.mark.slow
-def test_photo_mode_is_the_same_city_and_default_mode_is_unchanged(photo_dir, tiny_dir):
-    """Panoramas, satellite tiles and queries of the photo city are byte for byte those of the default city; the
-    default city has no cameras, no photos and no reference_photos key anywhere."""
-    for sub in ("panoramas", "satellite", "queries"):
-        files = sorted(p.name for p in (tiny_dir / sub).iterdir())
-        assert files == sorted(p.name for p in (photo_dir / sub).iterdir())
-        for name in files:
-            assert (tiny_dir / sub / name).read_bytes() == (photo_dir / sub / name).read_bytes(), (sub, name)
+def test_photo_mode_has_the_same_streets_and_default_mode_is_unchanged(photo_dir, tiny_dir):
+    """The photo city's junctions and street shapes are the default city's, with a node every 5 m instead of 10 m;
+    the default city has no cameras, no photos and no reference_photos key anywhere."""
     default, photos = (json.loads((d / "manifest.json").read_text()) for d in (tiny_dir, photo_dir))
-    assert default["queries"] == photos["queries"]
+    g_default, g_photos = (load_synth_city(d).true_graph() for d in (tiny_dir, photo_dir))
+    junctions = [n for n in default["nodes"] if n["kind"] == "primary"]
+    assert [(n["id"], n["xyz"]) for n in junctions] == [(n["id"], n["xyz"]) for n in photos["nodes"]
+                                                        if n["kind"] == "primary"]
+    assert len(g_default.edges) == len(g_photos.edges)
+    for a, b in zip(g_default.edges, g_photos.edges):
+        assert (a.u, a.v) == (b.u, b.v) and np.isclose(a.length_m, b.length_m)
+        assert np.allclose(a.shape_xy[[0, -1]], b.shape_xy[[0, -1]])
+        assert np.allclose(np.diff(b.offsets_m), 5.0, atol=0.6) and len(b.secondary) >= 2 * len(a.secondary)
     assert "reference_photos" not in default and "reference_photos" not in json.loads(
         (tiny_dir / "synth.json").read_text())
     assert all("camera" not in n and "image" not in n for n in default["nodes"])
@@ -247,11 +256,8 @@ def test_photo_mode_is_the_same_city_and_default_mode_is_unchanged(photo_dir, ti
     g = load_graph(tiny_dir / "graph.json")
     assert all(c is None for c in g.cameras) and all(s.startswith("panoramas/") for s in g.street_images)
     assert "reference_photos" not in g.metadata["synthetic"]
-    # the truth positions and the stored position/yaw errors are the same draws in both modes
-    for a, b in zip(default["nodes"], photos["nodes"]):
-        assert (a["lat"], a["lon"], a["xyz"]) == (b["lat"], b["lon"], b["xyz"])
-        assert (a["error"]["east_m"], a["error"]["yaw_deg"]) == (b["error"]["east_m"], b["error"]["yaw_deg"])
-        assert a["yaw_deg"] == b["pano_yaw_deg"]
+    for n in photos["nodes"]:     # a photo node's panorama is kept, as truth, facing the graph's yaw
+        assert (photo_dir / n["panorama"]).is_file()
 
 
 @pytest.mark.slow
@@ -259,7 +265,7 @@ def test_photo_city_resumes_and_refuses_other_settings(photo_dir, tmp_path, caps
     from peng_geo.cli import main
     assert main(["synth", "--preset", "tiny", "--seed", "0", "--out", str(photo_dir), "--reference-photos",
                  "--quiet"]) == 0
-    assert "219 images (219 already there)" in capsys.readouterr().out
+    assert "435 images (435 already there)" in capsys.readouterr().out
     with pytest.raises(SynthError, match="other settings"):
         generate_city(photo_dir, preset="tiny", seed=0, workers=1, progress=False)
 
@@ -292,7 +298,7 @@ def test_photo_from_the_preset_panorama_matches_the_resolution_matched_photo(tin
         p = plan.photos[i]
         args = (tiny_model.scene_ref, plan.graph.xy[i], p, (1024, 512), float(plan.graph.yaw_deg[i]))
         sharp, soft = render_reference_photo(*args).image, render_reference_photo(*args, match_resolution=False).image
-        blur = [cv2.GaussianBlur(x.astype(np.float32), (0, 0), 2.0) for x in (sharp, soft)]
+        blur = [cv2.GaussianBlur(x.astype(np.float32), (0, 0), 3.0) for x in (sharp, soft)]   # to ~the pano's scale
         assert np.mean(np.abs(blur[0] - blur[1])) < 4.0
         grad = [np.mean(np.abs(np.diff(x.astype(float), axis=1))) for x in (sharp, soft)]
         assert grad[0] > grad[1], grad

@@ -27,6 +27,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="a crossview checkpoint (peng-geo train-crossview): adds the learned stage 1 as a row")
     p.add_argument("--no-refine", action="store_true",
                    help="skip the refined rows (peng-geo refine, a second precompute and a second localisation)")
+    p.add_argument("--reference-photos", action="store_true",
+                   help="references are perspective photos (varied heading, pitch, roll, FOV, principal point; one "
+                   "every 5 m) instead of panoramas; the city goes to DIR/city-<difficulty>-photos")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_run)
 
@@ -39,6 +42,6 @@ def _run(args: argparse.Namespace) -> int:
         input_file(args.crossview_weights, "--crossview-weights", "checkpoint file")
     run_demo(args.out, difficulty=args.difficulty, n_queries=args.queries, seed=args.seed, workers=args.workers,
              gnss_sigma_m=args.gnss_sigma, heading_sigma_deg=args.heading_sigma, refine=not args.no_refine,
-             crossview_weights=args.crossview_weights,
+             crossview_weights=args.crossview_weights, reference_photos=args.reference_photos,
              progress=not args.quiet)
     return 0

@@ -16,7 +16,8 @@ rotation per direction is the rotation of the median adjusted heading (the paper
 
 Panorama crops face along the road, so an edge has a chain per direction (views facing u -> v, and v -> u). A
 perspective photo is a fully posed camera that may face anywhere (a facade across the path): it joins both
-directions' chains, and which photos share structure is decided by their frustum overlap, not their heading. The
+directions' chains, and which photos share structure is decided by their frustum overlap, not their heading (the
+relative pose of a photo is measured with its first covisible successor, ``relative_pairs``). The
 level-camera adjustment above applies to level crops only; an edge with tilted photos keeps its metadata poses
 (with exact metadata nothing is to adjust; noisy photo metadata is refined by bundle adjustment with priors, see
 ``adjust_photos``).
@@ -41,7 +42,7 @@ from solvers.tracks import PairLinks, build_tracks
 
 @dataclass(frozen=True)
 class _Measured:
-    """A relative pose between two consecutive views and the matches behind it."""
+    """A relative pose between two consecutive views (photos: covisible successors) and the matches behind it."""
 
     direction: str
     view_a: View
@@ -91,19 +92,31 @@ def chain_views(store: ReferenceStore, edge: int, direction: str) -> list[View]:
 
 def covisible_pairs(views: list[View], max_span: int, min_overlap: float) -> list[tuple[int, int]]:
     """Pairs (i, j), i < j <= i + max_span, of chain views whose frusta overlap at least ``min_overlap``; consecutive
-    views are always paired (their relative pose is measured for refinement either way)."""
+    crops of panoramas are always paired (they face the same way along the road)."""
     out = []
     for i in range(len(views)):
         for j in range(i + 1, min(len(views), i + max_span + 1)):
             a, b = views[i], views[j]
-            if j == i + 1 or frustum_overlap(a.camera, a.pose, b.camera, b.pose) >= min_overlap:
+            if (j == i + 1 and a.is_crop and b.is_crop) or \
+                    frustum_overlap(a.camera, a.pose, b.camera, b.pose) >= min_overlap:
                 out.append((i, j))
     return out
 
 
+def relative_pairs(pairs: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """The pairs whose relative pose is measured (for the level-camera adjustment and ``peng-geo refine``): each view
+    with its first covisible successor. Along a panorama chain that is the next view; along a photo chain, whose
+    photos face either way or the side, the next photo that sees the same scene (a pair facing apart has no relative
+    pose to find, and its RANSAC would only spend its full iteration budget on outliers)."""
+    first: dict[int, int] = {}
+    for i, j in pairs:
+        first.setdefault(i, j)
+    return sorted(first.items())
+
+
 def _measure(store: ReferenceStore, matcher: Any, edge: int) -> tuple[dict[str, list[View]], list[_Measured],
                                                                    dict[tuple[str, str], Any]]:
-    """Per direction the chain views and the relative poses of consecutive views; and the matches of every covisible
+    """Per direction the chain views and the relative poses of ``relative_pairs``; and the matches of every covisible
     pair (for the edge's cloud), each pair matched once even when it serves both directions."""
     opts = store.config.priors
     views_by_dir, measured, matches = {}, [], {}
@@ -118,10 +131,12 @@ def _measure(store: ReferenceStore, matcher: Any, edge: int) -> tuple[dict[str, 
     for direction in DIRECTIONS:
         views = chain_views(store, edge, direction)
         views_by_dir[direction] = views
-        for i, j in covisible_pairs(views, opts.cloud_max_span, opts.min_covisibility):
+        pairs = covisible_pairs(views, opts.cloud_max_span, opts.min_covisibility)
+        measure = set(relative_pairs(pairs))
+        for i, j in pairs:
             va, vb = views[i], views[j]
             m = match(va, vb)
-            if j != i + 1:
+            if (i, j) not in measure:
                 continue
             if (va.name, vb.name) not in relatives:
                 relatives[(va.name, vb.name)] = estimate_relative_pose(

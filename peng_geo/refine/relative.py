@@ -105,8 +105,11 @@ def edge_scale_observations(store: ReferenceStore, edge: int, min_points: int = 
         return []
     out = []
     for d in DIRECTIONS:
-        pairs = prior.pairs[d]
-        for first, second in zip(pairs[:-1], pairs[1:]):
+        starting = {p.view_a: p for p in prior.pairs[d]}     # a photo chain's pairs need not be consecutive views
+        for first in prior.pairs[d]:
+            second = starting.get(first.view_b)
+            if second is None:
+                continue
             obs = _scale_ratio(store, prior.poses, first, second, min_points, sigma_floor)
             if obs is not None:
                 out.append(obs)

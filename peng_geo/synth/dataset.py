@@ -68,19 +68,23 @@ class Preset:
     """A named city: how to build its graph, how many queries, image sizes, texture options."""
 
     name: str
-    graph: Callable[[Path | None], CityGraph]
+    graph: Callable[[Path | None, float | None], CityGraph]   # (data root, node spacing in metres or None: its own)
     n_queries: int
     pano_size: tuple[int, int] = (1664, 832)
     query_size: tuple[int, int] = (640, 480)
     textures: TextureOptions = field(default_factory=TextureOptions)
     description: str = ""
-    photo_size: tuple[int, int] = (640, 480)     # reference photos (``reference_photos``), (width, height)
+    # Reference photos (``reference_photos``): (width, height), a phone photo downsized to 1024 px as SfM pipelines
+    # do (hloc's default); and the node spacing of a photo city, one photo every 5 m (what street-level captures
+    # take; the panoramas' 10 m left the photos facing one way 20 m apart). None: the graph's own spacing.
+    photo_size: tuple[int, int] = (1024, 768)
+    photo_spacing_m: float | None = 5.0
 
 
 def _grid(bx: int, by: int, size: tuple[float, float]):
-    def build(_root: Path | None) -> CityGraph:
+    def build(_root: Path | None, spacing_m: float | None = None) -> CityGraph:
         from peng_geo.graph import build_grid_graph
-        return build_grid_graph(bx, by, size, rotation_deg=29.0, secondary_spacing_m=10.0)
+        return build_grid_graph(bx, by, size, rotation_deg=29.0, secondary_spacing_m=spacing_m or 10.0)
     return build
 
 
@@ -88,8 +92,10 @@ def _grid(bx: int, by: int, size: tuple[float, float]):
 MANHATTAN_BBOX = (40.7525, -73.9935, 40.7633, -73.9793)   # lat_min, lon_min, lat_max, lon_max
 
 
-def _manhattan(root: Path | None) -> CityGraph:
+def _manhattan(root: Path | None, spacing_m: float | None = None) -> CityGraph:
     from peng_geo.graph import build_from_panos
+    if spacing_m is not None:
+        raise SynthError("the manhattan preset's nodes are the Touchdown panoramas; their spacing cannot be chosen")
     folder = (root or _default_data_root()) / "manhattan-touchdown"
     if not (folder / "nodes.txt").is_file():
         raise SynthError(f"the manhattan preset needs the Touchdown graph at {folder} (nodes.txt, links.txt); pass "
@@ -123,7 +129,7 @@ PRESETS = {
     "demo": Preset("demo", _grid(5, 4, (120.0, 80.0)), 200,
                    description="5 x 4 blocks (120 m x 80 m), 4.9 km of streets, 473 nodes, 200 queries"),
     "manhattan": Preset("manhattan", _manhattan, 500, textures=TextureOptions(ground_density=5.0),
-                        description="a 1.2 km box of the real Touchdown graph around Times Square"),
+                        photo_spacing_m=None, description="a 1.2 km box of the real Touchdown graph around Times Square"),
 }
 
 
@@ -180,8 +186,9 @@ def make_plan(preset_name: str, seed: int, difficulty_name: str = "realistic", f
 
     ``reference_photos`` (True or :class:`~peng_geo.synth.photos.PhotoOptions`): every node's street image is one
     perspective photo with its own random, seeded camera (heading, pitch, roll, FOV, principal point) instead of its
-    panorama; graph.json's ``cameras`` column holds its intrinsics, height and (noisy) pitch/roll. Everything else
-    (layout, panoramas, satellite tiles, queries) is the same city as without it.
+    panorama; graph.json's ``cameras`` column holds its intrinsics, height and (noisy) pitch/roll. The streets are the
+    same as without it, with nodes every ``preset.photo_spacing_m`` (a photo every 5 m on the grid presets), so the
+    layout's details and the queries are drawn anew.
     """
     if preset_name not in PRESETS:
         raise SynthError(f"unknown preset {preset_name!r}; choose one of {sorted(PRESETS)}")
@@ -190,7 +197,8 @@ def make_plan(preset_name: str, seed: int, difficulty_name: str = "realistic", f
     if n_queries is not None and int(n_queries) < 0:
         raise SynthError(f"the number of queries must be >= 0, got {n_queries}")
     preset, spec = PRESETS[preset_name], difficulty(difficulty_name)
-    graph = preset.graph(data_root)
+    photo_mode = reference_photos is not False and reference_photos is not None
+    graph = preset.graph(data_root, preset.photo_spacing_m if photo_mode else None)
     layout = build_layout(graph, seed)
     n_q = preset.n_queries if n_queries is None else int(n_queries)
     queries = place_queries(graph, layout, n_q, spec, seed)
@@ -200,7 +208,7 @@ def make_plan(preset_name: str, seed: int, difficulty_name: str = "realistic", f
     lat_s, lon_s = graph.frame.to_latlon(graph.xy + dxy)
     ids = [_safe(i) for i in graph.node_ids]
     photos, options = None, None
-    if reference_photos is not False and reference_photos is not None:
+    if photo_mode:
         if reference_photos is True:
             reference_photos = PhotoOptions()
         if not isinstance(reference_photos, PhotoOptions):

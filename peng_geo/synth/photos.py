@@ -4,10 +4,14 @@ camera gives them.
 Every node's photo is cropped from a panorama rendered at the node's true position (camera height
 ``CAMERA_HEIGHT_M``) with its own random but seeded camera (:class:`PhotoOptions` holds every range):
 
-- heading: with probability ``1 - side_fraction`` the road direction at the node (either way, 50/50) plus a yaw
-  offset uniform in +-``along_offset_deg``; otherwise facing the side of the road (a pedestrian photographing
-  facades), ``side_offset_deg`` off the road direction, to the left or the right. At a junction the road is one of
-  its edges, drawn at random.
+- heading: the street was captured by two passes, one each way (a drive or a walk there and back, as street-level
+  captures usually are), each taking a photo every other node, the two staggered: along an edge the photos' travel
+  direction alternates node by node (which way the first one faces is drawn per edge). With probability
+  ``1 - side_fraction`` a photo faces its travel direction plus a yaw offset uniform in +-``along_offset_deg``;
+  otherwise the side of the road (a pedestrian photographing facades), ``side_offset_deg`` off the travel direction,
+  to the left or the right. At a junction the road is one of its edges and the way either, drawn at random. (One
+  photo per node facing a random way, the first version of this mode, left most queries sharing nothing with the
+  photos 10 m around them: no method can place those, so it measured the data, not the pipeline.)
 - pitch uniform in ``pitch_deg``, roll uniform in ``roll_deg``, horizontal FOV uniform in ``hfov_deg``, square pixels,
   the principal point off the image centre by up to ``principal_offset`` of the width (height) in x (y).
 - the rotation is ``camera_rotation(yaw, pitch, roll)`` (world-to-camera, x right, y down, z forward); pixel (u, v)
@@ -44,8 +48,8 @@ class PhotoOptions:
     ``attitude_sigma_deg`` None: :data:`ATTITUDE_SIGMA_DEG` of the difficulty."""
 
     size: tuple[int, int] | None = None
-    along_offset_deg: float = 60.0
-    side_fraction: float = 0.3
+    along_offset_deg: float = 30.0
+    side_fraction: float = 0.25
     side_offset_deg: tuple[float, float] = (60.0, 90.0)
     pitch_deg: tuple[float, float] = (-5.0, 15.0)
     roll_deg: tuple[float, float] = (-3.0, 3.0)
@@ -97,7 +101,7 @@ class PhotoOptions:
 @dataclass(frozen=True)
 class RefPhoto:
     """One node's photo: its true heading ``yaw_deg`` [0, 360), ``pitch_deg``, ``roll_deg``, intrinsics ``camera``;
-    the road direction it was drawn against (``road_deg``, the way chosen) and its offset from it
+    its capture pass's travel direction (``road_deg``) and its offset from it
     (``offset_deg``, (-180, 180]), ``side`` when it faces the side of the road; the stored (noisy) attitude."""
 
     node: int
@@ -117,16 +121,20 @@ class RefPhoto:
         return camera_rotation(self.yaw_deg, self.pitch_deg, self.roll_deg)
 
 
-def _road_direction(graph: CityGraph, node: int, rng: np.random.Generator) -> float:
-    """The bearing of a road at ``node``: its edge's direction (secondary), one incident edge (junction), drawn with
-    ``rng``; the node's yaw when it has no road with a direction."""
+def _travel_direction(graph: CityGraph, node: int, seed: int, rng: np.random.Generator) -> float:
+    """The travel direction (bearing, degrees) of the capture pass that took ``node``'s photo (the module doc): on an
+    edge, the road direction towards v or towards u, alternating along the edge from a per-edge seeded start; at a
+    junction one incident edge's bearing, either way, drawn with ``rng``; the node's yaw when it has no road with a
+    direction."""
     if graph.is_primary[node]:
         bearings = [b for e in graph.edges_at(node) for b in [e.bearing_leaving(node)] if math.isfinite(b)]
-        if bearings:
-            return float(bearings[int(rng.integers(len(bearings)))]) % 360.0
-        return float(graph.yaw_deg[node]) % 360.0
+        road = float(bearings[int(rng.integers(len(bearings)))]) if bearings else float(graph.yaw_deg[node])
+        return (road + (0.0 if rng.random() < 0.5 else 180.0)) % 360.0
     e = graph.edge_of_secondary(node)
-    return float(graph.edge_direction_deg(e.index, e.offsets_m[e.secondary.index(node)])) % 360.0
+    k = e.secondary.index(node)
+    first_back = int(np.random.default_rng(np.random.SeedSequence([int(seed), 52, e.index])).integers(2))
+    road = float(graph.edge_direction_deg(e.index, e.offsets_m[k]))
+    return (road + 180.0 * ((k + first_back) % 2)) % 360.0
 
 
 def plan_reference_photos(graph: CityGraph, options: PhotoOptions, seed: int) -> list[RefPhoto]:
@@ -139,7 +147,7 @@ def plan_reference_photos(graph: CityGraph, options: PhotoOptions, seed: int) ->
     for i in range(graph.num_nodes):
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), 50, i]))
         side = bool(rng.random() < options.side_fraction)
-        road = (_road_direction(graph, i, rng) + (0.0 if rng.random() < 0.5 else 180.0)) % 360.0   # either way
+        road = _travel_direction(graph, i, seed, rng)
         if side:     # to the left or the right of the road
             offset = float(rng.uniform(*options.side_offset_deg)) * (1.0 if rng.random() < 0.5 else -1.0)
         else:
