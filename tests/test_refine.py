@@ -13,7 +13,7 @@ from peng_geo.imagery import camera_rotation, load_image, save_image
 from peng_geo.refine import RefineError, RefineOptions, SatelliteOptions, node_errors, refine_city, register_to_tile
 from peng_geo.synth import load_synth_city
 from pipeline_fixtures import tiny_store  # noqa: F401  (pytest fixtures)
-from synth_fixtures import tiny_dir  # noqa: F401
+from synth_fixtures import photo_dir, tiny_dir  # noqa: F401
 
 PRIOR_SIGMA_M = 1.5      # the realistic city's GNSS sigma, the adjustment's default prior
 
@@ -244,3 +244,37 @@ def test_spacing_ratios_measured_from_the_store_match_the_true_spacing(tiny_stor
                                   / np.linalg.norm(store.graph.xy[o.node_b] - store.graph.xy[o.node_a])) for o in obs])
     assert np.median(np.abs(stored_log - true_log)) > 0.05
     assert np.median(error) < 0.01 and np.mean(error < 3 * 1.5 * np.array([o.sigma for o in obs])) >= 0.8
+
+
+@pytest.mark.slow
+def test_photos_register_with_their_own_cameras_and_a_refined_photo_city_loads(photo_dir, tmp_path):  # noqa: F811
+    """Reference photos at varied FOV, principal point, pitch (-5 to 15 deg) and roll: projected with each photo's
+    own camera from graph.json, the registrations place the camera on its tile (truth: the manifest's true minus
+    stored position) far more often than with one assumed camera (a 90 deg level pinhole); and refining the photo
+    city without a store (satellite only) writes a city that loads, with the references' error cut."""
+    from peng_geo.evaluate import reference_position_errors
+    from peng_geo.refine import AdjustOptions
+    from peng_geo.refine.core import _photo_geometry
+
+    city = load_synth_city(photo_dir)
+    graph = load_graph(photo_dir / "graph.json")
+    opts = SatelliteOptions()
+    close = {"own": 0, "assumed": 0}
+    for n in city.nodes[::6]:
+        street, tile = load_image(n.image), load_image(n.satellite)
+        truth = n.pose.center[:2] - n.satellite_centre_xy
+        own, height = _photo_geometry(graph.cameras[n.index].to_dict(), street.shape[1::-1], opts, 2.5)
+        assert own.camera.size == (1024, 768) and np.isclose(own.pitch_deg, n.stored_pitch_deg)
+        for name, photo in (("own", own), ("assumed", None)):
+            r = register_to_tile(street, tile, n.stored_yaw_deg, height, opts, photo)
+            close[name] += bool(r.accepted and np.linalg.norm(r.offset_m - truth) < 1.0)
+    # measured: 9 of 24 within 1 m with their own cameras, 1 assumed (a photo's ground at 10-20 m moves ~1.5 m per
+    # degree of pitch error, and the stored pitch carries 1 deg: the refinement's robust adjustment combines them)
+    assert close["own"] >= 0.25 * len(city.nodes[::6]) and close["own"] >= 2 * close["assumed"], close
+    out = tmp_path / "refined"
+    report = refine_city(photo_dir, out, RefineOptions(adjust=AdjustOptions(use_relative=False), colmap=False),
+                         workers=2, progress=False)
+    assert report["satellite"]["used"] > 0.4 * graph.num_nodes
+    before = reference_position_errors(city)
+    after = reference_position_errors(load_synth_city(out))          # the refined manifest keeps photo fields
+    assert np.median(after) < 0.6 * np.median(before), (np.median(before), np.median(after))

@@ -261,10 +261,17 @@ def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePr
         poses = {name: v.pose for name, v in all_views.items()}
     clouds = _clouds(views_by_dir, poses, matches, opts)
     if not level and opts.bundle_adjust:
-        poses, ba_info = adjust_photos(store, views_by_dir, poses, clouds)
-        info.update(ba_info)
-        if ba_info.get("adjusted"):
+        # Metres-off metadata keeps only the matches its poses happen to explain; each pass adjusts poses and cloud
+        # together, and the cloud rebuilt with the adjusted poses gains the matches they now explain.
+        for k in range(opts.ba_passes):
+            poses, ba_info = adjust_photos(store, views_by_dir, poses, clouds)
+            if not ba_info.get("adjusted"):
+                break
+            before = _cloud_size(clouds)
             clouds = _clouds(views_by_dir, poses, matches, opts)
+            info.update(ba_info, passes=k + 1, cloud_points=_cloud_size(clouds))
+            if _cloud_size(clouds) < 1.1 * before:
+                break
     pairs: dict[str, list[PairPrior]] = {d: [] for d in DIRECTIONS}
     for m in measured:
         pa, pb = poses[m.view_a.name], poses[m.view_b.name]
@@ -285,6 +292,10 @@ def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePr
         median[d] = camera_rotation(float(ref + np.median(angle_diff_signed(headings, ref))))
     return EdgePrior(edge, {d: [v.name for v in views_by_dir[d]] for d in DIRECTIONS}, poses, pairs, median, info,
                      clouds)
+
+
+def _cloud_size(clouds: dict[str, EdgeCloud | None]) -> int:
+    return max((len(c.points3D) for c in clouds.values() if c is not None), default=0)
 
 
 def _clouds(views_by_dir: dict[str, list[View]], poses: dict[str, Pose], matches: dict, opts: Any) -> \

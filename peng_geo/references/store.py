@@ -66,7 +66,8 @@ class PriorOptions:
     min_covisibility: float = 0.05   # ... whose frusta overlap at least this much (peng_geo.references.covisibility)
     cloud_min_angle_deg: float = 0.5  # a track's widest ray angle; far points ahead of a forward-moving camera keep
                                      # their pixel evidence at ML depth (a 1 deg limit dropped them)
-    bundle_adjust: bool = True       # photo edges: refine poses and cloud together, the metadata as priors
+    bundle_adjust: bool = True       # photo edges: refine poses and cloud together, the metadata as priors, in up
+    ba_passes: int = 4               # to this many passes (each rebuilds the cloud; stops when it grows < 10 %)
     ba_min_center_sigma_m: float = 0.002   # photo edges' bundle adjustment: floors of the metadata's sigmas (no
     ba_min_rotation_sigma_deg: float = 0.1  # metadata is exact; see priors.adjust_photos)
 

@@ -42,10 +42,11 @@ from peng_geo.references.store import safe_name
 from peng_geo.refine.adjust import AdjustOptions, Problem, Solution
 from peng_geo.refine.relative import (RelativeObservation, ScaleObservation, edge_observations,
                                       edge_scale_observations, junction_observations)
-from peng_geo.refine.satellite import RefineError, RegistrationResult, SatelliteOptions, register_to_tile
+from peng_geo.refine.satellite import (PhotoGeometry, RefineError, RegistrationResult, SatelliteOptions,
+                                      register_to_tile)
 
 FORMAT = "peng-geo/refine"
-VERSION = 1
+VERSION = 2                 # 2: photos registered with their own cameras (intrinsics, pitch, roll, height)
 
 
 @dataclass(frozen=True)
@@ -71,8 +72,10 @@ def _digest(obj: Any) -> str:
 
 
 def satellite_task(pano: str, tile: str, yaw_deg: float, height_m: float, opts: dict, cache: str,
-                   node: int) -> tuple[str, int, float, str]:
-    """Register one node and write its cache file. Returns ("satellite", node, seconds, error or '')."""
+                   node: int, camera: dict | None = None) -> tuple[str, int, float, str]:
+    """Register one node and write its cache file; ``camera`` its ``NodeCamera`` (dict) when the graph has one: a
+    photo is then projected with its own intrinsics, pitch, roll and height. Returns ("satellite", node, seconds,
+    error or '')."""
     start = time.perf_counter()
     try:
         try:
@@ -81,11 +84,29 @@ def satellite_task(pano: str, tile: str, yaw_deg: float, height_m: float, opts: 
             result = RegistrationResult(np.zeros(2), np.eye(2) * 1e6, 0.0, float("nan"), 0.0, 0.0, False,
                                         f"the satellite tile cannot be read ({type(exc).__name__}: {exc})")
         else:
-            result = register_to_tile(load_image(pano), tile_rgb, yaw_deg, height_m, SatelliteOptions(**opts))
+            street, sat_opts = load_image(pano), SatelliteOptions(**opts)
+            photo, height_m = _photo_geometry(camera, street.shape[1::-1], sat_opts, height_m)
+            result = register_to_tile(street, tile_rgb, yaw_deg, height_m, sat_opts, photo)
         atomic_write_json(cache, result.to_dict())
         return "satellite", node, time.perf_counter() - start, ""
     except Exception as exc:
         return "satellite", node, time.perf_counter() - start, f"{type(exc).__name__}: {exc}"
+
+
+def _photo_geometry(camera: dict | None, image_size: tuple[int, int], opts: SatelliteOptions,
+                    height_m: float) -> tuple[PhotoGeometry | None, float]:
+    """A node's photo camera from its metadata (what it lacks: the options' FOV and pitch, a level roll, the city's
+    height) and its height above the ground; (None, ``height_m``) without metadata."""
+    if camera is None:
+        return None, height_m
+    from peng_geo.graph.camera import NodeCamera
+    from peng_geo.references.views import photo_camera
+
+    meta = NodeCamera.from_dict(camera)
+    pitch = opts.photo_pitch_deg if meta.pitch_deg is None else meta.pitch_deg
+    geometry = PhotoGeometry(photo_camera(meta, image_size, opts.photo_hfov_deg or 90.0), float(pitch),
+                             float(meta.roll_deg or 0.0))
+    return geometry, float(meta.height_m if meta.height_m is not None else height_m)
 
 
 @lru_cache(maxsize=2)
@@ -188,7 +209,7 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
 
     # Phase 1: satellite registration per node.
     t = time.perf_counter()
-    sat_dir = out / "cache" / f"satellite-{_digest([sha, opts.satellite.to_dict(), height])}"
+    sat_dir = out / "cache" / f"satellite-{_digest([sha, opts.satellite.to_dict(), height, VERSION])}"
     sat_dir.mkdir(parents=True, exist_ok=True)
     sat_files, sat_args, missing = {}, [], {}
     for i in range(graph.num_nodes):
@@ -198,8 +219,9 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
             continue
         sat_files[i] = sat_dir / f"{safe_name(graph.node_ids[i])}.json"
         if not sat_files[i].is_file():
+            meta = graph.cameras[i]
             sat_args.append((str(pano), str(tile), float(graph.yaw_deg[i]), height, opts.satellite.to_dict(),
-                             str(sat_files[i]), i))
+                             str(sat_files[i]), i, None if meta is None else meta.to_dict()))
     failures = {"satellite": {}, "junctions": {}}
     for _, node, _, err in run_tasks(satellite_task, sat_args, workers, scheduler, progress, "satellite"):
         if err:
@@ -331,11 +353,15 @@ def _write_manifest(city: Path, out: Path, refined: CityGraph) -> None:
     xy_true = None
     for n in man.get("nodes", []):
         i = n["index"]
-        n["panorama"], n["satellite"] = rel(n["panorama"]), rel(n["satellite"])
-        n["stored"] = {"lat": float(refined.lat[i]), "lon": float(refined.lon[i]),
+        for key in ("panorama", "satellite", "image"):      # a photo city's nodes name their photo and may keep
+            if n.get(key):                                   # no panorama
+                n[key] = rel(n[key])
+        # refinement moves positions and yaws; a photo's stored pitch and roll stay as they were
+        n["stored"] = {**n["stored"], "lat": float(refined.lat[i]), "lon": float(refined.lon[i]),
                        "yaw_deg": float(refined.yaw_deg[i])}
         xy_true = refined.frame.to_xy(n["lat"], n["lon"])
-        n["error"] = {"east_m": float(refined.xy[i, 0] - xy_true[0]), "north_m": float(refined.xy[i, 1] - xy_true[1]),
+        n["error"] = {**n.get("error", {}), "east_m": float(refined.xy[i, 0] - xy_true[0]),
+                      "north_m": float(refined.xy[i, 1] - xy_true[1]),
                       "yaw_deg": float((refined.yaw_deg[i] - n["yaw_deg"] + 180.0) % 360.0 - 180.0)}
     for q in man.get("queries", []):
         q["image"] = rel(q["image"])

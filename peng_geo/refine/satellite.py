@@ -1,8 +1,9 @@
 """Absolute evidence per node: the street image's ground plane registered to the node's satellite tile.
 
-The street image (an equirectangular panorama, W == 2 H, or a perspective photo: a pinhole of horizontal FOV
-``photo_hfov_deg`` pitched by ``photo_pitch_deg``, facing the node's yaw) is projected onto the ground plane (z = 0, the
-camera ``camera_height_m`` above it) as a north-up image with the tile's pixel size, centred on the camera (a photo
+The street image (an equirectangular panorama, W == 2 H, or a perspective photo: the node's posed camera, its
+intrinsics, pitch, roll and height from the reference's metadata (:class:`PhotoGeometry`), where it has none a pinhole
+of horizontal FOV ``photo_hfov_deg`` pitched by ``photo_pitch_deg``, facing the node's yaw) is projected onto the
+ground plane (z = 0, the camera ``camera_height_m`` above it) as a north-up image with the tile's pixel size, centred on the camera (a photo
 covers only the part of the ground in its view; the rest is masked out, its border's gradients too); both images
 become gradient magnitudes, are windowed (an annulus of ``min_radius_m``-``max_radius_m`` around the camera for the
 ground, a Hann window for both) and phase-correlated.
@@ -30,6 +31,7 @@ import cv2
 import numpy as np
 
 from peng_geo.errors import PengGeoError
+from solvers import Camera
 
 
 class RefineError(PengGeoError, ValueError):
@@ -106,6 +108,22 @@ class RegistrationResult:
                    str(d["reason"]))
 
 
+@dataclass(frozen=True)
+class PhotoGeometry:
+    """A perspective photo's camera as its metadata gives it, for its ground projection: ``camera`` the intrinsics at
+    the image's size (None: a centred pinhole of ``SatelliteOptions.photo_hfov_deg``), the tilt up ``pitch_deg`` and
+    ``roll_deg`` (degrees, as ``imagery.camera_rotation`` takes them)."""
+
+    camera: Camera | None = None
+    pitch_deg: float = 0.0
+    roll_deg: float = 0.0
+
+    @classmethod
+    def from_options(cls, opts: "SatelliteOptions") -> "PhotoGeometry":
+        """The options' assumed camera: no intrinsics, ``photo_pitch_deg``, level roll."""
+        return cls(None, float(opts.photo_pitch_deg), 0.0)
+
+
 def grid_offsets_m(size_px: int, m_per_px: float) -> tuple[np.ndarray, np.ndarray]:
     """East and north offsets (size, size) of every pixel centre of a north-up grid from its centre, metres."""
     c = (size_px - 1) / 2.0
@@ -119,11 +137,13 @@ def is_panorama(image: np.ndarray) -> bool:
 
 
 def ground_projection(street_gray: np.ndarray, yaw_deg: float, camera_height_m: float, size_px: int,
-                      m_per_px: float, hfov_deg: float = 90.0, pitch_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                      m_per_px: float, hfov_deg: float = 90.0, pitch_deg: float = 0.0, *, camera: Camera | None = None,
+                      roll_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """The street image (H, W) float32 projected onto the ground plane: a north-up (size, size) float32 image
     centred on the camera at ``m_per_px``, and where it shows the ground (size, size) bool. A panorama (W == 2 H):
-    its centre column faces ``yaw_deg``, it sees every ground point. A perspective photo: a pinhole of horizontal
-    FOV ``hfov_deg`` looking along ``yaw_deg``, tilted up by ``pitch_deg``; it sees the ground points in its view."""
+    its centre column faces ``yaw_deg``, it sees every ground point. A perspective photo: the pinhole ``camera``
+    (rescaled to the image when its size differs; None: horizontal FOV ``hfov_deg``, centred) looking along
+    ``yaw_deg``, tilted up by ``pitch_deg`` and rolled by ``roll_deg``; it sees the ground points in its view."""
     dx, dy = grid_offsets_m(size_px, m_per_px)
     if is_panorama(street_gray):
         h, w = street_gray.shape[:2]
@@ -136,12 +156,14 @@ def ground_projection(street_gray: np.ndarray, yaw_deg: float, camera_height_m: 
         image = cv2.remap(street_gray, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         return image, np.ones(image.shape, bool)
     from peng_geo.imagery import camera_rotation
-    from solvers import Camera
 
     h, w = street_gray.shape[:2]
-    camera = Camera.from_fov(hfov_deg, w, h)
+    if camera is None:
+        camera = Camera.from_fov(hfov_deg, w, h)
+    elif camera.size != (w, h):
+        camera = camera.scaled(w, h)
     ground = np.stack([dx, dy, np.full_like(dx, -camera_height_m)], axis=-1)      # camera at the origin
-    cam = ground @ camera_rotation(yaw_deg, pitch_deg).T
+    cam = ground @ camera_rotation(yaw_deg, pitch_deg, roll_deg).T
     depth = cam[..., 2]
     ahead = depth > 0.1
     z = np.where(ahead, depth, 1.0)
@@ -205,9 +227,11 @@ def _peak(surface: np.ndarray, max_shift_px: float, exclusion_px: float) -> tupl
 
 
 def register_to_tile(street_rgb: np.ndarray, tile_rgb: np.ndarray, yaw_deg: float, camera_height_m: float,
-                     opts: SatelliteOptions) -> RegistrationResult:
-    """Register one street image (H, W, 3) uint8 (a panorama, or a perspective photo facing ``yaw_deg``) to its
-    satellite tile (N, N, 3) uint8 (see the module docstring)."""
+                     opts: SatelliteOptions, photo: PhotoGeometry | None = None) -> RegistrationResult:
+    """Register one street image (H, W, 3) uint8 (a panorama, or a perspective photo facing ``yaw_deg`` whose camera
+    is ``photo``, None: the options' assumed one) to its satellite tile (N, N, 3) uint8 (see the module
+    docstring)."""
+    photo = photo or PhotoGeometry.from_options(opts)
     if tile_rgb.ndim != 3 or tile_rgb.shape[0] != tile_rgb.shape[1]:
         return _rejected(f"the satellite tile is not square ({tile_rgb.shape[1]}x{tile_rgb.shape[0]})")
     n = tile_rgb.shape[0]
@@ -219,13 +243,13 @@ def register_to_tile(street_rgb: np.ndarray, tile_rgb: np.ndarray, yaw_deg: floa
         return _rejected("the satellite tile is blank (no gradients)")
     tile_g -= tile_g.mean()
     if not is_panorama(street):
-        _, seen = ground_projection(street, yaw_deg, camera_height_m, n, opts.m_per_px, _photo_fov(opts),
-                                    opts.photo_pitch_deg)
+        _, seen = _project(street, yaw_deg, camera_height_m, n, opts, photo)
         if float((seen * annulus).sum()) < 0.02 * float(annulus.sum()):
+            fov = photo.camera.hfov_deg if photo.camera is not None else _photo_fov(opts)
             return _rejected(f"the photo shows (almost) no ground {opts.min_radius_m:g}-{opts.max_radius_m:g} m from "
-                             f"the camera at pitch {opts.photo_pitch_deg:g} deg and FOV {_photo_fov(opts):g} deg; "
-                             "check --photo-pitch / --photo-fov")
-    search = _YawSearch(street, tile_g, annulus, yaw_deg, camera_height_m, opts)
+                             f"the camera at pitch {photo.pitch_deg:g} deg and FOV {fov:g} deg; "
+                             "check its pitch (or --photo-pitch) and its intrinsics (or --photo-fov)")
+    search = _YawSearch(street, tile_g, annulus, yaw_deg, camera_height_m, opts, photo)
     k, yaws, heights = search.run()
     shift_px, height, ratio, shape_cov = max(search.found.values(), key=lambda f: f[1])
     dyaw, sigma_yaw = _yaw_peak(yaws, heights, k, opts)
@@ -255,17 +279,16 @@ class _YawSearch:
     ``yaw_step_deg`` from the best until the middle of three samples is the highest; every evaluation is remembered (yaw -> peak tuple)."""
 
     def __init__(self, pano: np.ndarray, tile_g: np.ndarray, annulus: np.ndarray, pano_yaw_deg: float,
-                 camera_height_m: float, opts: SatelliteOptions) -> None:
+                 camera_height_m: float, opts: SatelliteOptions, photo: PhotoGeometry) -> None:
         self.pano, self.tile_g, self.annulus = pano, tile_g, annulus
-        self.yaw0, self.height, self.opts = pano_yaw_deg, camera_height_m, opts
+        self.yaw0, self.height, self.opts, self.photo = pano_yaw_deg, camera_height_m, opts, photo
         self.found: dict[float, tuple] = {}
 
     def evaluate(self, dyaw: float) -> float:
         dyaw = float(round(dyaw, 6))
         if dyaw not in self.found:
             o, n = self.opts, self.tile_g.shape[0]
-            image, seen = ground_projection(self.pano, self.yaw0 + dyaw, self.height, n, o.m_per_px,
-                                            _photo_fov(o), o.photo_pitch_deg)
+            image, seen = _project(self.pano, self.yaw0 + dyaw, self.height, n, o, self.photo)
             # Eroded so that the edge of a photo's view (image against the masked zeros) adds no gradient.
             seen = cv2.erode(seen.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(np.float32)
             ground = _gradient(image) * self.annulus * seen
@@ -312,6 +335,12 @@ def _yaw_peak(yaws: np.ndarray, heights: np.ndarray, k: int, opts: SatelliteOpti
 
 def _photo_fov(opts: SatelliteOptions) -> float:
     return 90.0 if opts.photo_hfov_deg is None else float(opts.photo_hfov_deg)
+
+
+def _project(street: np.ndarray, yaw_deg: float, height_m: float, size_px: int, opts: SatelliteOptions,
+             photo: PhotoGeometry) -> tuple[np.ndarray, np.ndarray]:
+    return ground_projection(street, yaw_deg, height_m, size_px, opts.m_per_px, _photo_fov(opts), photo.pitch_deg,
+                             camera=photo.camera, roll_deg=photo.roll_deg)
 
 
 def _rejected(reason: str) -> RegistrationResult:
