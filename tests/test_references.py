@@ -130,3 +130,22 @@ def test_store_refuses_another_graph_or_config(tiny_store, tmp_path):
         ReferenceStore.open(city_dir, tmp_path / "nothing-here")
     with pytest.raises(ReferenceError, match="graph.json"):
         ReferenceStore.create(tmp_path, tmp_path / "s")
+
+
+def test_a_views_feature_index_is_built_once_and_finds_the_full_matchs_correspondences(tiny_store):
+    """The cached per-view FLANN index (what the query refinement searches) is one object per view and settings,
+    and its one-to-one ratio-test matches are nearly those of the matcher's full mutual match between two views of
+    neighbouring nodes (measured: 138 of the 139 mutual matches found, 147 in all)."""
+    from peng_geo.references.store import ReferenceStore
+    city_dir, root, _ = tiny_store
+    store = ReferenceStore.open(city_dir, root)
+    prior = next(p for p in (store.edge_prior(e) for e in range(len(store.graph.edges))) if p is not None)
+    a, b = (store.view(n) for n in prior.chain_views["forward"][:2])
+    index = store.feature_index(b, 64)
+    assert store.feature_index(b, 64) is index and store.feature_index(b, 32) is not index
+    full = store.config.make_matcher().match_features(store.features(a), store.features(b))
+    found = index.match(store.features(a), 0.8)[0][0]
+    mutual = {tuple(ij) for ij in full.indices.tolist()}
+    by_index = {tuple(ij) for ij in found.indices.tolist()}
+    assert len(mutual) > 100
+    assert len(mutual & by_index) >= 0.85 * len(mutual), (len(mutual), len(by_index), len(mutual & by_index))

@@ -30,10 +30,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--yaw-sigma", type=float_type(minimum=0, exclusive=True), default=None,
                    help="prior sigma of the stored yaws, degrees (default: graph metadata, else 2)")
     p.add_argument("--photo-fov", type=float_type(minimum=10, maximum=170), default=None,
-                   help="perspective reference photos: horizontal field of view, degrees (default: the store's "
-                   "photo FOV, else 90)")
+                   help="perspective reference photos without intrinsics in graph.json: horizontal field of view, "
+                   "degrees (default: the store's photo FOV, else 90); photos with intrinsics use their own")
     p.add_argument("--photo-pitch", type=float_type(minimum=-80, maximum=30), default=0.0,
-                   help="perspective reference photos: tilt up, degrees (negative looks down; default 0)")
+                   help="perspective reference photos without a pitch in graph.json: tilt up, degrees (negative "
+                   "looks down; default 0); photos with pitch/roll/height use their own")
     p.add_argument("--no-scale", action="store_true",
                    help="leave out the spacing ratios along edges (the metric link along a road)")
     p.add_argument("--no-junctions", action="store_true", help="skip the relative poses across junctions")

@@ -268,10 +268,12 @@ def joint_refinement(ctx: QueryContext, cloud: EdgeCloud, prior: EdgePrior, near
     linked = set(int(k) for k in links.query_keypoints)
     q_kp = ctx.features.features.keypoints
     groups: dict[int, list] = {}
+    ratio, checks = _index_settings(ctx.matcher)
     for v in near:
         in_cloud = set(int(k) for k in cloud.keypoints.get(v.name, ()))
         v_kp = store.features(v).keypoints
-        m, _ = ctx.match(v)
+        # one search of the view's cached index (a full mutual match rebuilt two KD-trees per call: ~5x the cost)
+        m = store.feature_index(v, checks).match(ctx.features.features, ratio)[0][0]
         for iq, iv in m.indices:
             if int(iq) not in linked and int(iv) not in in_cloud:
                 groups.setdefault(int(iq), [(q, q_kp[iq])]).append((col[v.name], v_kp[iv]))
@@ -282,6 +284,13 @@ def joint_refinement(ctx: QueryContext, cloud: EdgeCloud, prior: EdgePrior, near
             np.linalg.norm(pose.center - pose0.center) > cfg.joint_max_shift_m:
         return pose0
     return pose
+
+
+def _index_settings(matcher: Any) -> tuple[float | None, int]:
+    """The ratio test and FLANN checks of ``matcher`` (an OpenCV feature matcher's config; else 0.8 and 64) for
+    searches of a reference's ``FeatureIndex``."""
+    config = getattr(matcher, "config", {}) or {}
+    return config.get("ratio", 0.8), int(config.get("flann_checks", 64))
 
 
 def lift_to_3d(sources: list[tuple[np.ndarray, np.ndarray, np.ndarray]], query_keypoints: np.ndarray) -> \

@@ -178,6 +178,7 @@ class ReferenceStore:
         self._features: OrderedDict[str, Features] = OrderedDict()
         self._views: dict[int, list[View]] = {}
         self._edges: OrderedDict[int, EdgePrior | None] = OrderedDict()
+        self._indices: OrderedDict[tuple[str, int], Any] = OrderedDict()
         self._photo_headings: dict[int, np.ndarray] = {}
 
     # ------------------------------------------------------------------ opening
@@ -340,6 +341,23 @@ class ReferenceStore:
         if len(self._features) > cache_size:
             self._features.popitem(last=False)
         return feats
+
+    def feature_index(self, view: View, checks: int, cache_size: int = 64):
+        """A FLANN index over ``view``'s features (``matchers.FeatureIndex``), built once and kept in memory (least
+        recently used dropped first): matching a query to a reference then costs one search instead of a KD-tree
+        build per call."""
+        from matchers import FeatureIndex
+
+        key = (view.name, int(checks))
+        hit = self._indices.get(key)
+        if hit is None:
+            hit = FeatureIndex([self.features(view)], checks=int(checks))
+            self._indices[key] = hit
+            if len(self._indices) > cache_size:
+                self._indices.popitem(last=False)
+        else:
+            self._indices.move_to_end(key)
+        return hit
 
     # ------------------------------------------------------------------ edge priors
     def edge_prior(self, edge: int, cache_size: int = 64) -> EdgePrior | None:
