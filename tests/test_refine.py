@@ -275,6 +275,7 @@ def test_photos_register_with_their_own_cameras_and_a_refined_photo_city_loads(p
     report = refine_city(photo_dir, out, RefineOptions(adjust=AdjustOptions(use_relative=False), colmap=False),
                          workers=2, progress=False)
     assert report["satellite"]["used"] > 0.4 * graph.num_nodes
+    assert load_graph(out / "graph.json").cameras == graph.cameras     # photos stay posed cameras once refined
     before = reference_position_errors(city)
     after = reference_position_errors(load_synth_city(out))          # the refined manifest keeps photo fields
     assert np.median(after) < 0.6 * np.median(before), (np.median(before), np.median(after))

@@ -315,7 +315,8 @@ def _junction_evidence(store, out: Path, opts: RefineOptions, workers: int, sche
 
 # ---------------------------------------------------------------------------------------------------- outputs
 def refined_graph(graph: CityGraph, sol: Solution, tiles: np.ndarray, city: Path, out: Path) -> CityGraph:
-    """The graph with refined positions and yaws, image paths relative to ``out``, per-node sigmas in metadata."""
+    """The graph with refined positions and yaws, image paths relative to ``out``, per-node sigmas in metadata; each
+    node's camera metadata as it was (losing it would turn every photo into an assumed level 90 deg pinhole)."""
     xy = graph.xy + sol.dxy
     lat, lon = graph.frame.to_latlon(xy)
     tlat, tlon = graph.frame.to_latlon(tiles)
@@ -341,7 +342,8 @@ def refined_graph(graph: CityGraph, sol: Solution, tiles: np.ndarray, city: Path
                                  street_images=[rel(r) for r in graph.street_images],
                                  satellite_images=[rel(r) for r in graph.satellite_images],
                                  shapes_xy=shapes if any(s is not None for s in shapes) else None,
-                                 frame=graph.frame, metadata=meta)
+                                 frame=graph.frame, metadata=meta, cameras=graph.cameras)   # intrinsics, pitch,
+                                                                                         # roll, height: unrefined
 
 
 def _write_manifest(city: Path, out: Path, refined: CityGraph) -> None:

@@ -24,7 +24,7 @@ image at ``m`` metres per pixel shows x = cx + (j - (N - 1) / 2) m, y = cy - (i 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import cv2
@@ -59,6 +59,8 @@ class SatelliteOptions:
     yaw_sigma_scale: float = 0.2      # peak-width sigma -> precision (calibrated on the tiny city, checked on demo)
     photo_hfov_deg: float | None = None   # perspective reference photos: horizontal FOV, [10, 170] deg
     photo_pitch_deg: float = 0.0          # and tilt up, [-80, 30] deg (negative: looking down at the road)
+    attitude_range_deg: float = 2.0       # photos: search the metadata's pitch, then roll, then pitch again, +- this
+    attitude_step_deg: float = 0.5        # in these steps (0 range: no search; see register_to_tile)
 
     def __post_init__(self) -> None:
         checks = {"m_per_px": self.m_per_px > 0, "max_radius_m": self.max_radius_m > self.min_radius_m >= 0,
@@ -67,7 +69,9 @@ class SatelliteOptions:
                   "min_ratio": self.min_ratio >= 1.0, "min_sigma_m": self.min_sigma_m > 0,
                   "min_sigma_yaw_deg": self.min_sigma_yaw_deg > 0, "yaw_sigma_scale": self.yaw_sigma_scale > 0,
                   "photo_hfov_deg": self.photo_hfov_deg is None or 10.0 <= self.photo_hfov_deg <= 170.0,
-                  "photo_pitch_deg": -80.0 <= self.photo_pitch_deg <= 30.0}
+                  "photo_pitch_deg": -80.0 <= self.photo_pitch_deg <= 30.0,
+                  "attitude_range_deg": 0.0 <= self.attitude_range_deg <= 10.0,
+                  "attitude_step_deg": self.attitude_step_deg > 0}
         ranges = {"photo_hfov_deg": " (allowed: 10 to 170 degrees, or None)",
                   "photo_pitch_deg": " (allowed: -80 to 30 degrees)"}
         for name, ok in checks.items():
@@ -249,6 +253,8 @@ def register_to_tile(street_rgb: np.ndarray, tile_rgb: np.ndarray, yaw_deg: floa
             return _rejected(f"the photo shows (almost) no ground {opts.min_radius_m:g}-{opts.max_radius_m:g} m from "
                              f"the camera at pitch {photo.pitch_deg:g} deg and FOV {fov:g} deg; "
                              "check its pitch (or --photo-pitch) and its intrinsics (or --photo-fov)")
+    if not is_panorama(street) and opts.attitude_range_deg > 0:
+        photo = _attitude_search(street, tile_g, annulus, yaw_deg, camera_height_m, opts, photo)
     search = _YawSearch(street, tile_g, annulus, yaw_deg, camera_height_m, opts, photo)
     k, yaws, heights = search.run()
     shift_px, height, ratio, shape_cov = max(search.found.values(), key=lambda f: f[1])
@@ -316,6 +322,25 @@ class _YawSearch:
         if int(np.argmax(heights)) != 1:        # no peak inside the range: the yaw is not measured
             return 1, fine, np.full(3, heights.max())
         return 1, fine, heights
+
+
+def _attitude_search(street: np.ndarray, tile_g: np.ndarray, annulus: np.ndarray, yaw_deg: float,
+                     height_m: float, opts: SatelliteOptions, photo: PhotoGeometry) -> PhotoGeometry:
+    """The photo's pitch and roll that make its ground projection correlate best with the tile, searched around the
+    metadata's (pitch, then roll, then pitch, each over +-``attitude_range_deg`` in ``attitude_step_deg``) at the
+    best yaw of a first yaw search. Why: the ground 10-20 m ahead of a camera 2.5 m up is seen 7-14 deg below the
+    horizon, so 1 deg of pitch error moves it 1.5-3 m (measured on the synthetic photo city, stored attitude 1 deg
+    off: registrations 1.76 m off at the median; with the true attitude 0.14 m; with this search 0.68 m)."""
+    first = _YawSearch(street, tile_g, annulus, yaw_deg, height_m, opts, photo)
+    first.run()
+    best_yaw = yaw_deg + float(max(first.found, key=lambda y: first.found[y][1]))
+    offsets = np.arange(-opts.attitude_range_deg, opts.attitude_range_deg + 1e-9, opts.attitude_step_deg)
+    for field in ("pitch_deg", "roll_deg", "pitch_deg"):
+        base = getattr(photo, field)
+        candidates = [replace(photo, **{field: base + float(o)}) for o in offsets]
+        heights = [_YawSearch(street, tile_g, annulus, best_yaw, height_m, opts, c).evaluate(0.0) for c in candidates]
+        photo = candidates[int(np.argmax(heights))]
+    return photo
 
 
 def _yaw_peak(yaws: np.ndarray, heights: np.ndarray, k: int, opts: SatelliteOptions) -> tuple[float, float]:
