@@ -96,7 +96,7 @@ def run_demo(out: str | Path, difficulty: str = "realistic", n_queries: int | No
                "timings": timings}
     atomic_write_json(out / "metrics.json", metrics, indent=1)
     kind = "reference photos" if reference_photos else "panoramas"
-    plot_cdf(curves, out / "cdf.png", title=f"demo city ({kind}), {difficulty}, {len(queries)} queries, 90 deg FOV; "
+    plot_cdf(curves, out / "cdf.png", title=f"demo city ({kind}), {difficulty}, {len(queries)} queries, 90 deg FOV\n"
              f"references' own median error {metrics['reference_position_error_median_m']:.2f} m"
              + ("" if refined_err is None else f" (refined {refined_err:.2f} m)"))
     log(markdown_table(rows, RUN_COLUMNS))
