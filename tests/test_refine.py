@@ -279,3 +279,25 @@ def test_photos_register_with_their_own_cameras_and_a_refined_photo_city_loads(p
     before = reference_position_errors(city)
     after = reference_position_errors(load_synth_city(out))          # the refined manifest keeps photo fields
     assert np.median(after) < 0.6 * np.median(before), (np.median(before), np.median(after))
+
+
+@pytest.mark.slow
+def test_the_attitude_search_undoes_a_photos_stored_pitch_and_roll_errors(photo_dir):  # noqa: F811
+    """The stored pitch and roll of the realistic photo city are ~1 deg off, which moves a photo's ground 10-20 m
+    ahead by metres; searching them (the default) places the camera on its tile clearly closer to the truth (the
+    manifest's true minus stored position) than registering with the stored attitude as given (measured: median 0.72 m
+    against 2.04 m over every 6th node)."""
+    from peng_geo.refine.core import _photo_geometry
+
+    city = load_synth_city(photo_dir)
+    graph = load_graph(photo_dir / "graph.json")
+    err = {"search": [], "stored": []}
+    for n in city.nodes[::6]:
+        street, tile = load_image(n.image), load_image(n.satellite)
+        truth = n.pose.center[:2] - n.satellite_centre_xy
+        for name, opts in (("search", SatelliteOptions()), ("stored", SatelliteOptions(attitude_range_deg=0.0))):
+            photo, height = _photo_geometry(graph.cameras[n.index].to_dict(), street.shape[1::-1], opts, 2.5)
+            r = register_to_tile(street, tile, n.stored_yaw_deg, height, opts, photo)
+            err[name].append(np.linalg.norm(r.offset_m - truth) if r.accepted else np.inf)
+    med = {k: float(np.median(v)) for k, v in err.items()}
+    assert med["search"] < 0.6 * med["stored"], med
