@@ -254,7 +254,7 @@ def test_photos_register_with_their_own_cameras_and_a_refined_photo_city_loads(p
     city without a store (satellite only) writes a city that loads, with the references' error cut."""
     from peng_geo.evaluate import reference_position_errors
     from peng_geo.refine import AdjustOptions
-    from peng_geo.refine.core import _photo_geometry
+    from peng_geo.refine.satellite import PhotoGeometry
 
     city = load_synth_city(photo_dir)
     graph = load_graph(photo_dir / "graph.json")
@@ -263,7 +263,7 @@ def test_photos_register_with_their_own_cameras_and_a_refined_photo_city_loads(p
     for n in city.nodes[::6]:
         street, tile = load_image(n.image), load_image(n.satellite)
         truth = n.pose.center[:2] - n.satellite_centre_xy
-        own, height = _photo_geometry(graph.cameras[n.index].to_dict(), street.shape[1::-1], opts, 2.5)
+        own, height = PhotoGeometry.resolve(graph.cameras[n.index], street.shape[1::-1], opts), 2.5
         assert own.camera.size == (1024, 768) and np.isclose(own.pitch_deg, n.stored_pitch_deg)
         for name, photo in (("own", own), ("assumed", None)):
             r = register_to_tile(street, tile, n.stored_yaw_deg, height, opts, photo)
@@ -287,7 +287,7 @@ def test_the_attitude_search_undoes_a_photos_stored_pitch_and_roll_errors(photo_
     ahead by metres; searching them (the default) places the camera on its tile clearly closer to the truth (the
     manifest's true minus stored position) than registering with the stored attitude as given (measured: median 0.72 m
     against 2.04 m over every 6th node)."""
-    from peng_geo.refine.core import _photo_geometry
+    from peng_geo.refine.satellite import PhotoGeometry
 
     city = load_synth_city(photo_dir)
     graph = load_graph(photo_dir / "graph.json")
@@ -296,7 +296,7 @@ def test_the_attitude_search_undoes_a_photos_stored_pitch_and_roll_errors(photo_
         street, tile = load_image(n.image), load_image(n.satellite)
         truth = n.pose.center[:2] - n.satellite_centre_xy
         for name, opts in (("search", SatelliteOptions()), ("stored", SatelliteOptions(attitude_range_deg=0.0))):
-            photo, height = _photo_geometry(graph.cameras[n.index].to_dict(), street.shape[1::-1], opts, 2.5)
+            photo, height = PhotoGeometry.resolve(graph.cameras[n.index], street.shape[1::-1], opts), 2.5
             r = register_to_tile(street, tile, n.stored_yaw_deg, height, opts, photo)
             err[name].append(np.linalg.norm(r.offset_m - truth) if r.accepted else np.inf)
     med = {k: float(np.median(v)) for k, v in err.items()}

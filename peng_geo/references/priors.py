@@ -269,8 +269,9 @@ def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePr
                 break
             before = _cloud_size(clouds)
             clouds = _clouds(views_by_dir, poses, matches, opts)
-            info.update(ba_info, passes=k + 1, cloud_points=_cloud_size(clouds))
-            if _cloud_size(clouds) < 1.1 * before:
+            after = _cloud_size(clouds)
+            info.update(ba_info, passes=k + 1, cloud_points=after)
+            if after < 1.1 * before:
                 break
     pairs: dict[str, list[PairPrior]] = {d: [] for d in DIRECTIONS}
     for m in measured:

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from peng_geo.fileio import atomic_write_json
+from peng_geo.graph.camera import NodeCamera
 from peng_geo.graph.io import load_graph
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import load_image
@@ -72,10 +73,9 @@ def _digest(obj: Any) -> str:
 
 
 def satellite_task(pano: str, tile: str, yaw_deg: float, height_m: float, opts: dict, cache: str,
-                   node: int, camera: dict | None = None) -> tuple[str, int, float, str]:
-    """Register one node and write its cache file; ``camera`` its ``NodeCamera`` (dict) when the graph has one: a
-    photo is then projected with its own intrinsics, pitch, roll and height. Returns ("satellite", node, seconds,
-    error or '')."""
+                   node: int, camera: NodeCamera | None = None) -> tuple[str, int, float, str]:
+    """Register one node and write its cache file; ``camera`` its metadata when the graph has some: a photo is then
+    projected with its own intrinsics, pitch, roll and height. Returns ("satellite", node, seconds, error or '')."""
     start = time.perf_counter()
     try:
         try:
@@ -85,28 +85,14 @@ def satellite_task(pano: str, tile: str, yaw_deg: float, height_m: float, opts: 
                                         f"the satellite tile cannot be read ({type(exc).__name__}: {exc})")
         else:
             street, sat_opts = load_image(pano), SatelliteOptions(**opts)
-            photo, height_m = _photo_geometry(camera, street.shape[1::-1], sat_opts, height_m)
+            photo = PhotoGeometry.resolve(camera, street.shape[1::-1], sat_opts)
+            if camera is not None and camera.height_m is not None:
+                height_m = camera.height_m
             result = register_to_tile(street, tile_rgb, yaw_deg, height_m, sat_opts, photo)
         atomic_write_json(cache, result.to_dict())
         return "satellite", node, time.perf_counter() - start, ""
     except Exception as exc:
         return "satellite", node, time.perf_counter() - start, f"{type(exc).__name__}: {exc}"
-
-
-def _photo_geometry(camera: dict | None, image_size: tuple[int, int], opts: SatelliteOptions,
-                    height_m: float) -> tuple[PhotoGeometry | None, float]:
-    """A node's photo camera from its metadata (what it lacks: the options' FOV and pitch, a level roll, the city's
-    height) and its height above the ground; (None, ``height_m``) without metadata."""
-    if camera is None:
-        return None, height_m
-    from peng_geo.graph.camera import NodeCamera
-    from peng_geo.references.views import photo_camera
-
-    meta = NodeCamera.from_dict(camera)
-    pitch = opts.photo_pitch_deg if meta.pitch_deg is None else meta.pitch_deg
-    geometry = PhotoGeometry(photo_camera(meta, image_size, opts.photo_hfov_deg or 90.0), float(pitch),
-                             float(meta.roll_deg or 0.0))
-    return geometry, float(meta.height_m if meta.height_m is not None else height_m)
 
 
 @lru_cache(maxsize=2)
@@ -219,9 +205,8 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
             continue
         sat_files[i] = sat_dir / f"{safe_name(graph.node_ids[i])}.json"
         if not sat_files[i].is_file():
-            meta = graph.cameras[i]
             sat_args.append((str(pano), str(tile), float(graph.yaw_deg[i]), height, opts.satellite.to_dict(),
-                             str(sat_files[i]), i, None if meta is None else meta.to_dict()))
+                             str(sat_files[i]), i, graph.cameras[i]))
     failures = {"satellite": {}, "junctions": {}}
     for _, node, _, err in run_tasks(satellite_task, sat_args, workers, scheduler, progress, "satellite"):
         if err:

@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from peng_geo.errors import PengGeoError
+from peng_geo.graph.camera import NodeCamera
 from solvers import Camera
 
 
@@ -114,18 +115,24 @@ class RegistrationResult:
 
 @dataclass(frozen=True)
 class PhotoGeometry:
-    """A perspective photo's camera as its metadata gives it, for its ground projection: ``camera`` the intrinsics at
-    the image's size (None: a centred pinhole of ``SatelliteOptions.photo_hfov_deg``), the tilt up ``pitch_deg`` and
-    ``roll_deg`` (degrees, as ``imagery.camera_rotation`` takes them)."""
+    """A perspective photo's camera for its ground projection: ``camera`` the intrinsics, the tilt up ``pitch_deg``
+    and ``roll_deg`` (degrees, as ``imagery.camera_rotation`` takes them)."""
 
-    camera: Camera | None = None
+    camera: Camera
     pitch_deg: float = 0.0
     roll_deg: float = 0.0
 
     @classmethod
-    def from_options(cls, opts: "SatelliteOptions") -> "PhotoGeometry":
-        """The options' assumed camera: no intrinsics, ``photo_pitch_deg``, level roll."""
-        return cls(None, float(opts.photo_pitch_deg), 0.0)
+    def resolve(cls, meta: NodeCamera | None, image_size: tuple[int, int], opts: "SatelliteOptions") -> \
+            "PhotoGeometry":
+        """The photo's camera from its metadata (intrinsics rescaled to ``image_size`` (width, height), pitch,
+        roll); what the metadata lacks from the options: a centred pinhole of ``photo_hfov_deg`` (else 90 deg),
+        ``photo_pitch_deg``, a level roll."""
+        from peng_geo.references.views import photo_camera
+
+        pitch = meta.pitch_deg if meta is not None and meta.pitch_deg is not None else opts.photo_pitch_deg
+        roll = meta.roll_deg if meta is not None and meta.roll_deg is not None else 0.0
+        return cls(photo_camera(meta, image_size, _photo_fov(opts)), float(pitch), float(roll))
 
 
 def grid_offsets_m(size_px: int, m_per_px: float) -> tuple[np.ndarray, np.ndarray]:
@@ -141,13 +148,12 @@ def is_panorama(image: np.ndarray) -> bool:
 
 
 def ground_projection(street_gray: np.ndarray, yaw_deg: float, camera_height_m: float, size_px: int,
-                      m_per_px: float, hfov_deg: float = 90.0, pitch_deg: float = 0.0, *, camera: Camera | None = None,
-                      roll_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                      m_per_px: float, photo: PhotoGeometry | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The street image (H, W) float32 projected onto the ground plane: a north-up (size, size) float32 image
     centred on the camera at ``m_per_px``, and where it shows the ground (size, size) bool. A panorama (W == 2 H):
-    its centre column faces ``yaw_deg``, it sees every ground point. A perspective photo: the pinhole ``camera``
-    (rescaled to the image when its size differs; None: horizontal FOV ``hfov_deg``, centred) looking along
-    ``yaw_deg``, tilted up by ``pitch_deg`` and rolled by ``roll_deg``; it sees the ground points in its view."""
+    its centre column faces ``yaw_deg``, it sees every ground point. A perspective photo: ``photo``'s pinhole
+    (rescaled to the image when its size differs) looking along ``yaw_deg`` with its pitch and roll; it sees the
+    ground points in its view."""
     dx, dy = grid_offsets_m(size_px, m_per_px)
     if is_panorama(street_gray):
         h, w = street_gray.shape[:2]
@@ -161,13 +167,12 @@ def ground_projection(street_gray: np.ndarray, yaw_deg: float, camera_height_m: 
         return image, np.ones(image.shape, bool)
     from peng_geo.imagery import camera_rotation
 
+    if photo is None:
+        raise RefineError("a perspective photo's ground projection needs its camera (PhotoGeometry)")
     h, w = street_gray.shape[:2]
-    if camera is None:
-        camera = Camera.from_fov(hfov_deg, w, h)
-    elif camera.size != (w, h):
-        camera = camera.scaled(w, h)
+    camera = photo.camera if photo.camera.size == (w, h) else photo.camera.scaled(w, h)
     ground = np.stack([dx, dy, np.full_like(dx, -camera_height_m)], axis=-1)      # camera at the origin
-    cam = ground @ camera_rotation(yaw_deg, pitch_deg, roll_deg).T
+    cam = ground @ camera_rotation(yaw_deg, photo.pitch_deg, photo.roll_deg).T
     depth = cam[..., 2]
     ahead = depth > 0.1
     z = np.where(ahead, depth, 1.0)
@@ -235,7 +240,7 @@ def register_to_tile(street_rgb: np.ndarray, tile_rgb: np.ndarray, yaw_deg: floa
     """Register one street image (H, W, 3) uint8 (a panorama, or a perspective photo facing ``yaw_deg`` whose camera
     is ``photo``, None: the options' assumed one) to its satellite tile (N, N, 3) uint8 (see the module
     docstring)."""
-    photo = photo or PhotoGeometry.from_options(opts)
+    photo = photo or PhotoGeometry.resolve(None, street_rgb.shape[1::-1], opts)
     if tile_rgb.ndim != 3 or tile_rgb.shape[0] != tile_rgb.shape[1]:
         return _rejected(f"the satellite tile is not square ({tile_rgb.shape[1]}x{tile_rgb.shape[0]})")
     n = tile_rgb.shape[0]
@@ -247,11 +252,10 @@ def register_to_tile(street_rgb: np.ndarray, tile_rgb: np.ndarray, yaw_deg: floa
         return _rejected("the satellite tile is blank (no gradients)")
     tile_g -= tile_g.mean()
     if not is_panorama(street):
-        _, seen = _project(street, yaw_deg, camera_height_m, n, opts, photo)
+        _, seen = ground_projection(street, yaw_deg, camera_height_m, n, opts.m_per_px, photo)
         if float((seen * annulus).sum()) < 0.02 * float(annulus.sum()):
-            fov = photo.camera.hfov_deg if photo.camera is not None else _photo_fov(opts)
             return _rejected(f"the photo shows (almost) no ground {opts.min_radius_m:g}-{opts.max_radius_m:g} m from "
-                             f"the camera at pitch {photo.pitch_deg:g} deg and FOV {fov:g} deg; "
+                             f"the camera at pitch {photo.pitch_deg:g} deg and FOV {photo.camera.hfov_deg:g} deg; "
                              "check its pitch (or --photo-pitch) and its intrinsics (or --photo-fov)")
     if not is_panorama(street) and opts.attitude_range_deg > 0:
         photo = _attitude_search(street, tile_g, annulus, yaw_deg, camera_height_m, opts, photo)
@@ -294,7 +298,7 @@ class _YawSearch:
         dyaw = float(round(dyaw, 6))
         if dyaw not in self.found:
             o, n = self.opts, self.tile_g.shape[0]
-            image, seen = _project(self.pano, self.yaw0 + dyaw, self.height, n, o, self.photo)
+            image, seen = ground_projection(self.pano, self.yaw0 + dyaw, self.height, n, o.m_per_px, self.photo)
             # Eroded so that the edge of a photo's view (image against the masked zeros) adds no gradient.
             seen = cv2.erode(seen.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(np.float32)
             ground = _gradient(image) * self.annulus * seen
@@ -360,12 +364,6 @@ def _yaw_peak(yaws: np.ndarray, heights: np.ndarray, k: int, opts: SatelliteOpti
 
 def _photo_fov(opts: SatelliteOptions) -> float:
     return 90.0 if opts.photo_hfov_deg is None else float(opts.photo_hfov_deg)
-
-
-def _project(street: np.ndarray, yaw_deg: float, height_m: float, size_px: int, opts: SatelliteOptions,
-             photo: PhotoGeometry) -> tuple[np.ndarray, np.ndarray]:
-    return ground_projection(street, yaw_deg, height_m, size_px, opts.m_per_px, _photo_fov(opts), photo.pitch_deg,
-                             camera=photo.camera, roll_deg=photo.roll_deg)
 
 
 def _rejected(reason: str) -> RegistrationResult:
