@@ -164,7 +164,7 @@ def test_yaw_from_the_travel_direction_is_recorded_as_assumed(tmp_path):
     for k in range(3):
         write_photo(tmp_path / f"{k}.jpg", latlon=direct(ORIGIN, 90, 10 * k), seconds=k)
     g = build_from_images(tmp_path)
-    assert "3 of 3 images have no compass heading" in g.metadata["assumed"]["yaw_deg"]
+    assert "3 of 3 images have their yaw from the direction of travel" in g.metadata["assumed"]["yaw_deg"]
     assert "direction of travel" in g.metadata["assumed"]["yaw_deg"]
     np.testing.assert_allclose(g.yaw_deg, 90.0, atol=1e-3)
     assert g.cameras == [None, None, None]

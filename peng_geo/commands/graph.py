@@ -65,6 +65,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="images: link images of different sequences closer than this, metres (default 12)")
     build.add_argument("--declination", type=float_type(), default=None,
                        help="images: magnetic declination (degrees east) added to magnetic compass headings")
+    build.add_argument("--heading-source", choices=("auto", "compass", "travel"), default="auto",
+                       help="images: where node yaws come from. Every compass heading is checked against the images "
+                            "(relative pose with the next image + GNSS bearing) and the direction of travel; "
+                            "stretches more than 90 deg off are flagged in the report. auto (default): the compass "
+                            "unless flagged, else the images, else the direction of travel; compass: the compass as "
+                            "given; travel: the direction of travel (the camera faces forward)")
+    build.add_argument("--no-progress", action="store_true", help="images: no progress bar")
     build.set_defaults(func=_build)
 
     stats = sub.add_parser("stats", help="print a graph's counts, spacings and area")
@@ -139,7 +146,20 @@ def _build(args: argparse.Namespace) -> int:
         _warn_skipped(skipped, graph.metadata["build"].get("images_found", len(skipped)), report_path(args.out))
     for field, sentence in graph.metadata.get("assumed", {}).items():
         print(f"peng-geo: warning: {field}: {sentence}", file=sys.stderr)
+    _warn_headings(build_report.get("heading_check"), report_path(args.out))
     return 0
+
+
+def _warn_headings(check: dict | None, report: Path) -> None:
+    """Name the flagged compass stretches (the first three; all are in the report)."""
+    if not check or not check["flagged"]:
+        return
+    stretches = check["flagged_stretches"]
+    named = "; ".join(f"{s['images'][0]} .. {s['images'][-1]} ({len(s['images'])} images, "
+                      f"{s['median_disagreement_deg']:.0f} deg off the {s['against']})" for s in stretches[:3])
+    more = f"; and {len(stretches) - 3} more stretches" if len(stretches) > 3 else ""
+    print(f"peng-geo: warning: compass: {check['decision']}: {named}{more} (all listed in {report})",
+          file=sys.stderr)
 
 
 def _publish(graph, out: Path, report: dict) -> None:
@@ -191,7 +211,8 @@ def _build_images(path: Path, args: argparse.Namespace):
                              positions=args.positions, on_bad_image="error" if args.strict else "skip",
                              colmap=args.colmap,
                              colmap_origin=tuple(args.colmap_origin) if args.colmap_origin else None,
-                             camera_height_m=args.camera_height)
+                             camera_height_m=args.camera_height, heading_source=args.heading_source,
+                             progress=not args.no_progress)
 
 
 def _stats(args: argparse.Namespace) -> int:

@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from peng_geo.errors import GraphError
+from solvers.camera import Camera
 
 #: Where each field came from, when a builder knows (e.g. {"intrinsics": "exif", "pitch_deg": "xmp"}).
 SourceMap = dict
@@ -115,3 +116,14 @@ class NodeCamera:
 
 
 __all__ = ["NodeCamera"]
+
+
+def photo_camera(meta: NodeCamera | None, image_size: tuple[int, int], photo_fov_deg: float) -> Camera:
+    """The pinhole camera of a photo of ``image_size`` (width, height): its metadata's intrinsics (rescaled when they
+    were given for another size), else its FOV, else ``photo_fov_deg`` with the principal point at the centre."""
+    w, h = image_size
+    if meta is not None and meta.has_intrinsics:
+        cam = Camera(meta.fx, meta.fy, meta.cx, meta.cy, meta.width, meta.height)
+        return cam if cam.size == (w, h) else cam.scaled(w, h)
+    fov = meta.hfov_deg if meta is not None and meta.hfov_deg is not None else photo_fov_deg
+    return Camera.from_fov(fov, w, h)

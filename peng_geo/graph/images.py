@@ -11,7 +11,8 @@ junctions. The shared ``decompose`` then makes primary nodes (degree != 2) and c
 Metadata: position, capture time, compass heading, sequence id and the camera (pitch, roll, height, intrinsics) are
 read by the readers of :mod:`peng_geo.graph.capture`, first source first: a sidecar ``positions`` file, a
 georegistered COLMAP text model (:mod:`peng_geo.graph.colmap_model`), Mapillary's ImageDescription JSON, EXIF, XMP.
-The cameras become the graph's ``cameras`` column, in node order; the heading stays the node's yaw. Images of one
+The cameras become the graph's ``cameras`` column, in node order; the heading, once checked against the images
+(:mod:`peng_geo.graph.headings`, ``heading_source``), becomes the node's yaw. Images of one
 sequence id (Mapillary's ``MAPSequenceUUID``, a sidecar ``sequence`` column) form one capture sequence, ordered by
 time (or name) and never split; the others are grouped as above. With ``order="name"`` images are ordered by path
 (digit runs compared by value) and split only by ``max_jump_m``: for folders without capture times.
@@ -20,7 +21,7 @@ Heights: the graph's local frame has z up with the references' ground at 0. An i
 GPSAltitude, DJI AbsoluteAltitude, a sidecar column) but no height gets ``height_m = altitude - ground``, where the
 ground is the median altitude of those images less the camera height (``camera_height_m``, else 1.6 m: a photo held
 at eye level); ``metadata["altitude_ground_m"]`` records it. Every such assumption, and yaws taken from the travel
-direction for want of a compass heading, is spelled out in ``metadata["assumed"]`` ({field: sentence}).
+direction for want of a compass heading or an image pose, is spelled out in ``metadata["assumed"]`` ({field: sentence}).
 
 Bad images (corrupt or truncated files, malformed metadata, no position, no capture time when ordering by time) are
 skipped and listed in ``metadata["skipped_images"]`` by default (``on_bad_image="skip"``): one bad file among hundreds
@@ -44,6 +45,7 @@ from peng_geo.geo import LocalFrame, fast_initial_bearing_deg
 from peng_geo.graph.camera import NodeCamera
 from peng_geo.graph.capture import (Capture, merge, read_exif, read_mapillary, read_positions, read_xmp,
                                     with_image_size)
+from peng_geo.graph.headings import HeadingCheck, check_headings, check_source, image_evidence
 from peng_geo.graph.colmap_model import colmap_captures, read_colmap_text
 from peng_geo.graph.model import CityGraph
 from peng_geo.graph.topology import decompose
@@ -381,7 +383,8 @@ def build_from_images(folder: str | Path, *, max_gap_s: float = 60.0, max_jump_m
                       positions: str | Path | None = None, on_bad_image: str = "skip",
                       on_missing_gps: str | None = None, magnetic_declination_deg: float = 0.0,
                       colmap: str | Path | None = None, colmap_origin: tuple[float, float, float] | None = None,
-                      camera_height_m: float | None = None) -> CityGraph:
+                      camera_height_m: float | None = None, heading_source: str = "auto",
+                      progress: bool = False) -> CityGraph:
     """Build a CityGraph from a folder (searched recursively) of geotagged images.
 
     Args:
@@ -407,11 +410,19 @@ def build_from_images(folder: str | Path, *, max_gap_s: float = 60.0, max_jump_m
             frame ``colmap model_aligner --alignment_type enu`` gives); required with ``colmap``.
         camera_height_m: the cameras' height above the ground (metres), recorded as ``metadata["camera_height_m"]``;
             used to place the ground below images with an altitude but no height (default 1.6 m, then assumed).
+        heading_source: ``"auto"`` (default), ``"compass"`` or ``"travel"``: how node yaws are chosen after each
+            compass heading is checked against the images and the direction of travel
+            (:mod:`peng_geo.graph.headings`; the check is in ``metadata["build"]["heading_check"]``, flagged
+            stretches named).
+        progress: show a progress bar while the images are matched for the heading check.
 
-    Node yaw is the compass heading where a source gives one, else the direction of travel along the sequence.
+    Node yaw (``auto``): the compass heading where a source gives one that agrees with the images (within 90 deg),
+    else the heading the images give (their relative pose with the next image and the GNSS bearing between them),
+    else the direction of travel along the sequence.
     ``graph.cameras`` holds each node's camera (None where nothing is known). Raises GraphFormatError when no
     image is usable.
     """
+    check_source(heading_source)
     _check_options(order, on_bad_image, on_missing_gps, max_gap_s=max_gap_s, max_jump_m=max_jump_m,
                    junction_radius_m=junction_radius_m,
                    **({} if camera_height_m is None else {"camera_height_m": camera_height_m}))
@@ -435,7 +446,7 @@ def build_from_images(folder: str | Path, *, max_gap_s: float = 60.0, max_jump_m
         raise _nothing_usable(folder, survey)
     survey.counts.update(counts)
     return _assemble(folder, survey, order, max_gap_s, max_jump_m, junction_radius_m, min_component_size,
-                     camera_height_m, notes)
+                     camera_height_m, notes, heading_source, progress)
 
 
 def _heights_from_altitudes(records: list[ImageRecord], camera_height_m: float
@@ -458,7 +469,7 @@ def _heights_from_altitudes(records: list[ImageRecord], camera_height_m: float
 
 
 def _assumptions(n_made: int, ground: float | None, camera_height_m: float, height_assumed: bool,
-                 n_travel: int, n_unknown: int, n_nodes: int) -> dict[str, str]:
+                 n_travel: int, n_unknown: int, n_nodes: int, heading_source: str = "auto") -> dict[str, str]:
     """The ``metadata["assumed"]`` sentences of a build: heights from altitudes, yaws from travel directions."""
     assumed = {}
     if n_made:
@@ -467,17 +478,38 @@ def _assumptions(n_made: int, ground: float | None, camera_height_m: float, heig
                                f"median altitude - {camera_height_m:g} m ({whose} camera height) = {ground:.2f} m, "
                                "and height = altitude - ground")
     if n_travel or n_unknown:
-        text = (f"{n_travel} of {n_nodes} images have no compass heading: their yaw is the direction of travel along "
-                "the capture sequence (a camera facing sideways or backwards is then wrong)")
+        why = ("--heading-source travel" if heading_source == "travel" else
+               "no compass heading the images agree with, and no pose from the images")
+        text = (f"{n_travel} of {n_nodes} images have their yaw from the direction of travel along the capture "
+                f"sequence ({why}; a camera facing sideways or backwards is then wrong)")
         if n_unknown:
             text += f"; {n_unknown} have neither and face north (yaw 0)"
         assumed["yaw_deg"] = text
     return assumed
 
 
+def _checked_headings(folder: Path, records: list[ImageRecord], sequences: list[list[int]], lat: np.ndarray,
+                      lon: np.ndarray, xy: np.ndarray, heading_source: str, progress: bool) -> HeadingCheck:
+    """Every record's compass heading checked against the images and the direction of travel."""
+    compass = np.array([np.nan if r.heading_deg is None else r.heading_deg for r in records])
+    travel = _travel_direction(sequences, lat, lon, xy)
+    evidence = np.full(len(records), np.nan)
+    # The images are matched only where their evidence can change something: a compass to check, or (auto) a yaw
+    # that would otherwise be the direction of travel.
+    if heading_source != "travel" and (np.isfinite(compass).any() or heading_source == "auto"):
+        from tqdm import tqdm
+
+        def bar(pairs):
+            return tqdm(pairs, desc="heading check", unit="img", disable=not progress, leave=False)
+        evidence = image_evidence([folder / r.path for r in records], sequences, xy, [r.camera for r in records],
+                                  bar)
+    return check_headings(compass, travel, evidence, sequences, [r.path for r in records], heading_source)
+
+
 def _assemble(folder: Path, survey: _Survey, order: str, max_gap_s: float, max_jump_m: float,
               junction_radius_m: float, min_component_size: int, camera_height_m: float | None = None,
-              notes: dict[str, str] | None = None) -> CityGraph:
+              notes: dict[str, str] | None = None, heading_source: str = "auto",
+              progress: bool = False) -> CityGraph:
     """Order, group into sequences, link, decompose and make the graph from the usable records (``notes``: more
     ``metadata["assumed"]`` entries; ``camera_height_m`` None: the photo default, assumed)."""
     records = sorted(survey.records, key=(lambda r: natural_key(r.path)) if order == "name"
@@ -489,9 +521,8 @@ def _assemble(folder: Path, survey: _Survey, order: str, max_gap_s: float, max_j
     seq_links = [(a, b) for seq in sequences for a, b in zip(seq[:-1], seq[1:])]
     cross_links = _junction_links(sequences, xy, junction_radius_m)
     links = np.array(seq_links + cross_links, dtype=np.int64).reshape(-1, 2)
-    heading = np.array([np.nan if r.heading_deg is None else r.heading_deg for r in records])
-    travel = _travel_direction(sequences, lat, lon, xy)
-    yaw = np.where(np.isnan(heading), travel, heading)
+    headings = _checked_headings(folder, records, sequences, lat, lon, xy, heading_source, progress)
+    yaw = headings.yaw_deg
     dec = decompose(len(records), links, min_component_size=min_component_size)
     keep = dec.kept_nodes
     new_index = np.full(len(records), -1, dtype=int)
@@ -500,16 +531,15 @@ def _assemble(folder: Path, survey: _Survey, order: str, max_gap_s: float, max_j
     # from_chains keeps node order: node k is records[keep[k]], so its camera is cameras[k].
     cam_height = PHOTO_CAMERA_HEIGHT_M if camera_height_m is None else float(camera_height_m)
     cameras, ground, n_made = _heights_from_altitudes([records[i] for i in keep], cam_height)
-    no_heading = np.isnan(heading[keep])
     assumed = {**(notes or {}), **_assumptions(n_made, ground, cam_height, camera_height_m is None,
-                                               int((no_heading & ~np.isnan(travel[keep])).sum()),
-                                               int(np.isnan(yaw[keep]).sum()), len(keep))}
+                                               int((headings.origin[keep] == "travel").sum()),
+                                               int(np.isnan(yaw[keep]).sum()), len(keep), heading_source)}
     build = {**dec.report(), **dict(sorted(survey.counts.items())), "images_used": int(len(keep)),
              "images_skipped": len(survey.skipped), "sequences": len(sequences), "junction_links": len(cross_links),
              "yaw_unknown": int(np.isnan(yaw[keep]).sum()), "order": order, "max_gap_s": max_gap_s,
              "max_jump_m": max_jump_m, "junction_radius_m": junction_radius_m,
              "min_component_size": min_component_size, "cameras_known": sum(c is not None for c in cameras),
-             "heights_from_altitude": n_made}
+             "heights_from_altitude": n_made, "heading_check": headings.report()}
     # An image with neither heading nor a travel direction (a lone image) faces north: yaw_unknown counts them.
     metadata = {"source": "images", "path": str(folder), "build": build,
                 "skipped_images": [asdict(s) for s in survey.skipped]}

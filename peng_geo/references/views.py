@@ -24,7 +24,7 @@ import numpy as np
 
 from peng_geo.errors import PengGeoError
 from peng_geo.geo import angle_diff_deg
-from peng_geo.graph.camera import NodeCamera
+from peng_geo.graph.camera import NodeCamera, photo_camera
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import camera_rotation
 from solvers import Camera, Pose
@@ -128,17 +128,6 @@ def default_height_m(graph: CityGraph, options: ViewOptions) -> tuple[float, boo
     if "camera_height_m" in graph.metadata:
         return float(graph.metadata["camera_height_m"]), True
     return float(options.camera_height_m), False
-
-
-def photo_camera(meta: NodeCamera | None, image_size: tuple[int, int], photo_fov_deg: float) -> Camera:
-    """The pinhole camera of a photo of ``image_size`` (width, height): its metadata's intrinsics (rescaled when they
-    were given for another size), else its FOV, else ``photo_fov_deg`` with the principal point at the centre."""
-    w, h = image_size
-    if meta is not None and meta.has_intrinsics:
-        cam = Camera(meta.fx, meta.fy, meta.cx, meta.cy, meta.width, meta.height)
-        return cam if cam.size == (w, h) else cam.scaled(w, h)
-    fov = meta.hfov_deg if meta is not None and meta.hfov_deg is not None else photo_fov_deg
-    return Camera.from_fov(fov, w, h)
 
 
 #: The assumptions a view can rest on, and how to replace each by a measurement.

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from peng_geo.errors import PengGeoError
-from peng_geo.graph.camera import NodeCamera
+from peng_geo.graph.camera import NodeCamera, photo_camera
 from solvers import Camera
 
 
@@ -128,7 +128,6 @@ class PhotoGeometry:
         """The photo's camera from its metadata (intrinsics rescaled to ``image_size`` (width, height), pitch,
         roll); what the metadata lacks from the options: a centred pinhole of ``photo_hfov_deg`` (else 90 deg),
         ``photo_pitch_deg``, a level roll."""
-        from peng_geo.references.views import photo_camera
 
         pitch = meta.pitch_deg if meta is not None and meta.pitch_deg is not None else opts.photo_pitch_deg
         roll = meta.roll_deg if meta is not None and meta.roll_deg is not None else 0.0

@@ -1,0 +1,318 @@
+"""Checking reference headings: a compass is compared with what the images and the GNSS track say.
+
+A phone's compass is often wrong by tens of degrees and, for whole stretches, by 180 deg (a magnetometer not yet
+calibrated, a phone held in landscape the other way round); the graph builder used to take it as it came. The
+evidence it is checked against, per image:
+
+* **images** (preferred): the relative pose of the image with its neighbour along the capture sequence (SIFT,
+  essential matrix) gives the direction of the neighbour *in the camera's own frame*; with the GNSS bearing between
+  the two positions that is the camera's heading, whichever way it faces (forward, sideways, backwards). GNSS
+  metres off moves that bearing by a few degrees at 5-10 m spacing, far inside the 90 deg that flags a heading.
+* **travel** (fallback, where the images give no pose): the direction of travel. Only a forward-facing capture
+  agrees with it, so a disagreement there is reported as weaker evidence (``"against": "travel"``).
+
+A heading that disagrees with its evidence by more than :data:`DISAGREE_DEG` is flagged; consecutive flagged images
+of a sequence make one stretch, reported with its images named. ``heading_source`` then chooses each image's yaw:
+
+* ``"compass"``: the compass where given (flags are reported but not acted on), else the direction of travel;
+* ``"travel"``: the direction of travel everywhere it is known (the camera is taken to face forward);
+* ``"auto"``: the compass where given, unless the images contradict it; else the image evidence; else the direction
+  of travel. A heading flagged only against the direction of travel is kept (and reported): a camera facing
+  sideways or backwards disagrees with the direction of travel too.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+import matchers
+from peng_geo.errors import UsageError
+from peng_geo.geo import angle_diff_deg, wrap_deg
+from peng_geo.graph.camera import NodeCamera, photo_camera
+from solvers import estimate_relative_pose
+
+HEADING_SOURCES = ("auto", "compass", "travel")
+#: A heading further than this from its evidence is flagged (the issue's threshold: a flip, not compass noise).
+DISAGREE_DEG = 90.0
+#: Fewer essential-matrix inliers than this and a pair gives no evidence (its translation direction is not reliable).
+MIN_INLIERS = 40
+#: Neighbours closer than this give no direction (a stationary burst: the translation is noise).
+MIN_BASELINE_M = 1.0
+#: Two votes for one image further apart than this: the one with more inliers wins (one of the pairs is bad).
+VOTE_AGREEMENT_DEG = 30.0
+#: How many following images of a sequence are tried as an image's partner before it is left without evidence.
+MAX_PARTNERS = 3
+#: Evidence images are matched at this size (longest side): headings need degrees, not pixels.
+EVIDENCE_RESIZE_PX = 800
+#: Horizontal FOV assumed for evidence images without intrinsics: the direction of motion it gives moves by a few
+#: degrees with a wrong FOV, far inside DISAGREE_DEG.
+EVIDENCE_FOV_DEG = 70.0
+
+
+@dataclass(frozen=True)
+class PairMotion:
+    """What one image pair says about its cameras' headings (degrees clockwise from north)."""
+
+    i: int
+    j: int
+    heading_i_deg: float
+    heading_j_deg: float
+    inliers: int
+
+
+@dataclass(frozen=True)
+class FlaggedStretch:
+    """Consecutive images of one sequence whose heading disagrees with its evidence by more than DISAGREE_DEG."""
+
+    sequence: int
+    images: list[str]
+    median_disagreement_deg: float
+    against: str   # "images" or "travel": what the headings were compared with
+
+
+@dataclass
+class HeadingCheck:
+    """The outcome of :func:`check_headings` for N images.
+
+    Attributes:
+        source: the ``heading_source`` applied.
+        yaw_deg: (N,) the chosen yaw per image, NaN where nothing gives one.
+        origin: (N,) where each chosen yaw came from: "compass", "images", "travel" or "" (none).
+        evidence_deg: (N,) the image-based heading, NaN where the images give none.
+        disagreement_deg: (N,) |compass - evidence| where both exist, else NaN.
+        stretches: the flagged stretches.
+    """
+
+    source: str
+    yaw_deg: np.ndarray
+    origin: np.ndarray
+    evidence_deg: np.ndarray
+    disagreement_deg: np.ndarray
+    stretches: list[FlaggedStretch] = field(default_factory=list)
+
+    @property
+    def flagged(self) -> np.ndarray:
+        """(N,) bool: the compass heading disagrees with its evidence by more than DISAGREE_DEG."""
+        return np.nan_to_num(self.disagreement_deg, nan=0.0) > DISAGREE_DEG
+
+    @property
+    def overridden(self) -> np.ndarray:
+        """(N,) bool: flagged by the images themselves, the compass heading not used under ``auto``."""
+        return self.flagged & np.isfinite(self.evidence_deg)
+
+    def decision(self) -> str:
+        """One sentence: what was flagged and what the chosen source did with it."""
+        n, by_images = int(self.flagged.sum()), int(self.overridden.sum())
+        if not n:
+            return f"heading source {self.source}: no compass heading disagrees with its evidence by > {DISAGREE_DEG:g} deg"
+        head = (f"heading source {self.source}: {n} compass headings in {len(self.stretches)} stretch(es) disagree by "
+                f"> {DISAGREE_DEG:g} deg ({by_images} with the images, {n - by_images} with the direction of travel "
+                "only)")
+        if self.source == "compass":
+            return head + "; kept as given (--heading-source auto would replace those the images contradict)"
+        if self.source == "travel":
+            return head + "; not used (every yaw is the direction of travel)"
+        kept = (f"; the {n - by_images} contradicted only by the direction of travel are kept (a camera facing "
+                "sideways or backwards also disagrees with it)" if n - by_images else "")
+        return head + f"; the {by_images} the images contradict are not used: their yaw comes from the images" + kept
+
+    def report(self) -> dict:
+        """The JSON-able summary that goes into a build or refine report."""
+        counts = {o: int((self.origin == o).sum()) for o in ("compass", "images", "travel")}
+        return {"heading_source": self.source, "compared": int(np.isfinite(self.disagreement_deg).sum()),
+                "with_image_evidence": int(np.isfinite(self.evidence_deg).sum()),
+                "flagged": int(self.flagged.sum()), "yaw_from": counts, "decision": self.decision(),
+                "flagged_stretches": [asdict(s) for s in self.stretches]}
+
+
+def check_source(heading_source: str) -> str:
+    if heading_source not in HEADING_SOURCES:
+        raise UsageError(f"{{name}} must be one of {list(HEADING_SOURCES)}, got {heading_source!r}",
+                         argument="heading_source", flag="--heading-source")
+    return heading_source
+
+
+def bearing_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Bearing (degrees clockwise from north) from local point a to b, (2,) east/north metres each."""
+    d = np.asarray(b, float) - np.asarray(a, float)
+    return float(np.degrees(np.arctan2(d[0], d[1])) % 360.0)
+
+
+def motion_headings(R: np.ndarray, t: np.ndarray, bearing_ij_deg: float) -> tuple[float, float]:
+    """The headings of cameras i and j implied by their relative pose and the bearing from i to j.
+
+    Args:
+        R, t: camera j from camera i, ``x_j = R @ x_i + t`` (3, 3), (3,) (any scale of t).
+        bearing_ij_deg: the GNSS bearing from camera i's position to camera j's.
+
+    Camera j's centre in camera i's frame is ``-R^T t``; its horizontal angle right of the optical axis,
+    ``atan2(x, z)``, is where camera i sees j, so camera i faces ``bearing_ij - angle``. Likewise camera i's centre
+    in camera j's frame is ``t``, seen from j at ``bearing_ij + 180``.
+    """
+    c_j = -R.T @ t
+    angle_i = np.degrees(np.arctan2(c_j[0], c_j[2]))
+    angle_j = np.degrees(np.arctan2(t[0], t[2]))
+    return (float((bearing_ij_deg - angle_i) % 360.0), float((bearing_ij_deg + 180.0 - angle_j) % 360.0))
+
+
+def partners(sequences: Iterable[list[int]], xy: np.ndarray, backwards: bool = False,
+             max_tries: int = MAX_PARTNERS) -> list[tuple[int, list[int]]]:
+    """Each image with the next (``backwards``: the previous) ``max_tries`` images of its sequence at least
+    MIN_BASELINE_M away: the partners tried in turn until one gives a pose (the next photo may face elsewhere,
+    e.g. across the street)."""
+    out = []
+    for seq in sequences:
+        seq = list(seq)[::-1] if backwards else list(seq)
+        for k, i in enumerate(seq):
+            near = [j for j in seq[k + 1:] if np.linalg.norm(xy[j] - xy[i]) >= MIN_BASELINE_M][:max_tries]
+            if near:
+                out.append((i, near))
+    return out
+
+
+def pair_motion(i: int, j: int, features: Callable[[int], "matchers.Features | None"],
+                cameras: list[NodeCamera | None], xy: np.ndarray,
+                matcher: matchers.FeatureMatcher) -> PairMotion | None:
+    """The headings the pair of images i, j implies (None: too few inliers, or an image that cannot be read).
+    ``features(k)``: image k's features, None when it cannot be read."""
+    f_i, f_j = features(i), features(j)
+    if f_i is None or f_j is None:
+        return None
+    m = matcher.match_features(f_i, f_j)
+    if len(m.keypoints0) < MIN_INLIERS:
+        return None
+    cam_i = photo_camera(cameras[i], f_i.image_size, EVIDENCE_FOV_DEG)
+    cam_j = photo_camera(cameras[j], f_j.image_size, EVIDENCE_FOV_DEG)
+    rel = estimate_relative_pose(m.keypoints0, m.keypoints1, cam_i, cam_j, method="opencv-magsac", max_error_px=1.5,
+                                 seed=0)
+    if not rel.success or int(rel.inliers.sum()) < MIN_INLIERS:
+        return None
+    h_i, h_j = motion_headings(rel.pose.R, rel.pose.t, bearing_deg(xy[i], xy[j]))
+    return PairMotion(i, j, h_i, h_j, int(rel.inliers.sum()))
+
+
+def image_evidence(paths: list[Path], sequences: list[list[int]], xy: np.ndarray,
+                   cameras: list[NodeCamera | None], progress: Callable | None = None) -> np.ndarray:
+    """Each image's heading from the images (N,), NaN where no pair gives one.
+
+    Args:
+        paths: (N,) image files; xy: (N, 2) their positions (local metres, east/north); cameras: (N,) their
+            metadata (intrinsics where known, else EVIDENCE_FOV_DEG is assumed); sequences: capture order.
+        progress: wraps the list of images to pair (a progress bar), or None.
+
+    Each image is paired with the first of its MAX_PARTNERS successors that gives a pose; an image in two pairs
+    (as the first and as a partner) gets two votes: their circular mean when they agree within VOTE_AGREEMENT_DEG, else the
+    vote with more inliers (one pair looked at something that moved, or at a repeated facade). More votes: the two
+    with most inliers.
+    """
+    matcher = matchers.get_matcher("sift", resize_max=EVIDENCE_RESIZE_PX, max_keypoints=2000)
+    votes: dict[int, list[tuple[float, int]]] = {}
+    tried: set[tuple[int, int]] = set()
+    forward = partners(sequences, xy)
+    _vote(forward, paths, cameras, xy, matcher, votes, tried, progress)
+    # An image none of whose successors gave a pose (the last photos of a run facing one way) tries its
+    # predecessors: few images, so no progress bar.
+    alone = [(i, near) for i, near in partners(sequences, xy, backwards=True) if i not in votes]
+    _vote(alone, paths, cameras, xy, matcher, votes, tried, None)
+    out = np.full(len(paths), np.nan)
+    for k, v in votes.items():
+        out[k] = _combine(v)
+    return out
+
+
+def _vote(plan: list[tuple[int, list[int]]], paths: list[Path], cameras: list[NodeCamera | None], xy: np.ndarray,
+          matcher: matchers.FeatureMatcher, votes: dict[int, list[tuple[float, int]]], tried: set[tuple[int, int]],
+          progress: Callable | None) -> None:
+    """Pair each image of ``plan`` with the first of its partners that gives a pose; add both images' votes."""
+    last_use = {k: n for n, (i, near) in enumerate(plan) for k in (i, *near)}
+    cache: dict[int, matchers.Features | None] = {}
+
+    def features(k: int) -> matchers.Features | None:
+        if k not in cache:
+            try:
+                cache[k] = matcher.extract(str(paths[k]))
+            except Exception:   # an unreadable image is no evidence; the builder has already reported it
+                cache[k] = None
+        return cache[k]
+
+    for n, (i, near) in enumerate(progress(plan) if progress else plan):
+        for j in near:
+            if (min(i, j), max(i, j)) in tried:
+                continue
+            tried.add((min(i, j), max(i, j)))
+            motion = pair_motion(i, j, features, cameras, xy, matcher)
+            if motion is not None:
+                votes.setdefault(i, []).append((motion.heading_i_deg, motion.inliers))
+                votes.setdefault(j, []).append((motion.heading_j_deg, motion.inliers))
+                break
+        for k in [k for k in cache if last_use.get(k, -1) <= n]:   # each image extracted once, dropped when done
+            cache.pop(k)
+
+
+def _combine(votes: list[tuple[float, int]]) -> float:
+    votes = sorted(votes, key=lambda v: -v[1])[:2]
+    if len(votes) == 1 or angle_diff_deg(votes[0][0], votes[1][0]) > VOTE_AGREEMENT_DEG:
+        return max(votes, key=lambda v: v[1])[0]
+    a = np.radians([v[0] for v in votes])
+    w = np.array([v[1] for v in votes], float)
+    return float(np.degrees(np.arctan2((w * np.sin(a)).sum(), (w * np.cos(a)).sum())) % 360.0)
+
+
+def check_headings(compass_deg: np.ndarray, travel_deg: np.ndarray, evidence_deg: np.ndarray,
+                   sequences: list[list[int]], names: list[str], heading_source: str = "auto") -> HeadingCheck:
+    """Compare compass headings with their evidence, flag the stretches that disagree, and choose each yaw.
+
+    Args:
+        compass_deg: (N,) compass headings, NaN where an image has none.
+        travel_deg: (N,) directions of travel, NaN where unknown (a lone image).
+        evidence_deg: (N,) image-based headings (:func:`image_evidence`), NaN where the images give none.
+        sequences: the capture sequences (lists of image indices in capture order): stretches do not cross them.
+        names: (N,) image names for the report.
+        heading_source: one of HEADING_SOURCES.
+    """
+    check_source(heading_source)
+    compass, travel, evidence = (np.asarray(a, float) for a in (compass_deg, travel_deg, evidence_deg))
+    against = np.where(np.isfinite(evidence), evidence, travel)
+    disagreement = np.where(np.isfinite(compass) & np.isfinite(against), angle_diff_deg(compass, against), np.nan)
+    flagged = np.nan_to_num(disagreement, nan=0.0) > DISAGREE_DEG
+    yaw, origin = _choose(compass, travel, evidence, flagged, heading_source)
+    stretches = _stretches(flagged, disagreement, np.isfinite(evidence), sequences, names)
+    return HeadingCheck(heading_source, yaw, origin, evidence, disagreement, stretches)
+
+
+def _choose(compass: np.ndarray, travel: np.ndarray, evidence: np.ndarray, flagged: np.ndarray,
+            source: str) -> tuple[np.ndarray, np.ndarray]:
+    """Each image's yaw and its origin, by the order of preference of ``source``."""
+    # auto drops a compass heading only where the images contradict it: the direction of travel alone also
+    # disagrees with a camera that faces sideways or backwards, which photos of a street often do.
+    contradicted = flagged & np.isfinite(evidence)
+    use_compass = np.isfinite(compass) & ((source == "compass") | ((source == "auto") & ~contradicted))
+    if source == "travel":
+        use_compass = np.isfinite(compass) & ~np.isfinite(travel)   # a lone image keeps its compass
+    use_images = ~use_compass & np.isfinite(evidence) & (source == "auto")
+    use_travel = ~use_compass & ~use_images & np.isfinite(travel)
+    yaw = np.full(len(compass), np.nan)
+    origin = np.full(len(compass), "", dtype=object)
+    for mask, values, name in ((use_compass, compass, "compass"), (use_images, evidence, "images"),
+                               (use_travel, travel, "travel")):
+        yaw[mask], origin[mask] = wrap_deg(values[mask]) % 360.0, name
+    return yaw, origin.astype(str)
+
+
+def _stretches(flagged: np.ndarray, disagreement: np.ndarray, has_images: np.ndarray, sequences: list[list[int]],
+               names: list[str]) -> list[FlaggedStretch]:
+    out = []
+    for s, seq in enumerate(sequences):
+        run: list[int] = []
+        for i in list(seq) + [None]:
+            if i is not None and flagged[i]:
+                run.append(i)
+                continue
+            if run:
+                out.append(FlaggedStretch(s, [names[k] for k in run], float(np.median(disagreement[run])),
+                                          "images" if has_images[run].all() else "travel"))
+                run = []
+    return out
