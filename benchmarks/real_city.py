@@ -149,14 +149,15 @@ def peng_geo_cli(args: list[str], timeout_s: float) -> tuple[bool, str, float]:
 
 
 def run_pipeline(files: CityFiles, variant: str, out: Path, backends: tuple[str, ...], limit: int | None,
-                 timeout_s: float, log=lambda s: None) -> tuple[list[dict], dict]:
-    """graph build, precompute and evaluate through the CLI; (summary rows of evaluate's metrics.json, or one failed
-    row per back end naming the failing step; {step: seconds or error})."""
+                 timeout_s: float, log=lambda s: None, precompute_args: tuple[str, ...] = ()) -> tuple[list[dict], dict]:
+    """graph build, precompute (with ``precompute_args`` too) and evaluate through the CLI; (summary rows of
+    evaluate's metrics.json, or one failed row per back end naming the failing step; {step: seconds or error})."""
     city = files.city
     gnss_sigma, yaw_sigma = PRECOMPUTE_SIGMAS[variant]
     steps = [("graph build", ["graph", "build", "--from", "images", files.references, "--positions", files.positions,
                               "--order", "name", "--out", city / "graph.json"]),
-             ("precompute", ["precompute", city, "--gnss-sigma", gnss_sigma, "--yaw-sigma", yaw_sigma, "--quiet"]),
+             ("precompute", ["precompute", city, "--gnss-sigma", gnss_sigma, "--yaw-sigma", yaw_sigma, "--quiet",
+                             *precompute_args]),
              ("evaluate", ["evaluate", city, "--queries", files.queries, "--truth", files.truth, "--out", out,
                            "--backends", *backends, "--quiet", *(["--limit", str(limit)] if limit else [])])]
     info: dict = {"commands": []}
@@ -174,6 +175,72 @@ def run_pipeline(files: CityFiles, variant: str, out: Path, backends: tuple[str,
     except (OSError, ValueError, KeyError) as exc:
         info["failed_step"], info["error"] = "evaluate", f"cannot read {out / 'metrics.json'}: {exc}"
         return [{"backend": b, "error": info["error"]} for b in backends], info
+
+
+# ---------------------------------------------------------------------------------------------------- consistency
+def spread_after_fit_m(estimate: np.ndarray, truth: np.ndarray) -> dict[str, float | None]:
+    """How consistent (N, 2) estimated positions are with their (N, 2) truths, beyond a shared error: the RMS of
+    (estimate - truth) after removing its mean (``offset``), the best rigid motion (``rigid``: offset and a turn)
+    and the best similarity (``similarity``: also a scale). Metres; None with fewer than 3 points.
+
+    GNSS noise correlated along a drive leaves each of these in the references: a shared offset, a turn and a
+    scale, which relative geometry cannot see. What images buy is the last number: the cameras' placement relative
+    to each other."""
+    e, t = np.asarray(estimate, float).reshape(-1, 2), np.asarray(truth, float).reshape(-1, 2)
+    if len(e) < 3:
+        return {"offset": None, "rigid": None, "similarity": None}
+    a, b = t - t.mean(0), e - e.mean(0)
+    dot, cross = float(np.sum(a * b)), float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
+    angle = math.atan2(cross, dot)
+    R = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    scale = math.hypot(cross, dot) / float(np.sum(a * a))
+
+    def rms(residual: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1))))
+    return {"offset": rms(b - a), "rigid": rms(b - a @ R.T), "similarity": rms(b - scale * a @ R.T)}
+
+
+def fix_spread(records: Path, truth_csv: Path) -> dict[str, float | None]:
+    """:func:`spread_after_fit_m` of the successful fixes of one evaluation's records (a .jsonl) against the truth."""
+    import csv
+
+    with open(truth_csv, newline="", encoding="utf-8") as f:
+        truth = {r["image"]: (float(r["lat"]), float(r["lon"])) for r in csv.DictReader(f)}
+    rows = [json.loads(line) for line in records.read_text(encoding="utf-8").splitlines() if line.strip()]
+    ok = [r for r in rows if r.get("success") and r["query_id"] in truth]
+    frame = None
+    if ok:
+        from peng_geo.geo import LocalFrame
+        frame = LocalFrame(*truth[ok[0]["query_id"]])
+    to_xy = (lambda lat, lon: np.ravel(frame.to_xy(lat, lon))) if frame else None
+    est = np.array([to_xy(r["lat"], r["lon"]) for r in ok]).reshape(-1, 2)
+    tru = np.array([to_xy(*truth[r["query_id"]]) for r in ok]).reshape(-1, 2)
+    return spread_after_fit_m(est, tru)
+
+
+def store_reference_error(city: Path, ds: PhotoSet) -> dict[str, float | None]:
+    """The references as the store placed them (each edge's adjusted poses) against the truth: the median
+    horizontal error (m) and :func:`spread_after_fit_m`. A reference in several edges counts once per edge."""
+    from peng_geo.references.store import ReferenceStore
+
+    try:
+        store = ReferenceStore.open(city)
+    except Exception as exc:   # a failed precompute is reported by its own row
+        return {"error": f"{type(exc).__name__}: {exc}"}
+    truth = {Path(ds.views[i].image).name: ds.views[i].true_pose.center[:2] for i in ds.refs}
+    est, tru = [], []
+    for e in range(len(store.graph.edges)):
+        prior = store.edge_prior(e)
+        if prior is None:
+            continue
+        for name, pose in prior.poses.items():
+            image = Path(store.graph.street_images[store.view(name).node]).name
+            lat, lon = store.graph.frame.to_latlon(pose.center[:2])
+            est.append(np.ravel(ds.frame.to_xy(lat, lon)))
+            tru.append(truth[image])
+    est, tru = np.array(est).reshape(-1, 2), np.array(tru).reshape(-1, 2)
+    median = float(np.median(np.linalg.norm(est - tru, axis=1))) if len(est) else None
+    return {"median_m": median, **{f"spread_{k}_m": v for k, v in spread_after_fit_m(est, tru).items()}}
 
 
 # ---------------------------------------------------------------------------------------------------- rows
@@ -201,12 +268,15 @@ def table(rows: list[dict]) -> str:
         return lambda r: None if r.get(key) is None else 100.0 * r[key]
     shown = [{**r, "median_cm": cm("median_m")(r), "p90_cm": cm("p90_m")(r), "max_cm": cm("max_m")(r),
               "fixes": None if r.get("n") is None else f"{r['success']}/{r['n']}",
+              "spread_cm": cm("fix_spread_offset_m")(r), "sim_spread_cm": cm("fix_spread_similarity_m")(r),
               "note": (r.get("error") or "")[:90]} for r in rows]
     return markdown_table(shown, [("data set", "dataset", ""), ("metadata", "variant", ""), ("method", "method", ""),
                                   ("back end", "backend", ""), ("fixes", "fixes", ""),
                                   ("median cm", "median_cm", "{:.2f}"), ("p90 cm", "p90_cm", "{:.2f}"),
                                   ("max cm", "max_cm", "{:.2f}"), ("rot deg", "median_rot_deg", "{:.2f}"),
                                   ("s/query", "median_query_s", "{:.3f}"), ("x baseline", "median_ratio", "{:.2f}"),
+                                  ("spread cm", "spread_cm", "{:.1f}"), ("sim. spread cm", "sim_spread_cm", "{:.1f}"),
+                                  ("refs m", "refs_median_m", "{:.2f}"),
                                   ("note", "note", "")])
 
 
@@ -275,13 +345,7 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(summary_row(name, variant, "baseline", None, summarise(recs)))
                 _write_records(out / "baseline" / f"{tag}.jsonl", recs)
             if not args.no_pipeline:
-                runs, info = run_pipeline(files, variant, _fresh(out / "eval" / tag, out), tuple(args.backends),
-                                          args.limit, args.timeout, log)
-                meta["pipeline"][tag] = info
-                for r in runs:
-                    method = "peng-hloc" if r.get("backend") == "hloc" else "peng-graph"
-                    s = {"error": r["error"], "n": n} if "error" in r else r
-                    rows.append(summary_row(name, variant, method, r.get("backend"), s))
+                rows += _pipeline_rows(name, ds, variant, files, out, n, args, meta, log)
     add_ratios(rows)
     meta["runtime_s"] = time.perf_counter() - start
     from peng_geo.fileio import atomic_write_json
@@ -291,6 +355,37 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n{name}: unavailable: {why}")
     print(f"\nRun time: {meta['runtime_s']:.0f} s; wrote {out / 'results.json'}")
     return 0
+
+
+#: Noisy metadata runs twice: references consistent from their images (the default) and, for contrast, the bundle
+#: adjustment started from the metadata poses (``--no-image-chain``, the behaviour before).
+CONSISTENCY = {"exact": (("", ()),), "noisy": (("", ()), ("-no-image-chain", ("--no-image-chain",)))}
+
+
+def _pipeline_rows(name: str, ds: PhotoSet, variant: str, files: CityFiles, out: Path, n: int,
+                   args: argparse.Namespace, meta: dict, log) -> list[dict]:
+    """The pipeline's rows of one data set and variant, each with the fixes' spread and the store's reference
+    error (``refs_*``)."""
+    rows, tag = [], f"{name}-{variant}"
+    for suffix, extra in CONSISTENCY[variant]:
+        city = files
+        if suffix:   # a second city folder, so the first run's store is kept for inspection
+            city = write_city(ds, variant, _fresh(out / "cities" / (tag + suffix), out),
+                              _fresh(out / "queries" / (tag + suffix), out), args.seed)
+        eval_dir = _fresh(out / "eval" / (tag + suffix), out)
+        runs, info = run_pipeline(city, variant, eval_dir, tuple(args.backends), args.limit, args.timeout, log, extra)
+        meta["pipeline"][tag + suffix] = info
+        refs = store_reference_error(city.city, ds)
+        for r in runs:
+            method = ("peng-hloc" if r.get("backend") == "hloc" else "peng-graph") + suffix
+            s = {"error": r["error"], "n": n} if "error" in r else r
+            row = summary_row(name, variant, method, r.get("backend"), s)
+            records = next(eval_dir.glob(f"*/{r.get('backend')}.jsonl"), None)
+            if records is not None:
+                row.update({f"fix_spread_{k}_m": v for k, v in fix_spread(records, city.truth).items()})
+            row.update({f"refs_{k}": v for k, v in refs.items()})
+            rows.append(row)
+    return rows
 
 
 def _write_records(path: Path, recs: list[dict]) -> None:

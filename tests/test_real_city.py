@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from benchmarks.real import datasets as real
-from benchmarks.real_city import add_ratios, plain_script, run_pipeline, summary_row, table
+from benchmarks.real_city import add_ratios, plain_script, run_pipeline, spread_after_fit_m, summary_row, table
 from benchmarks.rpe.datasets import View
 from peng_geo.geo import LocalFrame
 from peng_geo.imagery import camera_rotation, yaw_pitch_roll_deg
@@ -170,3 +170,42 @@ def test_a_failing_cli_step_is_a_failed_row(tmp_path):
     assert info["failed_step"] == "graph build" and "exit 2" in info["error"]
     assert [r["backend"] for r in rows] == ["sameview", "hloc"] and all(r["error"] == info["error"] for r in rows)
     assert not os.path.exists(tmp_path / "eval" / "metrics.json")
+
+
+def test_spread_after_fit_removes_exactly_what_it_names():
+    """Positions off by a shared offset, turn and scale (what correlated GNSS leaves) plus 2 cm of scatter: the
+    offset-only spread keeps the turn and scale, the rigid one the scale, the similarity one only the scatter."""
+    rng = np.random.default_rng(3)
+    truth = np.column_stack([rng.uniform(-3, 3, 30), np.linspace(-30, 30, 30)])
+    scatter = rng.normal(0, 0.02, truth.shape)
+    turn = math.radians(1.0)
+    R = np.array([[math.cos(turn), -math.sin(turn)], [math.sin(turn), math.cos(turn)]])
+    est = 1.03 * truth @ R.T + np.array([1.5, -0.7]) + scatter
+    s = spread_after_fit_m(est, truth)
+    assert s["similarity"] == pytest.approx(np.sqrt(np.mean(np.sum((scatter - scatter.mean(0)) ** 2, 1))), rel=0.1)
+    assert s["similarity"] < 0.03 < 0.3 < s["rigid"] < s["offset"]
+    assert spread_after_fit_m(est[:2], truth[:2]) == {"offset": None, "rigid": None, "similarity": None}
+
+
+@pytest.mark.slow
+def test_kitti_noisy_references_are_consistent_from_their_images(kitti, tmp_path):
+    """KITTI with GNSS 1.5 m off, correlated along the drive: the store chains the references from their images
+    (relative rotations, directions and baseline ratios) and fits them to the GNSS, so beyond a shared offset, turn
+    and scale they sit within centimetres of the truth, where the GNSS positions scatter by decimetres."""
+    from benchmarks.real_city import store_reference_error
+    from peng_geo.graph.images import build_from_images
+    from peng_geo.graph.io import save_graph
+    from peng_geo.references.precompute import precompute
+    from peng_geo.references.store import PriorOptions, StoreConfig
+
+    files = real.write_city(kitti, "noisy", tmp_path / "city", tmp_path / "q", seed=0)
+    save_graph(build_from_images(files.city, positions=files.positions, order="name"), files.city / "graph.json")
+    precompute(files.city, None, StoreConfig(priors=PriorOptions(gnss_sigma_m=1.5, yaw_sigma_deg=2.0)), workers=1,
+               progress=False)
+    store = store_reference_error(files.city, kitti)
+    noisy = kitti.reference_views("noisy", 0).values()
+    gnss = spread_after_fit_m(np.array([v.pose.center[:2] for v in noisy]),
+                              np.array([v.true_pose.center[:2] for v in noisy]))
+    assert store["spread_similarity_m"] < 0.06 and gnss["similarity"] > 0.3, (store, gnss)
+    # Not worse than the GNSS itself.
+    assert store["median_m"] <= real.reference_metadata_error(kitti, "noisy", 0)["position_median_m"] + 0.05

@@ -39,6 +39,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "graph metadata's gnss_sigma_m, else 1.5); 0 means exact: no adjustment")
     p.add_argument("--yaw-sigma", type=float_type(0.0), default=None,
                    help="accuracy (1 sigma, deg) of the graph's yaws (default: metadata yaw_sigma_deg, else 2)")
+    p.add_argument("--no-image-chain", action="store_true",
+                   help="photo references with metres-off GNSS: start their bundle adjustment from the metadata "
+                        "poses instead of poses chained from the images' relative poses (the behaviour before; for "
+                        "comparison)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
@@ -52,6 +56,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.store is not None:
         output_folder(args.store, "--store")
     priors = {k: v for k, v in (("gnss_sigma_m", args.gnss_sigma), ("yaw_sigma_deg", args.yaw_sigma)) if v is not None}
+    if args.no_image_chain:
+        priors["image_chain"] = False
     view_opts = {k: v for k, v in (("photo_fov_deg", args.photo_fov), ("camera_height_m", args.camera_height))
                  if v is not None}
     config = StoreConfig(views=ViewOptions(fov_deg=args.fov, size=tuple(args.size), **view_opts), matcher=args.matcher,

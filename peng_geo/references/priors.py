@@ -259,6 +259,14 @@ def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePr
     else:   # tilted photos: the level-camera model does not apply; bundle adjustment with priors below
         corrections, info = {}, {"nodes": len({v.node for v in all_views.values()}), "adjusted": False}
         poses = {name: v.pose for name, v in all_views.items()}
+    if not level and opts.bundle_adjust and opts.image_chain and \
+            _metadata_sigmas(store)[0] >= opts.image_chain_min_sigma_m:
+        # Metres-off GNSS: a cloud triangulated from it keeps only the matches its errors happen to explain, and the
+        # adjustment then stays near it (forward motion trades a camera's error along the road for its points'
+        # depths). Poses chained from the images' own relative poses start it where the images agree.
+        chained, chain_info = chain_from_images(list(all_views.values()), measured, poses, opts.adjust_min_inliers)
+        poses = {**poses, **chained}
+        info["image_chain"] = chain_info
     clouds = _clouds(views_by_dir, poses, matches, opts)
     if not level and opts.bundle_adjust:
         # Metres-off metadata keeps only the matches its poses happen to explain; each pass adjusts poses and cloud
@@ -295,6 +303,126 @@ def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePr
                      clouds)
 
 
+def _metadata_sigmas(store: ReferenceStore) -> tuple[float, float]:
+    """(position sigma m, rotation sigma deg) of the references' metadata: the store's options, else the graph's."""
+    opts, meta = store.config.priors, store.graph.metadata
+    sigma_xy = float(opts.gnss_sigma_m if opts.gnss_sigma_m is not None else meta.get("gnss_sigma_m", 1.5))
+    sigma_rot = float(opts.yaw_sigma_deg if opts.yaw_sigma_deg is not None else meta.get("yaw_sigma_deg", 2.0))
+    return sigma_xy, sigma_rot
+
+
+def chain_from_images(views: list[View], measured: list[_Measured], poses: dict[str, Pose],
+                      min_inliers: int) -> tuple[dict[str, Pose], dict[str, Any]]:
+    """Poses of the views chained along their measured relative poses, placed on the metadata by a similarity fit.
+
+    From the first view of the largest connected set, each measured pair (a, b) places b: ``R_b = R_ab R_a`` and
+    ``C_b = C_a + s R_a^T d`` with d the images' direction to b (unit, a's frame). The baseline s comes from the
+    images too: the points the shared view sees in both of its pairs give the ratio of the two baselines
+    (:func:`_baseline_ratio`: their depths in units of each baseline), so the chain's shape is the images' alone;
+    where no ratio is measured (too few shared points) the metadata's distance is used. The chain is then scaled,
+    turned about the vertical and shifted to fit the metadata positions (least squares): the GNSS decides where
+    the chain lies and how long it is, the images how its cameras sit relative to each other. Views outside the set
+    keep their metadata pose. Returns ({view: pose}, a summary).
+    """
+    links = list({(m.view_a.name, m.view_b.name): m for m in measured
+                  if m.relative is not None and m.inliers >= min_inliers}.values())
+    best: tuple[dict[str, Pose], int] = ({}, 0)
+    for start in views:   # the view that begins the largest chain
+        trial = _chain(start.name, links, poses)
+        if len(trial[0]) > len(best[0]):
+            best = trial
+    placed, from_images = best
+    if len(placed) < 3:
+        return {}, {"used": False, "reason": f"only {len(placed)} views linked by relative poses (3 needed)"}
+    names = list(placed)
+    chain_c = np.stack([placed[n].center for n in names])
+    meta_c = np.stack([poses[n].center for n in names])
+    scale, Rz, shift = _fit_about_vertical(chain_c, meta_c)
+    out = {n: Pose.from_center(placed[n].R @ Rz.T, scale * (Rz @ placed[n].center) + shift) for n in names}
+    residual = np.linalg.norm(np.stack([out[n].center for n in names]) - meta_c, axis=1)
+    return out, {"used": True, "views": len(names), "links": len(links), "baselines_from_images": from_images,
+                 "scale": float(scale), "fit_rms_m": float(np.sqrt(np.mean(residual ** 2))),
+                 "fit_max_m": float(residual.max())}
+
+
+def _chain(start: str, links: list[_Measured], poses: dict[str, Pose]) -> tuple[dict[str, Pose], int]:
+    """Place every view reachable from ``start`` through ``links`` (``start`` at its metadata pose); returns the
+    poses and how many baselines came from the images' ratios."""
+    placed = {start: poses[start]}
+    arrived: dict[str, tuple[_Measured, float]] = {}   # view -> (the link that placed it, that link's baseline)
+    depths: dict[int, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
+    from_images, grew = 0, True
+    while grew:
+        grew = False
+        for m in links:
+            a, b = m.view_a.name, m.view_b.name
+            if (a in placed) == (b in placed):
+                continue
+            known, new = (a, b) if a in placed else (b, a)
+            baseline = float(np.linalg.norm(poses[b].center - poses[a].center))
+            if known in arrived:
+                prev, prev_base = arrived[known]
+                ratio = _baseline_ratio(prev, m, known, depths)
+                if ratio is not None:
+                    baseline, from_images = prev_base * ratio, from_images + 1
+            R_ab, t_ab = m.relative.R, m.relative.t          # x_b = R_ab x_a + t_ab, |t_ab| = 1
+            if known == a:
+                pa = placed[a]
+                placed[b] = Pose.from_center(R_ab @ pa.R, pa.center + baseline * (pa.R.T @ (-R_ab.T @ t_ab)))
+            else:
+                pb = placed[b]
+                placed[a] = Pose.from_center(R_ab.T @ pb.R, pb.center + baseline * (pb.R.T @ t_ab))
+            arrived[new] = (m, baseline)
+            grew = True
+    return placed, from_images
+
+
+#: A baseline ratio needs at least this many points seen by the shared view in both pairs.
+MIN_RATIO_POINTS = 20
+
+
+def _baseline_ratio(first: _Measured, second: _Measured, shared: str,
+                    cache: dict[int, dict[str, tuple[np.ndarray, np.ndarray]]]) -> float | None:
+    """|baseline of second| / |baseline of first|, two links that share view ``shared``: a point the shared view
+    sees in both has depth d1 in units of the first baseline and d2 in units of the second, so the ratio is d1/d2
+    (median over the shared points). None with fewer than MIN_RATIO_POINTS."""
+    k1, d1 = _unit_depths(first, shared, cache)
+    k2, d2 = _unit_depths(second, shared, cache)
+    _, i1, i2 = np.intersect1d(k1, k2, return_indices=True)
+    if len(i1) < MIN_RATIO_POINTS:
+        return None
+    return float(np.exp(np.median(np.log(d1[i1] / d2[i2]))))
+
+
+def _unit_depths(m: _Measured, view: str, cache: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(keypoint indices in ``view``, depths in ``view``'s frame in units of the pair's baseline) of the pair's
+    matches triangulated with its relative pose (camera a at the origin, |t| = 1); unique keypoints only."""
+    per_link = cache.setdefault(id(m), {})
+    if view not in per_link:
+        rel = m.relative
+        X, ok = triangulate(m.kpts_a, m.kpts_b, m.view_a.camera, Pose(np.eye(3), np.zeros(3)), m.view_b.camera,
+                            rel, max_reprojection_error_px=2.0, min_triangulation_angle_deg=0.5, min_depth=0.01)
+        side = 0 if view == m.view_a.name else 1
+        depth = X[:, 2] if side == 0 else (X @ rel.R.T + rel.t)[:, 2]
+        keys, d = m.index[ok, side], depth[ok]
+        _, first = np.unique(keys, return_index=True)
+        per_link[view] = (keys[first], d[first])
+    return per_link[view]
+
+
+def _fit_about_vertical(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """The scale, rotation about z (3, 3) and shift (3,) minimising |scale Rz src + shift - dst|^2 over (N, 3)
+    points (the horizontal similarity of Umeyama's method; the heights follow the same scale)."""
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src[:, :2] - ms[:2], dst[:, :2] - md[:2]
+    cross, dot = float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b))
+    angle = math.atan2(cross, dot)
+    scale = math.hypot(cross, dot) / max(float(np.sum(a * a)), 1e-12)
+    c, s = math.cos(angle), math.sin(angle)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return scale, Rz, md - scale * (Rz @ ms)
+
+
 def _cloud_size(clouds: dict[str, EdgeCloud | None]) -> int:
     return max((len(c.points3D) for c in clouds.values() if c is not None), default=0)
 
@@ -323,9 +451,7 @@ def adjust_photos(store: ReferenceStore, views_by_dir: dict[str, list[View]], po
     from solvers.bundle import project_observations
 
     opts = store.config.priors
-    meta = store.graph.metadata
-    sigma_xy = float(opts.gnss_sigma_m if opts.gnss_sigma_m is not None else meta.get("gnss_sigma_m", 1.5))
-    sigma_rot = float(opts.yaw_sigma_deg if opts.yaw_sigma_deg is not None else meta.get("yaw_sigma_deg", 2.0))
+    sigma_xy, sigma_rot = _metadata_sigmas(store)
     sigma_xy, sigma_rot = max(sigma_xy, opts.ba_min_center_sigma_m), max(sigma_rot, opts.ba_min_rotation_sigma_deg)
     cloud = max((c for c in clouds.values() if c is not None), key=lambda c: len(c.points3D), default=None)
     if cloud is None or len(cloud.keypoints) < 2:

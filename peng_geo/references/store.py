@@ -70,6 +70,9 @@ class PriorOptions:
     ba_passes: int = 4               # to this many passes (each rebuilds the cloud; stops when it grows < 10 %)
     ba_min_center_sigma_m: float = 0.002   # photo edges' bundle adjustment: floors of the metadata's sigmas (no
     ba_min_rotation_sigma_deg: float = 0.1  # metadata is exact; see priors.adjust_photos)
+    image_chain: bool = True                # photo edges whose GNSS sigma is at least image_chain_min_sigma_m start
+    image_chain_min_sigma_m: float = 0.5    # the adjustment from poses chained from the images, not the metadata
+                                            # (priors.chain_from_images)
 
 
 @dataclass(frozen=True)
