@@ -11,6 +11,9 @@ Folder layout::
                             a panorama at the node (``peng_geo.synth.photos``); the panoramas stay as truth-side
                             files unless ``PhotoOptions(keep_panoramas=False)``, graph.json names the photos
     OUT/satellite/<id>.jpg  north-up orthographic tiles, 0.2 m/px, 250 px = 50 m, centred on the *stored* position
+    OUT/orthophoto.tif      the whole city's orthophoto the tiles are cut from (0.2 m/px, north up, RGB, tiled
+                            JPEG-in-GeoTIFF), georeferenced in the city's LocalFrame as a projection
+                            (``peng_geo.refine.orthophoto.frame_crs``: ellipsoidal orthographic on the frame origin)
     OUT/queries/<qid>.jpg   perspective query images
 
 Manifest: for every node its true lat/lon, yaw, camera pose in the local frame (``R``, ``t`` world-to-camera with
@@ -24,8 +27,11 @@ roll)``), ``camera`` (fx, fy, cx, cy, width, height), ``photo`` (the road direct
 whether it faces the side of the road, its FOV), ``pano_yaw_deg`` (the panorama file's centre column), the stored
 pitch/roll beside lat/lon/yaw under ``stored`` and their errors under ``error``.
 
+The manifest's ``orthophoto`` entry records the GeoTIFF's file, size, CRS and transform.
+
 Every file is written atomically (temp file + rename), so a crash never leaves a corrupt image and a rerun skips the
-images that exist. Images are deterministic functions of (config, image id): any worker count gives identical bytes.
+images that exist (and the orthophoto when it opens and its last block decodes). Images are deterministic functions
+of (config, image id): any worker count gives identical bytes.
 """
 from __future__ import annotations
 
@@ -43,6 +49,7 @@ import numpy as np
 
 from peng_geo.errors import SynthError
 from peng_geo.fileio import atomic_write_json
+from peng_geo.geo import LocalFrame
 from peng_geo.graph.camera import NodeCamera
 from peng_geo.graph.io import load_graph, save_graph
 from peng_geo.graph.model import CityGraph
@@ -53,12 +60,13 @@ from peng_geo.synth.noise import metadata_errors
 from peng_geo.synth.photos import PhotoOptions, RefPhoto, plan_reference_photos, render_reference_photo
 from peng_geo.synth.queries import (Difficulty, QueryPlacement, appearance_params, degrade, difficulty,
                                     place_queries, query_vehicles)
-from peng_geo.synth.render import render_panorama, render_perspective, render_satellite
+from peng_geo.synth.render import Ortho, render_panorama, render_perspective, render_satellite
 from solvers import Camera, Pose
 
 FORMAT = "peng-geo-synth/1"
 SAT_SIZE_PX, SAT_M_PER_PX = 250, 0.2
 PANO_JPEG_QUALITY, SAT_JPEG_QUALITY, PHOTO_JPEG_QUALITY = 90, 92, 92
+ORTHOPHOTO_FILE = "orthophoto.tif"
 EXCLUDE_VEHICLES_M = 3.5       # no car may stand where a query camera is
 
 
@@ -325,6 +333,44 @@ def _complete_jpeg(path: Path) -> bool:
         return False
 
 
+def write_orthophoto(path: Path, ortho: Ortho, frame: LocalFrame) -> Path:
+    """The city's whole orthophoto as a GeoTIFF in ``frame``'s projection, pixel for pixel the image the tiles are
+    cut from: its top-left pixel's outer corner at (xmin, ymax) of ``ortho.rect`` and square ``ortho.m_per_px``
+    pixels (what :func:`~peng_geo.synth.render.render_satellite` assumes, so a tile cut from the file is the tile)."""
+    from peng_geo.refine.orthophoto import write_geotiff
+    return write_geotiff(path, ortho.image, frame, (ortho.rect[0], ortho.rect[3]), ortho.m_per_px,
+                         jpeg_quality=SAT_JPEG_QUALITY)
+
+
+def _complete_orthophoto(path: Path) -> bool:
+    """True when ``path`` opens as a 3-band georeferenced GeoTIFF whose last block decodes: the file is written
+    atomically, so only a crash of something else (a copy cut short) fails this, and a truncated TIFF loses its
+    last block first."""
+    if not path.is_file():
+        return False
+    try:
+        import rasterio
+        with rasterio.open(path) as ds:
+            if ds.count != 3 or ds.crs is None:
+                return False
+            windows = [w for _, w in ds.block_windows(1)]
+            ds.read(window=windows[-1])
+        return True
+    except Exception:      # any failure to open or decode: not trusted, rewritten
+        return False
+
+
+def orthophoto_entry(out: Path) -> dict | None:
+    """The manifest's record of ``out``'s orthophoto: file (relative), size, CRS, transform, bounds, compression;
+    None when there is none."""
+    from peng_geo.refine.orthophoto import geotiff_info
+    path = out / ORTHOPHOTO_FILE
+    if not path.is_file():
+        return None
+    return {"file": ORTHOPHOTO_FILE, **geotiff_info(path),
+            "convention": "north up; CRS x east, y north = the manifest frame's LocalFrame metres"}
+
+
 def generate_city(out: str | Path, preset: str = "tiny", seed: int = 0, difficulty_name: str = "realistic",
                   fov_deg: float = 90.0, workers: int = 1, data_root: Path | None = None, progress: bool = True,
                   n_queries: int | None = None, reference_photos: bool | PhotoOptions = False) -> dict:
@@ -341,14 +387,21 @@ def generate_city(out: str | Path, preset: str = "tiny", seed: int = 0, difficul
     plan = make_plan(preset, seed, difficulty_name, fov_deg, data_root, n_queries, reference_photos)
     _claim_folder(out, plan.config)
     pending = [t for t in plan.tasks() if not _complete_jpeg(plan.path(out, *t))]
-    summary = {"out": str(out), "images": len(plan.tasks()), "skipped": len(plan.tasks()) - len(pending)}
+    ortho_path = out / ORTHOPHOTO_FILE
+    ortho_pending = not _complete_orthophoto(ortho_path)
+    summary = {"out": str(out), "images": len(plan.tasks()), "skipped": len(plan.tasks()) - len(pending),
+               "orthophoto": "written" if ortho_pending else "already there"}
     t0 = time.perf_counter()
     seconds: dict[str, list[float]] = {"pano": [], "photo": [], "sat": [], "query": []}
-    if pending:
+    if pending or ortho_pending:
         (out / "manifest.json").unlink(missing_ok=True)
         city = build_city_for(plan)
         summary["build_s"] = time.perf_counter() - t0
         summary["build"] = city.timings
+        if ortho_pending:
+            t = time.perf_counter()
+            write_orthophoto(ortho_path, city.ortho, plan.graph.frame)
+            summary["orthophoto_s"] = time.perf_counter() - t
         _WORKER.update(plan=plan, city=city, out=out)
         try:
             for kind, s in _iterate(pending, workers, progress):
@@ -358,7 +411,7 @@ def generate_city(out: str | Path, preset: str = "tiny", seed: int = 0, difficul
     summary["render_s"] = time.perf_counter() - t0 - summary.get("build_s", 0.0)
     summary["mean_s"] = {k: float(np.mean(v)) for k, v in seconds.items() if v}
     save_graph(plan.stored, out / "graph.json")
-    atomic_write_json(out / "manifest.json", manifest(plan), indent=1)
+    atomic_write_json(out / "manifest.json", manifest(plan, orthophoto_entry(out)), indent=1)
     summary["total_s"] = time.perf_counter() - t0
     return summary
 
@@ -414,8 +467,8 @@ def _photo_node(plan: Plan, i: int) -> dict:
             "satellite_centre_xy": s.xy[i].tolist()}
 
 
-def manifest(plan: Plan) -> dict:
-    """The ground truth of every image (JSON-ready)."""
+def manifest(plan: Plan, orthophoto: dict | None = None) -> dict:
+    """The ground truth of every image (JSON-ready); ``orthophoto`` the GeoTIFF's entry (:func:`orthophoto_entry`)."""
     g, s = plan.graph, plan.stored
     nodes = []
     for i in range(g.num_nodes):
@@ -442,8 +495,9 @@ def manifest(plan: Plan) -> dict:
     if plan.photos is not None:
         panorama["convention"] = "StreetLearn: centre column faces pano_yaw_deg, columns clockwise"
         panorama["files"] = plan.keeps_panoramas
+    extra = {"orthophoto": orthophoto} if orthophoto is not None else {}
     return {**plan.config, "frame": g.frame.to_dict(), "difficulty_spec": plan.spec.to_dict(),
-            "panorama": panorama, "nodes": nodes, "queries": queries}
+            "panorama": panorama, **extra, "nodes": nodes, "queries": queries}
 
 
 # ---------------------------------------------------------------------------------------------------- loading
@@ -510,6 +564,12 @@ class SynthCity:
     graph: CityGraph
     nodes: list[NodeTruth]
     queries: list[QueryTruth]
+
+    @property
+    def orthophoto(self) -> Path | None:
+        """The whole city's orthophoto GeoTIFF (``OUT/orthophoto.tif``), None for a city generated without one."""
+        entry = self.config.get("orthophoto")
+        return self.root / entry["file"] if entry else None
 
     @property
     def reference_photos(self) -> bool:
