@@ -35,6 +35,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--photo-pitch", type=float_type(minimum=-80, maximum=30), default=0.0,
                    help="perspective reference photos without a pitch in graph.json: tilt up, degrees (negative "
                    "looks down; default 0); photos with pitch/roll/height use their own")
+    p.add_argument("--orthophoto", type=Path, default=None, metavar="FILE_OR_DIR",
+                   help="cut every node's satellite tile from this orthophoto instead of graph.json's tiles: a "
+                   "GeoTIFF in any CRS, or a folder of XYZ (Web Mercator) tiles {z}/{x}/{y}.png|jpg; nodes outside "
+                   "its coverage are rejected registrations (tiles cached in OUT/cache/orthophoto-*)")
     p.add_argument("--no-scale", action="store_true",
                    help="leave out the spacing ratios along edges (the metric link along a road)")
     p.add_argument("--no-junctions", action="store_true", help="skip the relative poses across junctions")
@@ -58,15 +62,19 @@ def _run(args: argparse.Namespace) -> int:
                          argument="out_dir")
     if args.store is not None:
         input_folder(args.store, "--store", "store folder")
+    if args.orthophoto is not None and not args.orthophoto.exists():
+        raise UsageError(f"{{name}} {args.orthophoto}: orthophoto not found (give a GeoTIFF file or a folder of XYZ "
+                         "tiles)", flag="--orthophoto", argument="orthophoto")
     opts = RefineOptions(satellite=SatelliteOptions(photo_hfov_deg=args.photo_fov, photo_pitch_deg=args.photo_pitch),
                          adjust=AdjustOptions(gnss_sigma_m=args.gnss_sigma, yaw_sigma_deg=args.yaw_sigma,
                                               use_relative=not args.no_relative, use_scale=not args.no_scale),
                          camera_height_m=args.camera_height, junctions=not args.no_junctions,
                          colmap=not args.no_colmap)
     r = refine_city(city, out, opts, store_dir=args.store, workers=args.workers, scheduler=args.scheduler,
-                    progress=not args.quiet)
-    s = r["satellite"]
-    print(f"wrote {out}: {r['nodes_total']} nodes refined in {r['timings']['total_s']:.1f} s; satellite used "
+                    progress=not args.quiet, orthophoto=args.orthophoto)
+    s, src = r["satellite"], r["satellite_source"]
+    tiles = "graph.json's tiles" if src["kind"] == "tiles" else f"tiles cut from {src['kind']} {src['path']}"
+    print(f"wrote {out}: {r['nodes_total']} nodes refined in {r['timings']['total_s']:.1f} s; {tiles}; satellite used "
           f"{s['used']}, rejected {s['rejected']}, outliers {s['outlier']}, missing {s['missing']}; relative poses "
           f"{r['relative']['edge']} along edges + {r['relative']['junction']} across junctions, "
           f"{r['relative']['scale_ratios']} spacing ratios; shift median "

@@ -3,6 +3,8 @@
 Phases (each task's cache file is its "done" marker, written atomically, so a killed run resumes):
 
 1. per node, :func:`~peng_geo.refine.satellite.register_to_tile` -> ``OUT/cache/satellite-<config>/<node>.json``;
+   its tile is graph.json's, or with ``orthophoto`` one cut from it first (:mod:`peng_geo.refine.orthophoto`,
+   ``OUT/cache/orthophoto-<digest>/<node>.png``; a node outside its coverage is a rejected registration);
 2. per junction, the crossing relative poses (:mod:`peng_geo.refine.relative`) -> ``OUT/cache/junctions-<config>/``;
    the relative poses along edges are read from the precompute store;
 3. the joint adjustment (:mod:`peng_geo.refine.adjust`), then the outputs.
@@ -41,6 +43,8 @@ from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import load_image
 from peng_geo.references.store import safe_name
 from peng_geo.refine.adjust import AdjustOptions, Problem, Solution
+from peng_geo.refine.orthophoto import (OrthophotoSource, OrthophotoTiles, cut_orthophoto_tiles, open_orthophoto,
+                                        rejected_registration)
 from peng_geo.refine.relative import (RelativeObservation, ScaleObservation, edge_observations,
                                       edge_scale_observations, junction_observations)
 from peng_geo.refine.satellite import (PhotoGeometry, RefineError, RegistrationResult, SatelliteOptions,
@@ -164,8 +168,11 @@ def _read_registrations(paths: dict[int, Path]) -> dict[int, RegistrationResult]
 # ---------------------------------------------------------------------------------------------------- the job
 def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | None = None, *,
                 store_dir: str | Path | None = None, workers: int = 1, scheduler: str | None = None,
-                progress: bool = True) -> dict[str, Any]:
+                progress: bool = True, orthophoto: str | Path | None = None) -> dict[str, Any]:
     """Refine ``city``'s reference positions and yaws into the city folder ``out_dir`` (layout: module docstring).
+
+    ``orthophoto``: a GeoTIFF (any CRS) or a folder of XYZ tiles to cut every node's satellite tile from, instead of
+    graph.json's satellite images (:mod:`peng_geo.refine.orthophoto`); the report's ``satellite_source`` says which.
 
     ``store_dir``: the precompute store (default ``city/refstore``); needed for the relative poses and the COLMAP
     export unless ``options.adjust.use_relative`` and ``options.colmap`` are False. ``workers`` local processes or a
@@ -189,22 +196,31 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
     height = float(opts.camera_height_m if opts.camera_height_m is not None
                    else graph.metadata.get("camera_height_m", 2.5))
     sha = hashlib.sha256(graph_path.read_bytes()).hexdigest()
+    ortho_source = open_orthophoto(orthophoto) if orthophoto is not None else None   # bad: fails before OUT exists
     _check_out(city, out, {"format": FORMAT, "version": VERSION, "source": str(city.resolve()),
                            "source_graph_sha256": sha, "options": opts.to_dict()})
     timings: dict[str, float] = {}
 
-    # Phase 1: satellite registration per node.
+    # Phase 1: satellite registration per node (tiles from graph.json, or cut from the orthophoto first).
     t = time.perf_counter()
-    sat_dir = out / "cache" / f"satellite-{_digest([sha, opts.satellite.to_dict(), height, VERSION])}"
+    ortho = _orthophoto_tiles(ortho_source, graph, out, opts, sha, workers, scheduler, progress)
+    source_key = [ortho.digest] if ortho is not None else []      # graph.json's tiles: the key it always had
+    sat_dir = out / "cache" / f"satellite-{_digest([sha, opts.satellite.to_dict(), height, VERSION] + source_key)}"
     sat_dir.mkdir(parents=True, exist_ok=True)
     sat_files, sat_args, missing = {}, [], {}
     for i in range(graph.num_nodes):
-        pano, tile = _resolve(city, graph.street_images[i]), _resolve(city, graph.satellite_images[i])
-        if pano is None or tile is None:
-            missing[i] = "no street image" if pano is None else "no satellite tile"
+        pano = _resolve(city, graph.street_images[i])
+        tile = _resolve(city, graph.satellite_images[i]) if ortho is None else ortho.tiles.get(i)
+        if pano is None or tile is None and (ortho is None or i not in ortho.rejected):
+            missing[i] = "no street image" if pano is None else \
+                ortho.failed.get(i, "no satellite tile") if ortho is not None else "no satellite tile"
             continue
         sat_files[i] = sat_dir / f"{safe_name(graph.node_ids[i])}.json"
-        if not sat_files[i].is_file():
+        if sat_files[i].is_file():
+            continue
+        if tile is None:        # outside the orthophoto: a rejected registration with its reason
+            atomic_write_json(sat_files[i], rejected_registration(ortho.rejected[i]).to_dict())
+        else:
             sat_args.append((str(pano), str(tile), float(graph.yaw_deg[i]), height, opts.satellite.to_dict(),
                              str(sat_files[i]), i, graph.cameras[i]))
     failures = {"satellite": {}, "junctions": {}}
@@ -245,8 +261,20 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
     timings["total_s"] = time.perf_counter() - t0
     report = _report(graph, solution, registrations, missing, problem, observations, failures, colmap, timings,
                      opts, height)
+    report["satellite_source"] = ortho.report() if ortho is not None else {"kind": "tiles",
+                                                                           "from": "graph.json satellite_images"}
     atomic_write_json(out / "refine_report.json", report, indent=1)
     return report
+
+
+def _orthophoto_tiles(source: OrthophotoSource | None, graph: CityGraph, out: Path, opts: RefineOptions, sha: str,
+                      workers: int, scheduler: str | None, progress: bool) -> OrthophotoTiles | None:
+    """With an orthophoto: the tile of every node that has a street image, cut from it (cached); else None."""
+    if source is None:
+        return None
+    nodes = [i for i in range(graph.num_nodes) if graph.street_images[i] is not None]
+    return cut_orthophoto_tiles(source, graph, tile_centres_xy(graph), nodes, out / "cache",
+                                opts.satellite.m_per_px, sha, workers, scheduler, progress)
 
 
 def _open_store(city: Path, store_dir: str | Path | None, opts: RefineOptions):
