@@ -45,9 +45,14 @@ def test_check_headings_flags_stretches_and_each_source_chooses_as_documented():
     assert [s.images for s in check.stretches] == [["img1.jpg", "img2.jpg"], ["img6.jpg"]]
     assert [s.against for s in check.stretches] == ["images", "travel"]
     np.testing.assert_array_equal(check.flagged, [0, 1, 1, 0, 0, 0, 1, 0])
-    np.testing.assert_allclose(check.yaw_deg[[1, 2]], evidence[[1, 2]])          # replaced by the images
+    np.testing.assert_allclose(check.yaw_deg[[1, 2]], truth[[1, 2]])   # flips the images see: turned back
     assert check.yaw_deg[6] == pytest.approx(compass[6] % 360)                 # only travel disagrees: kept
-    assert list(check.origin) == ["compass"] + ["images"] * 2 + ["compass"] * 5
+    assert list(check.origin) == ["compass"] + ["reversed"] * 2 + ["compass"] * 5
+    # A contradicted heading that is no flip (90 deg off) takes the images' heading.
+    odd = compass.copy()
+    odd[3] = truth[3] + 100.0
+    assert check_headings(odd, travel, evidence, [list(range(8))], names, "auto").yaw_deg[3] == pytest.approx(
+        evidence[3])
     assert check.report()["flagged"] == 3 and "2 the images contradict are not used" in check.decision()
 
     kept = check_headings(compass, travel, evidence, [list(range(8))], names, "compass")
@@ -117,7 +122,8 @@ def test_a_compass_180_deg_off_for_half_the_images_is_flagged_at_build_with_the_
     yaw = dict(zip(g.node_ids, g.yaw_deg))
     err = [angle_diff_deg(yaw[name], t) for (name, *_), t in zip(rows, truth)]
     assert max(err) < 8.0, err
-    assert check["yaw_from"] == {"compass": len(truth) - len(flipped), "images": len(flipped), "travel": 0}
+    assert check["yaw_from"] == {"compass": len(truth) - len(flipped), "reversed": len(flipped), "images": 0,
+                                 "travel": 0}
 
     kept = build_from_images(tmp_path / "walk", positions=tmp_path / "positions.csv", heading_source="compass")
     assert kept.metadata["build"]["heading_check"]["flagged"] == len(flipped)

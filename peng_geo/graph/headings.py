@@ -16,8 +16,10 @@ of a sequence make one stretch, reported with its images named. ``heading_source
 
 * ``"compass"``: the compass where given (flags are reported but not acted on), else the direction of travel;
 * ``"travel"``: the direction of travel everywhere it is known (the camera is taken to face forward);
-* ``"auto"``: the compass where given, unless the images contradict it; else the image evidence; else the direction
-  of travel. A heading flagged only against the direction of travel is kept (and reported): a camera facing
+* ``"auto"``: the compass where given, unless the images contradict it; a contradicted heading that the images put
+  within :data:`FLIP_MATCH_DEG` of its reverse is a flip and becomes the reversed compass (the compass's precision,
+  a few degrees, beats the images' bearing, which GNSS metres off moves by up to ~15 deg at 5 m spacing), any other
+  contradicted or missing heading the image evidence; else the direction of travel. A heading flagged only against the direction of travel is kept (and reported): a camera facing
   sideways or backwards disagrees with the direction of travel too.
 """
 from __future__ import annotations
@@ -37,14 +39,18 @@ from solvers import estimate_relative_pose
 HEADING_SOURCES = ("auto", "compass", "travel")
 #: A heading further than this from its evidence is flagged (the issue's threshold: a flip, not compass noise).
 DISAGREE_DEG = 90.0
+#: A contradicted compass heading whose reverse is this close to the image evidence is taken as a flip.
+FLIP_MATCH_DEG = 45.0
 #: Fewer essential-matrix inliers than this and a pair gives no evidence (its translation direction is not reliable).
-MIN_INLIERS = 40
+MIN_INLIERS = 30
 #: Neighbours closer than this give no direction (a stationary burst: the translation is noise).
 MIN_BASELINE_M = 1.0
 #: Two votes for one image further apart than this: the one with more inliers wins (one of the pairs is bad).
 VOTE_AGREEMENT_DEG = 30.0
 #: How many following images of a sequence are tried as an image's partner before it is left without evidence.
 MAX_PARTNERS = 3
+#: An image none of whose sequence neighbours gives a pose tries the images this close, of any sequence.
+NEARBY_RADIUS_M = 15.0
 #: Evidence images are matched at this size (longest side): headings need degrees, not pixels.
 EVIDENCE_RESIZE_PX = 800
 #: Horizontal FOV assumed for evidence images without intrinsics: the direction of motion it gives moves by a few
@@ -80,7 +86,8 @@ class HeadingCheck:
     Attributes:
         source: the ``heading_source`` applied.
         yaw_deg: (N,) the chosen yaw per image, NaN where nothing gives one.
-        origin: (N,) where each chosen yaw came from: "compass", "images", "travel" or "" (none).
+        origin: (N,) where each chosen yaw came from: "compass", "reversed" (a flipped compass, turned back),
+            "images", "travel" or "" (none).
         evidence_deg: (N,) the image-based heading, NaN where the images give none.
         disagreement_deg: (N,) |compass - evidence| where both exist, else NaN.
         stretches: the flagged stretches.
@@ -97,6 +104,8 @@ class HeadingCheck:
     def flagged(self) -> np.ndarray:
         """(N,) bool: the compass heading disagrees with its evidence by more than DISAGREE_DEG."""
         return np.nan_to_num(self.disagreement_deg, nan=0.0) > DISAGREE_DEG
+
+    unchecked: int = 0   # compass headings with nothing to compare them with (no image pose, no direction of travel)
 
     @property
     def overridden(self) -> np.ndarray:
@@ -117,12 +126,14 @@ class HeadingCheck:
             return head + "; not used (every yaw is the direction of travel)"
         kept = (f"; the {n - by_images} contradicted only by the direction of travel are kept (a camera facing "
                 "sideways or backwards also disagrees with it)" if n - by_images else "")
-        return head + f"; the {by_images} the images contradict are not used: their yaw comes from the images" + kept
+        return (head + f"; the {by_images} the images contradict are not used: their yaw comes from the images (the "
+                "compass reversed where the images say it is a flip)" + kept)
 
     def report(self) -> dict:
         """The JSON-able summary that goes into a build or refine report."""
-        counts = {o: int((self.origin == o).sum()) for o in ("compass", "images", "travel")}
+        counts = {o: int((self.origin == o).sum()) for o in ("compass", "reversed", "images", "travel")}
         return {"heading_source": self.source, "compared": int(np.isfinite(self.disagreement_deg).sum()),
+                "unchecked": self.unchecked,
                 "with_image_evidence": int(np.isfinite(self.evidence_deg).sum()),
                 "flagged": int(self.flagged.sum()), "yaw_from": counts, "decision": self.decision(),
                 "flagged_stretches": [asdict(s) for s in self.stretches]}
@@ -173,6 +184,21 @@ def partners(sequences: Iterable[list[int]], xy: np.ndarray, backwards: bool = F
     return out
 
 
+def nearby(members: list[int], xy: np.ndarray, radius_m: float = NEARBY_RADIUS_M,
+           max_tries: int = 2 * MAX_PARTNERS) -> list[tuple[int, list[int]]]:
+    """Each image with the nearest others (at least MIN_BASELINE_M, at most ``radius_m`` away), nearest first."""
+    if len(members) < 2:
+        return []
+    pts = xy[members]
+    out = []
+    for k, i in enumerate(members):
+        d = np.linalg.norm(pts - pts[k], axis=1)
+        order = [members[j] for j in np.argsort(d) if MIN_BASELINE_M <= d[j] <= radius_m][:max_tries]
+        if order:
+            out.append((i, order))
+    return out
+
+
 def pair_motion(i: int, j: int, features: Callable[[int], "matchers.Features | None"],
                 cameras: list[NodeCamera | None], xy: np.ndarray,
                 matcher: matchers.FeatureMatcher) -> PairMotion | None:
@@ -203,7 +229,8 @@ def image_evidence(paths: list[Path], sequences: list[list[int]], xy: np.ndarray
             metadata (intrinsics where known, else EVIDENCE_FOV_DEG is assumed); sequences: capture order.
         progress: wraps the list of images to pair (a progress bar), or None.
 
-    Each image is paired with the first of its MAX_PARTNERS successors that gives a pose; an image in two pairs
+    Each image is paired with the first of its MAX_PARTNERS successors that gives a pose (failing that, of its
+    predecessors, then of the images within NEARBY_RADIUS_M of any sequence); an image in two pairs
     (as the first and as a partner) gets two votes: their circular mean when they agree within VOTE_AGREEMENT_DEG, else the
     vote with more inliers (one pair looked at something that moved, or at a repeated facade). More votes: the two
     with most inliers.
@@ -216,6 +243,11 @@ def image_evidence(paths: list[Path], sequences: list[list[int]], xy: np.ndarray
     # An image none of whose successors gave a pose (the last photos of a run facing one way) tries its
     # predecessors: few images, so no progress bar.
     alone = [(i, near) for i, near in partners(sequences, xy, backwards=True) if i not in votes]
+    _vote(alone, paths, cameras, xy, matcher, votes, tried, None)
+    # Still alone (a photo of a facade its neighbours along the road do not face): the nearest images of any
+    # sequence, a road crossing it or the pass the other way.
+    members = sorted({i for seq in sequences for i in seq})
+    alone = [(i, near) for i, near in nearby(members, xy) if i not in votes]
     _vote(alone, paths, cameras, xy, matcher, votes, tried, None)
     out = np.full(len(paths), np.nan)
     for k, v in votes.items():
@@ -280,7 +312,8 @@ def check_headings(compass_deg: np.ndarray, travel_deg: np.ndarray, evidence_deg
     flagged = np.nan_to_num(disagreement, nan=0.0) > DISAGREE_DEG
     yaw, origin = _choose(compass, travel, evidence, flagged, heading_source)
     stretches = _stretches(flagged, disagreement, np.isfinite(evidence), sequences, names)
-    return HeadingCheck(heading_source, yaw, origin, evidence, disagreement, stretches)
+    unchecked = int((np.isfinite(compass) & ~np.isfinite(against)).sum())
+    return HeadingCheck(heading_source, yaw, origin, evidence, disagreement, stretches, unchecked)
 
 
 def _choose(compass: np.ndarray, travel: np.ndarray, evidence: np.ndarray, flagged: np.ndarray,
@@ -292,12 +325,15 @@ def _choose(compass: np.ndarray, travel: np.ndarray, evidence: np.ndarray, flagg
     use_compass = np.isfinite(compass) & ((source == "compass") | ((source == "auto") & ~contradicted))
     if source == "travel":
         use_compass = np.isfinite(compass) & ~np.isfinite(travel)   # a lone image keeps its compass
-    use_images = ~use_compass & np.isfinite(evidence) & (source == "auto")
-    use_travel = ~use_compass & ~use_images & np.isfinite(travel)
+    reversed_ = compass + 180.0
+    use_reversed = (~use_compass & np.isfinite(compass) & np.isfinite(evidence) & (source == "auto")
+                    & (angle_diff_deg(np.nan_to_num(reversed_), np.nan_to_num(evidence)) < FLIP_MATCH_DEG))
+    use_images = ~use_compass & ~use_reversed & np.isfinite(evidence) & (source == "auto")
+    use_travel = ~use_compass & ~use_reversed & ~use_images & np.isfinite(travel)
     yaw = np.full(len(compass), np.nan)
     origin = np.full(len(compass), "", dtype=object)
-    for mask, values, name in ((use_compass, compass, "compass"), (use_images, evidence, "images"),
-                               (use_travel, travel, "travel")):
+    for mask, values, name in ((use_compass, compass, "compass"), (use_reversed, reversed_, "reversed"),
+                               (use_images, evidence, "images"), (use_travel, travel, "travel")):
         yaw[mask], origin[mask] = wrap_deg(values[mask]) % 360.0, name
     return yaw, origin.astype(str)
 
@@ -316,3 +352,37 @@ def _stretches(flagged: np.ndarray, disagreement: np.ndarray, has_images: np.nda
                                           "images" if has_images[run].all() else "travel"))
                 run = []
     return out
+
+
+def graph_heading_check(graph: "CityGraph", image_root: Path, heading_source: str = "auto",
+                        progress: Callable | None = None) -> HeadingCheck:
+    """:func:`check_headings` of a city graph's node yaws (its stored compass headings) against its photos.
+
+    The sequences are the edges' chains (u, secondary nodes, v: the order along the road). A graph keeps no capture
+    order, so there is no direction of travel to fall back on (the photos of an edge may come from passes either
+    way): a node is checked, and under ``auto`` replaced, only where its images give a pose. Nodes whose street
+    image is missing, or a panorama (a panorama has no heading to check: its yaw is a column), give no evidence.
+    """
+    from peng_geo.graph.model import CityGraph  # noqa: F401  (the type, for readers; graph.model imports nothing here)
+
+    n = graph.num_nodes
+    sequences = [[e.u, *e.secondary, e.v] for e in graph.edges]
+    paths = [Path(image_root) / p if p is not None else Path("") for p in graph.street_images]
+    cameras = list(graph.cameras)
+    photo = [p.is_file() and not _is_panorama(p) for p in paths]
+    evidence = image_evidence(paths, [[i for i in seq if photo[i]] for seq in sequences], graph.xy, cameras,
+                              progress)
+    return check_headings(np.asarray(graph.yaw_deg, float), np.full(n, np.nan), evidence, sequences,
+                          list(graph.node_ids), heading_source)
+
+
+def _is_panorama(path: Path) -> bool:
+    """An equirectangular panorama (2:1): a heading check of it makes no sense."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+    except Exception:
+        return False
+    return abs(w / h - 2.0) < 0.05
