@@ -53,8 +53,10 @@ def run_demo(out: str | Path, difficulty: str = "realistic", n_queries: int | No
     principal point, a photo every 5 m) instead of panoramas."""
     from peng_geo.references.precompute import precompute
     from peng_geo.synth import generate_city, load_synth_city
+    from peng_geo.synth.queries import difficulty as spec_of
 
     out = Path(out)
+    reference_photos = reference_photos or spec_of(difficulty).reference_photos      # phone: always photos
     timings: dict[str, float] = {}
     t = time.perf_counter()
     city_dir = out / (f"city-{difficulty}" + ("-photos" if reference_photos else ""))

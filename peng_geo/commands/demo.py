@@ -15,7 +15,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               "gnss back ends and the hloc-style mode, print the table and write DIR/metrics.json, "
                               "DIR/cdf.png and per-run records (a rerun resumes).")
     p.add_argument("--out", type=Path, default=Path("runs/peng-demo"), help="output folder (default runs/peng-demo)")
-    p.add_argument("--difficulty", choices=["easy", "realistic", "hard"], default="realistic")
+    p.add_argument("--difficulty", choices=["easy", "realistic", "hard", "phone"], default="realistic",
+                   help="the city's difficulty (phone implies --reference-photos)")
     p.add_argument("--queries", type=int_type(minimum=1), default=None,
                    help="localise only the first N queries (default: all 200)")
     p.add_argument("--seed", type=int_type(minimum=0), default=0, help="city and simulated-sensor seed")

@@ -19,8 +19,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "Touchdown graph (needs --data-root)")
     p.add_argument("--seed", type=int_type(minimum=0), default=0, help="the same seed gives byte-identical images")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--difficulty", choices=["easy", "realistic", "hard"], default="realistic",
-                   help="query appearance change and reference metadata error (see the README's Difficulty table)")
+    p.add_argument("--difficulty", choices=["easy", "realistic", "hard", "phone"], default="realistic",
+                   help="query appearance change and reference metadata error (see the README's Difficulty table); "
+                   "phone: phone-quality reference metadata (5 m GNSS correlated along each capture pass, 10 %% of "
+                   "headings flipped by 180 deg), implies --reference-photos")
     p.add_argument("--fov", type=float, choices=[70.0, 90.0, 120.0], default=90.0,
                    help="horizontal field of view of the queries, degrees")
     p.add_argument("--queries", type=int_type(minimum=0), default=None,

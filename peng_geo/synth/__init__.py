@@ -5,6 +5,7 @@ query images with realistic appearance change, noisy reference metadata, and a r
     generate_city("runs/tiny", preset="tiny", seed=0)
     city = load_synth_city("runs/tiny")
     generate_city("runs/tiny-photos", preset="tiny", reference_photos=True)   # one perspective photo per node
+    generate_city("runs/tiny-phone", preset="tiny", difficulty_name="phone")  # photos with phone-quality metadata
 """
 from peng_geo.synth.dataset import (PRESETS, NodeTruth, QueryTruth, SynthCity, generate_city, load_synth_city,
                                     make_plan)

@@ -25,7 +25,9 @@ With ``reference_photos`` each node entry describes its photo instead: ``image``
 ``pitch_deg``, ``roll_deg`` and ``R``, ``t``, ``xyz`` of the photo's true pose (``R = camera_rotation(yaw, pitch,
 roll)``), ``camera`` (fx, fy, cx, cy, width, height), ``photo`` (the road direction it was drawn against, its offset,
 whether it faces the side of the road, its FOV), ``pano_yaw_deg`` (the panorama file's centre column), the stored
-pitch/roll beside lat/lon/yaw under ``stored`` and their errors under ``error``.
+pitch/roll beside lat/lon/yaw under ``stored`` and their errors under ``error``. With a difficulty that flips stored
+headings (``phone``) each node entry also says ``heading_flipped`` (true: the stored yaw is the true one + 180 deg
++ the compass error; ``error.yaw_deg`` is then near +-180).
 
 The manifest's ``orthophoto`` entry records the GeoTIFF's file, size, CRS and transform.
 
@@ -49,15 +51,16 @@ import numpy as np
 
 from peng_geo.errors import SynthError
 from peng_geo.fileio import atomic_write_json
-from peng_geo.geo import LocalFrame
+from peng_geo.geo import LocalFrame, wrap_deg
 from peng_geo.graph.camera import NodeCamera
 from peng_geo.graph.io import load_graph, save_graph
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import camera_rotation, load_image, save_image
 from peng_geo.synth.city import CityModel, TextureOptions, build_city
 from peng_geo.synth.layout import CAMERA_HEIGHT_M, build_layout
-from peng_geo.synth.noise import metadata_errors
-from peng_geo.synth.photos import PhotoOptions, RefPhoto, plan_reference_photos, render_reference_photo
+from peng_geo.synth.noise import heading_flips, metadata_errors, pass_metadata_errors
+from peng_geo.synth.photos import (PhotoOptions, RefPhoto, capture_passes, plan_reference_photos,
+                                   render_reference_photo)
 from peng_geo.synth.queries import (Difficulty, QueryPlacement, appearance_params, degrade, difficulty,
                                     place_queries, query_vehicles)
 from peng_geo.synth.render import Ortho, render_panorama, render_perspective, render_satellite
@@ -155,9 +158,10 @@ class Plan:
     appearance: list[dict]
     query_camera: Camera
     errors_xy: np.ndarray
-    errors_yaw: np.ndarray
+    errors_yaw: np.ndarray           # stored - true heading, degrees (a flipped heading's error is near +-180)
     photos: list[RefPhoto] | None = None          # reference photo mode: one per node (true camera)
     photo_options: PhotoOptions | None = None     # resolved
+    heading_flipped: np.ndarray | None = None     # (N,) bool, difficulties that flip headings (phone) only
 
     def tasks(self) -> list[tuple[str, int]]:
         n = self.graph.num_nodes
@@ -196,7 +200,8 @@ def make_plan(preset_name: str, seed: int, difficulty_name: str = "realistic", f
     perspective photo with its own random, seeded camera (heading, pitch, roll, FOV, principal point) instead of its
     panorama; graph.json's ``cameras`` column holds its intrinsics, height and (noisy) pitch/roll. The streets are the
     same as without it, with nodes every ``preset.photo_spacing_m`` (a photo every 5 m on the grid presets), so the
-    layout's details and the queries are drawn anew.
+    layout's details and the queries are drawn anew. A difficulty of photo cities (``phone``) implies
+    ``reference_photos`` (True when it is False), its metadata errors following the capture passes.
     """
     if preset_name not in PRESETS:
         raise SynthError(f"unknown preset {preset_name!r}; choose one of {sorted(PRESETS)}")
@@ -205,6 +210,8 @@ def make_plan(preset_name: str, seed: int, difficulty_name: str = "realistic", f
     if n_queries is not None and int(n_queries) < 0:
         raise SynthError(f"the number of queries must be >= 0, got {n_queries}")
     preset, spec = PRESETS[preset_name], difficulty(difficulty_name)
+    if spec.reference_photos and (reference_photos is False or reference_photos is None):
+        reference_photos = True       # phone metadata is a photo city's: its errors follow the capture passes
     photo_mode = reference_photos is not False and reference_photos is not None
     graph = preset.graph(data_root, preset.photo_spacing_m if photo_mode else None)
     layout = build_layout(graph, seed)
@@ -212,7 +219,7 @@ def make_plan(preset_name: str, seed: int, difficulty_name: str = "realistic", f
     queries = place_queries(graph, layout, n_q, spec, seed)
     appearance = [appearance_params(spec, np.random.default_rng(np.random.SeedSequence([int(seed), 41, k])))
                   for k in range(n_q)]
-    dxy, dyaw = metadata_errors(graph, spec.gnss_sigma_m, spec.gnss_corr_m, spec.yaw_sigma_deg, seed)
+    dxy, dyaw, flipped = _metadata_errors(graph, spec, seed)
     lat_s, lon_s = graph.frame.to_latlon(graph.xy + dxy)
     ids = [_safe(i) for i in graph.node_ids]
     photos, options = None, None
@@ -246,7 +253,22 @@ def make_plan(preset_name: str, seed: int, difficulty_name: str = "realistic", f
         config["reference_photos"] = options.to_dict()
     return Plan(config=config, graph=graph, stored=stored, spec=spec, preset=preset, queries=queries,
                 appearance=appearance, query_camera=Camera.from_fov(fov_deg, *preset.query_size),
-                errors_xy=dxy, errors_yaw=dyaw, photos=photos, photo_options=options)
+                errors_xy=dxy, errors_yaw=dyaw, photos=photos, photo_options=options, heading_flipped=flipped)
+
+
+def _metadata_errors(graph: CityGraph, spec: Difficulty, seed: int) -> tuple[np.ndarray, np.ndarray,
+                                                                            np.ndarray | None]:
+    """The stored metadata's position (N, 2) and heading (N,) errors of ``spec``, and which headings are flipped by
+    180 deg ((N,) bool; None for difficulties that flip none)."""
+    if not spec.gnss_per_pass:
+        dxy, dyaw = metadata_errors(graph, spec.gnss_sigma_m, spec.gnss_corr_m, spec.yaw_sigma_deg, seed)
+    else:
+        dxy, dyaw = pass_metadata_errors(graph, capture_passes(graph, seed), spec.gnss_sigma_m, spec.gnss_corr_m,
+                                         spec.yaw_sigma_deg, spec.yaw_correlation_m, seed)
+    if spec.heading_flip_fraction <= 0:
+        return dxy, dyaw, None
+    flipped = heading_flips(graph.num_nodes, spec.heading_flip_fraction, seed)
+    return dxy, np.asarray(wrap_deg(dyaw + 180.0 * flipped)), flipped
 
 
 def build_city_for(plan: Plan) -> CityModel:
@@ -464,7 +486,8 @@ def _photo_node(plan: Plan, i: int) -> dict:
             "error": {"east_m": float(plan.errors_xy[i, 0]), "north_m": float(plan.errors_xy[i, 1]),
                       "yaw_deg": float(plan.errors_yaw[i]), "pitch_deg": p.stored_pitch_deg - p.pitch_deg,
                       "roll_deg": p.stored_roll_deg - p.roll_deg},
-            "satellite_centre_xy": s.xy[i].tolist()}
+            "satellite_centre_xy": s.xy[i].tolist(),
+            **({} if plan.heading_flipped is None else {"heading_flipped": bool(plan.heading_flipped[i])})}
 
 
 def manifest(plan: Plan, orthophoto: dict | None = None) -> dict:
@@ -508,7 +531,8 @@ class NodeTruth:
 
     ``image`` is the node's street image (graph.json's): its panorama, or in reference photo mode its photo, whose
     true ``pose`` (heading ``yaw_deg``, ``pitch_deg``, ``roll_deg``) and intrinsics ``camera`` these are;
-    ``panorama`` is then None unless the panoramas were kept, ``pano_yaw_deg`` its centre column's bearing."""
+    ``panorama`` is then None unless the panoramas were kept, ``pano_yaw_deg`` its centre column's bearing;
+    ``heading_flipped`` (difficulties that flip headings, else None) whether ``stored_yaw_deg`` is turned 180 deg."""
 
     id: str
     index: int
@@ -531,6 +555,7 @@ class NodeTruth:
     stored_roll_deg: float | None = None
     pano_yaw_deg: float | None = None
     photo: dict | None = None
+    heading_flipped: bool | None = None       # phone difficulty: the stored heading is the true one + 180 deg
 
     @property
     def is_photo(self) -> bool:
@@ -643,7 +668,8 @@ def _node_truth(root: Path, n: dict) -> NodeTruth:
         return NodeTruth(**common, image=panorama, pano_yaw_deg=n["yaw_deg"])
     return NodeTruth(**common, image=root / n["image"], camera=Camera.from_dict(n["camera"]),
                      pitch_deg=n["pitch_deg"], roll_deg=n["roll_deg"], stored_pitch_deg=n["stored"]["pitch_deg"],
-                     stored_roll_deg=n["stored"]["roll_deg"], pano_yaw_deg=n["pano_yaw_deg"], photo=n["photo"])
+                     stored_roll_deg=n["stored"]["roll_deg"], pano_yaw_deg=n["pano_yaw_deg"], photo=n["photo"],
+                     heading_flipped=n.get("heading_flipped"))
 
 
 def _truth_from_manifest(root: Path, man: dict) -> tuple[list[NodeTruth], list[QueryTruth]]:

@@ -12,6 +12,8 @@ Every node's photo is cropped from a panorama rendered at the node's true positi
   to the left or the right. At a junction the road is one of its edges and the way either, drawn at random. (One
   photo per node facing a random way, the first version of this mode, left most queries sharing nothing with the
   photos 10 m around them: no method can place those, so it measured the data, not the pipeline.)
+  :func:`capture_passes` lists each edge's two passes in capture order (the ``phone`` difficulty's metadata errors
+  follow them).
 - pitch uniform in ``pitch_deg``, roll uniform in ``roll_deg``, horizontal FOV uniform in ``hfov_deg``, square pixels,
   the principal point off the image centre by up to ``principal_offset`` of the width (height) in x (y).
 - the rotation is ``camera_rotation(yaw, pitch, roll)`` (world-to-camera, x right, y down, z forward); pixel (u, v)
@@ -39,7 +41,7 @@ from peng_geo.synth.render import Render, Scene, render_panorama, render_panoram
 from solvers import Camera
 
 #: The stored pitch/roll error (degrees, one sigma, independent per photo) of each difficulty.
-ATTITUDE_SIGMA_DEG = {"easy": 0.0, "realistic": 1.0, "hard": 2.0}
+ATTITUDE_SIGMA_DEG = {"easy": 0.0, "realistic": 1.0, "hard": 2.0, "phone": 1.0}
 
 
 @dataclass(frozen=True)
@@ -132,9 +134,43 @@ def _travel_direction(graph: CityGraph, node: int, seed: int, rng: np.random.Gen
         return (road + (0.0 if rng.random() < 0.5 else 180.0)) % 360.0
     e = graph.edge_of_secondary(node)
     k = e.secondary.index(node)
-    first_back = int(np.random.default_rng(np.random.SeedSequence([int(seed), 52, e.index])).integers(2))
     road = float(graph.edge_direction_deg(e.index, e.offsets_m[k]))
-    return (road + 180.0 * ((k + first_back) % 2)) % 360.0
+    return (road + 180.0 * ((k + _first_back(seed, e.index)) % 2)) % 360.0
+
+
+def _first_back(seed: int, edge: int) -> int:
+    """1 when the first photo along ``edge`` (from u) belongs to the pass walked towards u, else 0 (seeded)."""
+    return int(np.random.default_rng(np.random.SeedSequence([int(seed), 52, edge])).integers(2))
+
+
+@dataclass(frozen=True)
+class CapturePass:
+    """One capture pass along an edge: its photos' ``nodes`` in the order they were taken, ``along_m`` their
+    distances from the edge's u end (same order), ``forward`` when it was walked u -> v."""
+
+    edge: int
+    nodes: tuple[int, ...]
+    along_m: tuple[float, ...]
+    forward: bool
+
+
+def capture_passes(graph: CityGraph, seed: int) -> list[CapturePass]:
+    """The two capture passes of every edge with secondary nodes (see the module doc: each takes every other photo,
+    one walked u -> v, the other back), as :func:`plan_reference_photos` draws them with the same ``seed``. A
+    junction's photo belongs to no pass (its road and way are drawn per photo)."""
+    out = []
+    for e in graph.edges:
+        if not e.secondary:
+            continue
+        back = _first_back(seed, e.index)
+        ks = range(len(e.secondary))
+        fwd = [k for k in ks if (k + back) % 2 == 0]
+        bwd = [k for k in reversed(ks) if (k + back) % 2 == 1]
+        for forward, order in ((True, fwd), (False, bwd)):
+            if order:
+                out.append(CapturePass(e.index, tuple(e.secondary[k] for k in order),
+                                       tuple(float(e.offsets_m[k]) for k in order), forward))
+    return out
 
 
 def plan_reference_photos(graph: CityGraph, options: PhotoOptions, seed: int) -> list[RefPhoto]:
@@ -206,5 +242,5 @@ def render_reference_photo(scene: Scene, centre_xy: np.ndarray, photo: RefPhoto,
     return Render(image=image, depth=depth)
 
 
-__all__ = ["ATTITUDE_SIGMA_DEG", "PhotoOptions", "RefPhoto", "photo_pano_width", "plan_reference_photos",
-           "render_reference_photo"]
+__all__ = ["ATTITUDE_SIGMA_DEG", "CapturePass", "PhotoOptions", "RefPhoto", "capture_passes", "photo_pano_width",
+           "plan_reference_photos", "render_reference_photo"]

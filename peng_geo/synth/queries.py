@@ -24,12 +24,26 @@ ref. GNSS error    exact        1.5 m, 60 m     3 m, 60 m corr.
 ref. yaw error     exact        2 deg           4 deg
 =================  ===========  ==============  ==============
 
+``phone``: phone-quality reference metadata on a reference *photo* city (it implies ``reference_photos``: a panorama
+city has no capture passes to correlate along). Queries, appearance change and compass noise are ``realistic``'s; the
+photos' stored pitch/roll carry realistic's 1 deg. What differs:
+
+- GNSS error 5 m (sigma per horizontal axis), a Gauss-Markov (AR(1)) process along each *capture pass* in capture
+  order (``peng_geo.synth.photos.capture_passes``: the two passes of a street, one each way, each taking every other
+  photo), correlation ``exp(-d / 47.5 m)`` over the distance d walked: 0.9 between photos 5 m apart, 0.81 between a
+  pass's consecutive photos (10 m apart); the two passes of a street, and the junction photos, are independent
+  (different walks);
+- compass: realistic's (2 deg, drifting over 120 m along the pass, plus jitter), and on top 10 % of the photos
+  (exactly round(0.1 N), a seeded choice) stored with their heading flipped by 180 deg (a phone held the other way
+  round, a heading from the motion of a pass walked backwards); the manifest flags each (``heading_flipped``).
+
 Queries are level perspective views (pitch 0, roll 0) at 2.5 m, on an edge strictly between its nodes (>= 1.5 m from
 every reference node), facing along the road (either way) plus the yaw jitter.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import math
+from dataclasses import asdict, dataclass, fields, replace
 
 import cv2
 import numpy as np
@@ -62,9 +76,27 @@ class Difficulty:
     gnss_sigma_m: float
     gnss_corr_m: float
     yaw_sigma_deg: float
+    # Reference photo cities only (``phone``); the defaults are the other difficulties' behaviour.
+    reference_photos: bool = False        # the difficulty implies reference photos
+    gnss_per_pass: bool = False           # GNSS/compass errors along each capture pass, not along each edge
+    yaw_corr_m: float | None = None       # the compass drift's correlation length (None: 2 gnss_corr_m)
+    heading_flip_fraction: float = 0.0    # of the reference headings stored flipped by 180 deg
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The fields (JSON-ready); those of photo cities only when they differ from their defaults, so that the
+        manifests of the easy / realistic / hard cities stay byte for byte what they were."""
+        d = asdict(self)
+        for f in fields(self):
+            if f.name in _PHOTO_CITY_FIELDS and d[f.name] == f.default:
+                del d[f.name]
+        return d
+
+    @property
+    def yaw_correlation_m(self) -> float:
+        return 2.0 * self.gnss_corr_m if self.yaw_corr_m is None else self.yaw_corr_m
+
+
+_PHOTO_CITY_FIELDS = ("reference_photos", "gnss_per_pass", "yaw_corr_m", "heading_flip_fraction")
 
 
 DIFFICULTIES = {
@@ -75,6 +107,11 @@ DIFFICULTIES = {
     "hard": Difficulty("hard", 3.0, 30.0, 0.3, 0.5, 15.0, 0.7, 0.1, 0.12, 0.3, (3.0, 7.0), (0.6, 1.5), (1.0, 5.0),
                        (50, 75), True, 80.0, 3.0, 60.0, 4.0),
 }
+#: 0.9 correlation between photos 5 m apart along a pass: exp(-5 / L) = 0.9
+PHONE_GNSS_CORR_M = 5.0 / math.log(1.0 / 0.9)
+DIFFICULTIES["phone"] = replace(DIFFICULTIES["realistic"], name="phone", gnss_sigma_m=5.0,
+                                gnss_corr_m=PHONE_GNSS_CORR_M, yaw_corr_m=120.0, reference_photos=True,
+                                gnss_per_pass=True, heading_flip_fraction=0.1)
 
 
 def difficulty(name: str) -> Difficulty:
