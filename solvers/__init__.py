@@ -1,7 +1,7 @@
 """Correspondences -> geometry. Knows nothing of images or cities; imports no other project package."""
 from solvers.absolute import ABSOLUTE_METHODS, estimate_absolute_pose
-from solvers.bundle import (Observations, PosePriors, bundle_adjust_with_priors, refine_structure, triangulate_ml,
-                            triangulate_tracks)
+from solvers.bundle import (Observations, PosePriors, bundle_adjust_images, bundle_adjust_with_priors, refine_structure,
+                            triangulate_ml, triangulate_tracks)
 from solvers.camera import Camera
 from solvers.errors import SolverInputError
 from solvers.pose import (PENG_ROTATION_WEIGHTS, Pose, rotation_error_deg, rotation_to_pitch_roll_yaw_deg,
@@ -15,5 +15,5 @@ __all__ = ["Camera", "Pose", "SolverInputError", "PENG_ROTATION_WEIGHTS", "rotat
            "estimate_relative_pose", "RELATIVE_METHODS", "RelativePoseResult",
            "estimate_absolute_pose", "ABSOLUTE_METHODS", "AbsolutePoseResult",
            "triangulate", "reprojection_errors_px", "triangulation_angles_deg",
-           "Observations", "PosePriors", "bundle_adjust_with_priors", "refine_structure", "triangulate_ml",
-           "triangulate_tracks"]
+           "Observations", "PosePriors", "bundle_adjust_images", "bundle_adjust_with_priors", "refine_structure",
+           "triangulate_ml", "triangulate_tracks"]

@@ -130,3 +130,50 @@ def absolute_pose(points2D: np.ndarray, points3D: np.ndarray, camera: Camera, *,
         answer = pycolmap.absolute_pose_estimation(p2d, p3d, cam, estimation, refinement)
     R, t = _pose_of(answer, "cam_from_world", "absolute pose")
     return R, t, _inlier_mask(answer, len(p2d))
+
+
+def bundle_adjust(points: np.ndarray, point_of: np.ndarray, view_of: np.ndarray, pixels: np.ndarray,
+                  cameras: list[Camera], poses: list[tuple[np.ndarray, np.ndarray]], loss_scale_px: float,
+                  max_iterations: int) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+    """COLMAP's (Ceres, Schur-complement) bundle adjustment of poses and points from pixels alone: intrinsics held,
+    the gauge fixed by two cameras (``TWO_CAMS_FROM_WORLD``: the first view's pose and the second's distance to it),
+    Cauchy loss of scale ``loss_scale_px``. ``points`` (N, 3); observation m sees point ``point_of[m]`` in view
+    ``view_of[m]`` at OpenCV ``pixels[m]``; ``poses`` (R, t) world-to-camera per view. Returns the adjusted points
+    (N, 3; unobserved ones unchanged) and poses."""
+    pycolmap = _module()
+    rec = pycolmap.Reconstruction()
+    config = pycolmap.BundleAdjustmentConfig()
+    rows_of: list[np.ndarray] = []
+    for v, (camera, (R, t)) in enumerate(zip(cameras, poses)):
+        cam = make_camera(camera)
+        cam.camera_id = v + 1
+        rec.add_camera_with_trivial_rig(cam)
+        rows = np.flatnonzero(view_of == v)
+        rows_of.append(rows)
+        image = pycolmap.Image(name=f"view{v}", keypoints=to_colmap_pixels(pixels[rows]), camera_id=v + 1,
+                               image_id=v + 1)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(R, float)),
+                                                                 np.asarray(t, float)))
+        config.add_image(v + 1)
+        config.set_constant_cam_intrinsics(v + 1)
+    element_of = {int(m): (int(view_of[m]) + 1, k) for rows in rows_of for k, m in enumerate(rows)}
+    point_ids = {}
+    for p in np.unique(point_of):
+        track = pycolmap.Track()
+        for m in np.flatnonzero(point_of == p):
+            track.add_element(*element_of[int(m)])
+        point_ids[int(p)] = rec.add_point3D(np.asarray(points[p], float), track, np.zeros(3, np.uint8))
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = options.refine_extra_params = options.refine_principal_point = False
+    options.print_summary = False
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    options.ceres.loss_function_scale = float(loss_scale_px)
+    options.ceres.solver_options.max_num_iterations = int(max_iterations)
+    options.ceres.solver_options.num_threads = 1
+    pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    out_points = np.array(points, float, copy=True)
+    for p, pid in point_ids.items():
+        out_points[p] = np.asarray(rec.points3D[pid].xyz, float)
+    out_poses = [_rigid_to_Rt(rec.images[v + 1].cam_from_world()) for v in range(len(cameras))]
+    return out_points, out_poses

@@ -369,6 +369,33 @@ class PosePriors:
                                    f"{self.sigma_rotation_deg} deg")
 
 
+def bundle_adjust_images(points: np.ndarray, obs: Observations, views: list[View], loss_scale_px: float = 1.0,
+                         max_iterations: int = 100) -> tuple[np.ndarray, list[Pose], np.ndarray]:
+    """Refine every view's pose and every point from the pixels alone (COLMAP's Ceres bundle adjustment: a joint
+    Schur-complement solve, Cauchy loss of scale ``loss_scale_px``), the gauge held by the first two views (the first
+    view's pose and its distance to the second): the shape the images agree on, in the frame and scale the initial
+    poses give it; place it afterwards (e.g. a similarity fit to GNSS). Unlike :func:`bundle_adjust_with_priors`
+    (block coordinate descent, which converges slowly along a chain's low-frequency drift) it removes a drift of
+    degrees in one solve. Intrinsics are held.
+
+    Returns refined points (N, 3), poses (V,), per-observation pixel error (M,) (inf behind a camera).
+    """
+    from threadpoolctl import threadpool_limits
+
+    from solvers._pycolmap import bundle_adjust
+
+    if len(views) < 2:
+        raise SolverInputError(f"bundle_adjust_images needs at least two views, got {len(views)}")
+    with threadpool_limits(limits=1, user_api="blas"):
+        points_out, rt = bundle_adjust(np.asarray(points, float), obs.point, obs.view, obs.pixels,
+                                       [c for c, _ in views], [(p.R, p.t) for _, p in views], loss_scale_px,
+                                       max_iterations)
+    poses = [Pose(R, t) for R, t in rt]
+    intr, R, t = _stack_views([(c, p) for (c, _), p in zip(views, poses)])
+    errors = np.linalg.norm(_residuals(points_out, obs, intr, R, t), axis=1)
+    return points_out, poses, errors
+
+
 def bundle_adjust_with_priors(points: np.ndarray, obs: Observations, views: list[View], priors: PosePriors,
                               scale_px: float = 1.0, loss: str = "huber", rounds: int = 8,
                               tolerance_deg: float = 1e-3) -> tuple[np.ndarray, list[Pose], np.ndarray]:

@@ -270,16 +270,18 @@ def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePr
     clouds = _clouds(views_by_dir, poses, matches, opts)
     if not level and opts.bundle_adjust:
         # Metres-off metadata keeps only the matches its poses happen to explain; each pass adjusts poses and cloud
-        # together, and the cloud rebuilt with the adjusted poses gains the matches they now explain.
+        # together, and the cloud rebuilt with the adjusted poses gains the matches they now explain. Chained from
+        # the images, the poses are adjusted from the pixels alone and placed on the GNSS afterwards.
+        adjust = adjust_photos_from_images if info.get("image_chain", {}).get("used") else adjust_photos
         for k in range(opts.ba_passes):
-            poses, ba_info = adjust_photos(store, views_by_dir, poses, clouds)
+            poses, ba_info = adjust(store, views_by_dir, poses, clouds)
             if not ba_info.get("adjusted"):
                 break
             before = _cloud_size(clouds)
             clouds = _clouds(views_by_dir, poses, matches, opts)
             after = _cloud_size(clouds)
             info.update(ba_info, passes=k + 1, cloud_points=after)
-            if after < 1.1 * before:
+            if after < 1.1 * before and adjust is adjust_photos:
                 break
     pairs: dict[str, list[PairPrior]] = {d: [] for d in DIRECTIONS}
     for m in measured:
@@ -326,12 +328,7 @@ def chain_from_images(views: list[View], measured: list[_Measured], poses: dict[
     """
     links = list({(m.view_a.name, m.view_b.name): m for m in measured
                   if m.relative is not None and m.inliers >= min_inliers}.values())
-    best: tuple[dict[str, Pose], int] = ({}, 0)
-    for start in views:   # the view that begins the largest chain
-        trial = _chain(start.name, links, poses)
-        if len(trial[0]) > len(best[0]):
-            best = trial
-    placed, from_images = best
+    placed, from_images = _chain(_start_of_largest_set([v.name for v in views], links), links, poses)
     if len(placed) < 3:
         return {}, {"used": False, "reason": f"only {len(placed)} views linked by relative poses (3 needed)"}
     names = list(placed)
@@ -343,6 +340,23 @@ def chain_from_images(views: list[View], measured: list[_Measured], poses: dict[
     return out, {"used": True, "views": len(names), "links": len(links), "baselines_from_images": from_images,
                  "scale": float(scale), "fit_rms_m": float(np.sqrt(np.mean(residual ** 2))),
                  "fit_max_m": float(residual.max())}
+
+
+def _start_of_largest_set(names: list[str], links: list[_Measured]) -> str:
+    """The first view (in chain order) of the largest set of views the links connect."""
+    root = {n: n for n in names}
+
+    def find(n: str) -> str:
+        while root[n] != n:
+            root[n] = root[root[n]]
+            n = root[n]
+        return n
+    for m in links:
+        root[find(m.view_a.name)] = find(m.view_b.name)
+    sizes: dict[str, int] = {}
+    for n in names:
+        sizes[find(n)] = sizes.get(find(n), 0) + 1
+    return next(n for n in names if sizes[find(n)] == max(sizes.values()))
 
 
 def _chain(start: str, links: list[_Measured], poses: dict[str, Pose]) -> tuple[dict[str, Pose], int]:
@@ -378,7 +392,7 @@ def _chain(start: str, links: list[_Measured], poses: dict[str, Pose]) -> tuple[
 
 
 #: A baseline ratio needs at least this many points seen by the shared view in both pairs.
-MIN_RATIO_POINTS = 20
+MIN_RATIO_POINTS = 8   # a median of 8 log-ratios is still far better than a GNSS distance metres off
 
 
 def _baseline_ratio(first: _Measured, second: _Measured, shared: str,
@@ -471,6 +485,35 @@ def adjust_photos(store: ReferenceStore, views_by_dir: dict[str, list[View]], po
                  "points": len(X), "sigma_center_m": sigma_xy, "sigma_rotation_deg": sigma_rot,
                  "median_error_px_before": float(np.median(before)), "median_error_px_after": float(np.median(err)),
                  "max_shift_m": float(max(shifts)), "max_rotation_deg": float(max(turns))}
+
+
+def adjust_photos_from_images(store: ReferenceStore, views_by_dir: dict[str, list[View]], poses: dict[str, Pose],
+                              clouds: dict[str, EdgeCloud | None]) -> tuple[dict[str, Pose], dict[str, Any]]:
+    """Bundle adjustment of the edge's photos from their pixels alone (``solvers.bundle_adjust_images``), then the
+    horizontal similarity that fits the adjusted centres to the metadata positions (as :func:`chain_from_images`):
+    for GNSS metres off and correlated along the capture, independent per-pose priors would bend the chain towards
+    each fix's error; a similarity lets the GNSS place and scale the chain and the images shape it."""
+    from solvers import bundle_adjust_images
+    from solvers.bundle import project_observations
+
+    cloud = max((c for c in clouds.values() if c is not None), key=lambda c: len(c.points3D), default=None)
+    if cloud is None or len(cloud.keypoints) < 3:
+        return poses, {"adjusted": False, "reason": "no cloud of three views to adjust"}
+    views = {v.name: v for vs in views_by_dir.values() for v in vs}
+    names, obs = store.cloud_observations(cloud)
+    cams = [(views[n].camera, poses[n]) for n in names]
+    before = np.linalg.norm(project_observations(cloud.points3D, obs, cams), axis=1)
+    _, refined, err = bundle_adjust_images(cloud.points3D, obs, cams, loss_scale_px=1.0)
+    adjusted_c = np.stack([p.center for p in refined])
+    meta_c = np.stack([views[n].pose.center for n in names])
+    scale, Rz, shift = _fit_about_vertical(adjusted_c, meta_c)
+    out = dict(poses)
+    out.update({n: Pose.from_center(p.R @ Rz.T, scale * (Rz @ p.center) + shift) for n, p in zip(names, refined)})
+    residual = np.linalg.norm(np.stack([out[n].center for n in names]) - meta_c, axis=1)
+    return out, {"adjusted": True, "method": "bundle adjustment from the images, similarity fit to the metadata",
+                 "views": len(names), "points": len(cloud.points3D),
+                 "median_error_px_before": float(np.median(before)), "median_error_px_after": float(np.median(err)),
+                 "fit_rms_m": float(np.sqrt(np.mean(residual ** 2))), "fit_scale": float(scale)}
 
 
 def angle_diff_signed(a: np.ndarray, b: float) -> np.ndarray:
