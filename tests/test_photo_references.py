@@ -118,6 +118,29 @@ def test_bundle_adjustment_with_priors_corrects_a_wrong_rotation():
     assert np.median(err) < 0.6
 
 
+def test_bundle_adjustment_from_images_removes_a_chain_drift():
+    """Six cameras along a street whose poses drift as a chain of relative poses does (1 deg more yaw and 5 % more
+    baseline per link): adjusted from the pixels alone, with the first two views holding the gauge, every camera
+    comes back to within centimetres and a tenth of a degree of the truth, which the initial poses were not."""
+    from solvers import bundle_adjust_images, triangulate_ml
+
+    rng = np.random.default_rng(11)
+    cam = Camera.from_fov(80.0, 1000, 400)
+    truth = [Pose.from_center(camera_rotation(0.0, 0.5, 0.0), np.array([0.0, 4.0 * k, 1.65])) for k in range(6)]
+    X = _scene(rng, 600)
+    obs = _observe(X, [(cam, p) for p in truth], rng, 0.3)
+    drifted = [truth[0], truth[1]]
+    for k in range(2, 6):   # the gauge views are right; the rest drift further each link
+        c = truth[1].center + np.array([0.05 * (k - 1) ** 2, 4.0 * (k - 1) * (1 + 0.05 * (k - 1)), 0.0])
+        drifted.append(Pose.from_center(camera_rotation(1.0 * (k - 1), 0.5, 0.0), c))
+    X0, _, kept = triangulate_ml(obs, [(cam, p) for p in drifted], len(X), 50.0, 0.0)
+    Xr, poses, err = bundle_adjust_images(np.nan_to_num(X0), obs.subset(kept), [(cam, p) for p in drifted])
+    assert max(np.linalg.norm(p.center - t.center) for p, t in zip(drifted, truth)) > 0.5
+    assert max(np.linalg.norm(p.center - t.center) for p, t in zip(poses, truth)) < 0.03
+    assert max(rotation_error_deg(p.R, t.R) for p, t in zip(poses, truth)) < 0.1
+    assert np.median(err) < 0.5
+
+
 def test_ml_query_refinement_with_query_only_tracks():
     """A query beside a reference: PnP's pose 30 cm off; the joint refinement with the points only it and the
     nearest reference see brings it back to the true pose."""
