@@ -11,11 +11,11 @@ import pytest
 from PIL import Image
 
 from peng_geo.geo import angle_diff_deg
-from peng_geo.graph.headings import check_headings, motion_headings
+from peng_geo.graph.headings import ImageEvidence, PairMotion, check_headings, motion_headings, relative_yaw_deg
 from peng_geo.graph.images import build_from_images
 from peng_geo.imagery import camera_rotation
 from solvers import Camera
-from synth_fixtures import tiny_model, tiny_plan  # noqa: F401  (pytest fixtures)
+from synth_fixtures import photo_dir, tiny_model, tiny_plan  # noqa: F401  (pytest fixtures)
 
 
 @pytest.mark.parametrize("yaw_i, yaw_j, bearing, pitch", [(30, 200, 80, 0), (0, 0, 0, -8), (350, 95, 10, 5),
@@ -41,6 +41,7 @@ def test_check_headings_flags_stretches_and_each_source_chooses_as_documented():
     evidence[6] = np.nan
     travel = np.full(8, 20.0)
     travel[5] = 170.0                              # a camera facing away from its travel: not a compass error
+    evidence = ImageEvidence(evidence)
     check = check_headings(compass, travel, evidence, [list(range(8))], names, "auto")
     assert [s.images for s in check.stretches] == [["img1.jpg", "img2.jpg"], ["img6.jpg"]]
     assert [s.against for s in check.stretches] == ["images", "travel"]
@@ -52,7 +53,7 @@ def test_check_headings_flags_stretches_and_each_source_chooses_as_documented():
     odd = compass.copy()
     odd[3] = truth[3] + 100.0
     assert check_headings(odd, travel, evidence, [list(range(8))], names, "auto").yaw_deg[3] == pytest.approx(
-        evidence[3])
+        evidence.heading_deg[3])
     assert check.report()["flagged"] == 3 and "2 the images contradict are not used" in check.decision()
 
     kept = check_headings(compass, travel, evidence, [list(range(8))], names, "compass")
@@ -62,6 +63,38 @@ def test_check_headings_flags_stretches_and_each_source_chooses_as_documented():
     # Stretches do not cross sequences: img1 | img2 split.
     split = check_headings(compass, travel, evidence, [[0, 1], [2, 3, 4, 5, 6, 7]], names, "auto")
     assert [s.images for s in split.stretches] == [["img1.jpg"], ["img2.jpg"], ["img6.jpg"]]
+
+
+def test_relative_rotations_find_flips_that_phone_gnss_bearings_cannot():
+    """Phone GNSS 5 m off moves the images' absolute headings by tens of degrees: alone they flag unflipped
+    headings and miss flipped ones. The pairs' relative yaws (a degree) tie the compass headings together, and the
+    noisy headings only have to say, by majority, which of a group's two labellings is true."""
+    rng = np.random.default_rng(4)
+    n = 40
+    truth = rng.uniform(0, 360, n)
+    flipped = np.zeros(n, bool)
+    flipped[rng.choice(n, 4, replace=False)] = True
+    compass = truth + rng.normal(0, 3, n) + 180.0 * flipped
+    motion = truth + rng.normal(0, 45, n)                     # bearings between photos 5 m apart, GNSS 5 m off
+    pairs = tuple(PairMotion(k, k + 1, motion[k], motion[k + 1], float(truth[k + 1] - truth[k] + rng.normal(0, 1)),
+                             100) for k in range(n - 1))
+    names = [f"p{k}" for k in range(n)]
+    alone = check_headings(compass, np.full(n, np.nan), ImageEvidence(motion), [list(range(n))], names)
+    assert (alone.flagged != flipped).any()                 # motion alone gets some wrong with this noise
+    check = check_headings(compass, np.full(n, np.nan), ImageEvidence(motion, pairs), [list(range(n))], names)
+    np.testing.assert_array_equal(check.flagged, flipped)
+    assert check.report()["flagged_by_relative_rotation"] == 4
+    assert max(angle_diff_deg(check.yaw_deg, truth)) < 12.0   # flips turned back: the compass's own precision
+    # One wrong relative pose (a repeated facade) cannot flip the chain behind it: it is outvoted.
+    bad = list(pairs)
+    bad[10] = PairMotion(10, 11, motion[10], motion[11], float(truth[11] - truth[10] + 180.0), 50)
+    again = check_headings(compass, np.full(n, np.nan), ImageEvidence(motion, tuple(bad)), [list(range(n))], names)
+    assert (again.flagged != flipped).sum() <= 1
+
+
+def test_relative_yaw_of_a_camera_pair():
+    R = camera_rotation(75.0, 5.0) @ camera_rotation(30.0, -3.0).T
+    assert relative_yaw_deg(R) == pytest.approx(45.0, abs=0.5)
 
 
 def _street_sequence(folder: Path, plan, model, yaw_offsets: list[float]) -> tuple[list[str], np.ndarray]:
@@ -137,3 +170,34 @@ def test_a_compass_180_deg_off_for_half_the_images_is_flagged_at_build_with_the_
                         "--no-progress"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert f"{flipped[0]} .. {flipped[-1]}" in r.stderr and "not used: their yaw comes from the images" in r.stderr
+
+
+@pytest.mark.slow
+def test_flipped_stored_headings_of_a_photo_city_are_found_from_its_photos(photo_dir):
+    """The tiny photo city (passes both ways, photos facing along or across the road), two of its streets, with
+    three stored headings turned by 180 deg: the check of the graph against its photos flags exactly those it can
+    judge, none of the others, and turns them back to the truth within degrees."""
+    from peng_geo.graph.headings import graph_heading_check
+    from peng_geo.graph.io import load_graph
+    from peng_geo.graph.model import CityGraph
+    from peng_geo.synth import load_synth_city
+
+    full, city = load_graph(photo_dir / "graph.json"), load_synth_city(photo_dir)
+    truth = {n.id: n.yaw_deg for n in city.nodes}
+    chains = [[e.u, *e.secondary, e.v] for e in sorted(full.edges, key=lambda e: -e.length_m)[:2]]
+    used = sorted({k for c in chains for k in c})
+    new = {old: k for k, old in enumerate(used)}
+    graph = CityGraph.from_chains(node_ids=[full.node_ids[k] for k in used], lat=full.lat[used], lon=full.lon[used],
+                                  chains=[[new[k] for k in c] for c in chains], yaw_deg=full.yaw_deg[used],
+                                  street_images=[full.street_images[k] for k in used],
+                                  cameras=[full.cameras[k] for k in used], frame=full.frame)
+    flipped = np.zeros(graph.num_nodes, bool)
+    flipped[[2, graph.num_nodes // 2, graph.num_nodes - 3]] = True
+    stored = graph.replace_nodes(yaw_deg=(graph.yaw_deg + 180.0 * flipped) % 360.0)
+    check = graph_heading_check(stored, photo_dir)
+    judged = check.flagged | np.isfinite(check.evidence_deg)
+    assert judged.sum() >= 0.6 * graph.num_nodes   # 21 of 30 measured (the whole city: 124 of 141)
+    assert not (check.flagged & ~flipped).any(), [graph.node_ids[k] for k in np.flatnonzero(check.flagged & ~flipped)]
+    assert (check.flagged == flipped)[judged].all() and check.flagged.sum() >= 2
+    err = [angle_diff_deg(check.yaw_deg[k], truth[graph.node_ids[k]]) for k in np.flatnonzero(check.flagged)]
+    assert max(err) < 6.0, err

@@ -151,15 +151,11 @@ def _build(args: argparse.Namespace) -> int:
 
 
 def _warn_headings(check: dict | None, report: Path) -> None:
-    """Name the flagged compass stretches (the first three; all are in the report)."""
-    if not check or not check["flagged"]:
-        return
-    stretches = check["flagged_stretches"]
-    named = "; ".join(f"{s['images'][0]} .. {s['images'][-1]} ({len(s['images'])} images, "
-                      f"{s['median_disagreement_deg']:.0f} deg off the {s['against']})" for s in stretches[:3])
-    more = f"; and {len(stretches) - 3} more stretches" if len(stretches) > 3 else ""
-    print(f"peng-geo: warning: compass: {check['decision']}: {named}{more} (all listed in {report})",
-          file=sys.stderr)
+    from peng_geo.graph.headings import warning_text
+
+    text = warning_text(check, report)
+    if text:
+        print(f"peng-geo: warning: {text}", file=sys.stderr)
 
 
 def _publish(graph, out: Path, report: dict) -> None:

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 from peng_geo.cliutil import float_type, input_folder, int_type, output_folder
 from peng_geo.errors import UsageError
+from peng_geo.graph.headings import warning_text
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -39,6 +41,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="cut every node's satellite tile from this orthophoto instead of graph.json's tiles: a "
                    "GeoTIFF in any CRS, or a folder of XYZ (Web Mercator) tiles {z}/{x}/{y}.png|jpg; nodes outside "
                    "its coverage are rejected registrations (tiles cached in OUT/cache/orthophoto-*)")
+    p.add_argument("--heading-source", choices=("auto", "compass"), default="auto",
+                   help="photos: every stored yaw is first checked against the images (relative pose with the next "
+                        "photos + the bearing between them); auto (default) replaces the headings the images "
+                        "contradict by more than 90 deg (a reversed compass where it is a flip), compass keeps them "
+                        "(they are flagged in the report either way)")
     p.add_argument("--no-scale", action="store_true",
                    help="leave out the spacing ratios along edges (the metric link along a road)")
     p.add_argument("--no-junctions", action="store_true", help="skip the relative poses across junctions")
@@ -69,7 +76,7 @@ def _run(args: argparse.Namespace) -> int:
                          adjust=AdjustOptions(gnss_sigma_m=args.gnss_sigma, yaw_sigma_deg=args.yaw_sigma,
                                               use_relative=not args.no_relative, use_scale=not args.no_scale),
                          camera_height_m=args.camera_height, junctions=not args.no_junctions,
-                         colmap=not args.no_colmap)
+                         colmap=not args.no_colmap, heading_source=args.heading_source)
     r = refine_city(city, out, opts, store_dir=args.store, workers=args.workers, scheduler=args.scheduler,
                     progress=not args.quiet, orthophoto=args.orthophoto)
     s, src = r["satellite"], r["satellite_source"]
@@ -80,4 +87,7 @@ def _run(args: argparse.Namespace) -> int:
           f"{r['relative']['scale_ratios']} spacing ratios; shift median "
           f"{r['shift_m']['median']:.2f} m; sigma median {r['sigma_xy_m']['median']:.3f} m / "
           f"{r['sigma_yaw_deg']['median']:.3f} deg")
+    text = warning_text(r.get("heading_check"), out / "refine_report.json")
+    if text:
+        print(f"peng-geo: warning: {text}", file=sys.stderr)
     return 0

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import TYPE_CHECKING, Callable, Iterable
 
 import numpy as np
 
@@ -35,6 +35,9 @@ from peng_geo.errors import UsageError
 from peng_geo.geo import angle_diff_deg, wrap_deg
 from peng_geo.graph.camera import NodeCamera, photo_camera
 from solvers import estimate_relative_pose
+
+if TYPE_CHECKING:
+    from peng_geo.graph.model import CityGraph
 
 HEADING_SOURCES = ("auto", "compass", "travel")
 #: A heading further than this from its evidence is flagged (the issue's threshold: a flip, not compass noise).
@@ -64,9 +67,32 @@ class PairMotion:
 
     i: int
     j: int
-    heading_i_deg: float
+    heading_i_deg: float      # from the direction of j in i's frame and the GNSS bearing (absolute, GNSS-noisy)
     heading_j_deg: float
+    relative_yaw_deg: float   # yaw_j - yaw_i from the relative rotation alone (precise, knows no north)
     inliers: int
+
+
+@dataclass(frozen=True)
+class ImageEvidence:
+    """What the images say about N headings: ``heading_deg`` (N,) each image's absolute heading from its pairs'
+    motion (NaN where none), and the ``pairs`` behind it (their relative yaws tie the compass headings together)."""
+
+    heading_deg: np.ndarray
+    pairs: tuple[PairMotion, ...] = ()
+
+    @classmethod
+    def none(cls, n: int) -> "ImageEvidence":
+        return cls(np.full(n, np.nan))
+
+    def to_dict(self) -> dict:
+        return {"heading_deg": [None if not np.isfinite(v) else float(v) for v in self.heading_deg],
+                "pairs": [asdict(p) for p in self.pairs]}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ImageEvidence":
+        return cls(np.array([np.nan if v is None else v for v in d["heading_deg"]], float),
+                   tuple(PairMotion(**p) for p in d["pairs"]))
 
 
 @dataclass(frozen=True)
@@ -90,7 +116,11 @@ class HeadingCheck:
             "images", "travel" or "" (none).
         evidence_deg: (N,) the image-based heading, NaN where the images give none.
         disagreement_deg: (N,) |compass - evidence| where both exist, else NaN.
+        flagged: (N,) bool, the compass heading judged wrong by more than DISAGREE_DEG (:func:`check_headings`).
+        by_images: (N,) bool, flagged on the images' evidence (the rest: on the direction of travel alone).
         stretches: the flagged stretches.
+        unchecked: compass headings with nothing to judge them by (no image pose, no direction of travel).
+        by_relative: of the flagged, how many the relative rotations with their neighbours decided.
     """
 
     source: str
@@ -98,19 +128,16 @@ class HeadingCheck:
     origin: np.ndarray
     evidence_deg: np.ndarray
     disagreement_deg: np.ndarray
+    flagged: np.ndarray
+    by_images: np.ndarray
     stretches: list[FlaggedStretch] = field(default_factory=list)
-
-    @property
-    def flagged(self) -> np.ndarray:
-        """(N,) bool: the compass heading disagrees with its evidence by more than DISAGREE_DEG."""
-        return np.nan_to_num(self.disagreement_deg, nan=0.0) > DISAGREE_DEG
-
-    unchecked: int = 0   # compass headings with nothing to compare them with (no image pose, no direction of travel)
+    unchecked: int = 0
+    by_relative: int = 0
 
     @property
     def overridden(self) -> np.ndarray:
         """(N,) bool: flagged by the images themselves, the compass heading not used under ``auto``."""
-        return self.flagged & np.isfinite(self.evidence_deg)
+        return self.flagged & self.by_images
 
     def decision(self) -> str:
         """One sentence: what was flagged and what the chosen source did with it."""
@@ -135,6 +162,7 @@ class HeadingCheck:
         return {"heading_source": self.source, "compared": int(np.isfinite(self.disagreement_deg).sum()),
                 "unchecked": self.unchecked,
                 "with_image_evidence": int(np.isfinite(self.evidence_deg).sum()),
+                "flagged_by_relative_rotation": self.by_relative,
                 "flagged": int(self.flagged.sum()), "yaw_from": counts, "decision": self.decision(),
                 "flagged_stretches": [asdict(s) for s in self.stretches]}
 
@@ -150,6 +178,12 @@ def bearing_deg(a: np.ndarray, b: np.ndarray) -> float:
     """Bearing (degrees clockwise from north) from local point a to b, (2,) east/north metres each."""
     d = np.asarray(b, float) - np.asarray(a, float)
     return float(np.degrees(np.arctan2(d[0], d[1])) % 360.0)
+
+
+def relative_yaw_deg(R: np.ndarray) -> float:
+    """yaw_j - yaw_i (degrees, clockwise) of camera j from camera i, ``x_j = R @ x_i + t``: the horizontal angle, in
+    i's frame, of j's optical axis (``R^T e_z``, the third row of R)."""
+    return float(np.degrees(np.arctan2(R[2, 0], R[2, 2])))
 
 
 def motion_headings(R: np.ndarray, t: np.ndarray, bearing_ij_deg: float) -> tuple[float, float]:
@@ -217,12 +251,12 @@ def pair_motion(i: int, j: int, features: Callable[[int], "matchers.Features | N
     if not rel.success or int(rel.inliers.sum()) < MIN_INLIERS:
         return None
     h_i, h_j = motion_headings(rel.pose.R, rel.pose.t, bearing_deg(xy[i], xy[j]))
-    return PairMotion(i, j, h_i, h_j, int(rel.inliers.sum()))
+    return PairMotion(i, j, h_i, h_j, relative_yaw_deg(rel.pose.R), int(rel.inliers.sum()))
 
 
 def image_evidence(paths: list[Path], sequences: list[list[int]], xy: np.ndarray,
-                   cameras: list[NodeCamera | None], progress: Callable | None = None) -> np.ndarray:
-    """Each image's heading from the images (N,), NaN where no pair gives one.
+                   cameras: list[NodeCamera | None], progress: Callable | None = None) -> ImageEvidence:
+    """Each image's heading from the images (N,), NaN where no pair gives one, and the pairs behind them.
 
     Args:
         paths: (N,) image files; xy: (N, 2) their positions (local metres, east/north); cameras: (N,) their
@@ -238,26 +272,27 @@ def image_evidence(paths: list[Path], sequences: list[list[int]], xy: np.ndarray
     matcher = matchers.get_matcher("sift", resize_max=EVIDENCE_RESIZE_PX, max_keypoints=2000)
     votes: dict[int, list[tuple[float, int]]] = {}
     tried: set[tuple[int, int]] = set()
+    found: list[PairMotion] = []
     forward = partners(sequences, xy)
-    _vote(forward, paths, cameras, xy, matcher, votes, tried, progress)
+    _vote(forward, paths, cameras, xy, matcher, votes, tried, found, progress)
     # An image none of whose successors gave a pose (the last photos of a run facing one way) tries its
     # predecessors: few images, so no progress bar.
     alone = [(i, near) for i, near in partners(sequences, xy, backwards=True) if i not in votes]
-    _vote(alone, paths, cameras, xy, matcher, votes, tried, None)
+    _vote(alone, paths, cameras, xy, matcher, votes, tried, found, None)
     # Still alone (a photo of a facade its neighbours along the road do not face): the nearest images of any
     # sequence, a road crossing it or the pass the other way.
     members = sorted({i for seq in sequences for i in seq})
     alone = [(i, near) for i, near in nearby(members, xy) if i not in votes]
-    _vote(alone, paths, cameras, xy, matcher, votes, tried, None)
+    _vote(alone, paths, cameras, xy, matcher, votes, tried, found, None)
     out = np.full(len(paths), np.nan)
     for k, v in votes.items():
         out[k] = _combine(v)
-    return out
+    return ImageEvidence(out, tuple(found))
 
 
 def _vote(plan: list[tuple[int, list[int]]], paths: list[Path], cameras: list[NodeCamera | None], xy: np.ndarray,
           matcher: matchers.FeatureMatcher, votes: dict[int, list[tuple[float, int]]], tried: set[tuple[int, int]],
-          progress: Callable | None) -> None:
+          found: list[PairMotion], progress: Callable | None) -> None:
     """Pair each image of ``plan`` with the first of its partners that gives a pose; add both images' votes."""
     last_use = {k: n for n, (i, near) in enumerate(plan) for k in (i, *near)}
     cache: dict[int, matchers.Features | None] = {}
@@ -277,6 +312,7 @@ def _vote(plan: list[tuple[int, list[int]]], paths: list[Path], cameras: list[No
             tried.add((min(i, j), max(i, j)))
             motion = pair_motion(i, j, features, cameras, xy, matcher)
             if motion is not None:
+                found.append(motion)
                 votes.setdefault(i, []).append((motion.heading_i_deg, motion.inliers))
                 votes.setdefault(j, []).append((motion.heading_j_deg, motion.inliers))
                 break
@@ -293,41 +329,122 @@ def _combine(votes: list[tuple[float, int]]) -> float:
     return float(np.degrees(np.arctan2((w * np.sin(a)).sum(), (w * np.cos(a)).sum())) % 360.0)
 
 
-def check_headings(compass_deg: np.ndarray, travel_deg: np.ndarray, evidence_deg: np.ndarray,
+def check_headings(compass_deg: np.ndarray, travel_deg: np.ndarray, evidence: ImageEvidence,
                    sequences: list[list[int]], names: list[str], heading_source: str = "auto") -> HeadingCheck:
-    """Compare compass headings with their evidence, flag the stretches that disagree, and choose each yaw.
+    """Judge each compass heading, flag the stretches that are wrong, and choose each yaw.
+
+    Two kinds of image evidence, strongest first:
+
+    * **relative rotations** (:func:`flip_labels`): a pair's images give ``yaw_j - yaw_i`` to a degree; where the
+      two compass headings differ from it by more than DISAGREE_DEG exactly one of them is flipped. The pairs tie
+      the images into groups whose flips are known relative to each other; which of a group's two labellings is
+      true is decided by the images' absolute headings (motion and GNSS bearing: noisy by tens of degrees with
+      phone GNSS, but a flip is 180), by weighted majority.
+    * **motion alone**, for an image in no pair with a compass on both ends: flagged when its compass is more than
+      DISAGREE_DEG from the heading its motion gives.
+
+    Without image evidence a compass is compared with the direction of travel (flagged, never acted on under auto).
 
     Args:
         compass_deg: (N,) compass headings, NaN where an image has none.
-        travel_deg: (N,) directions of travel, NaN where unknown (a lone image).
-        evidence_deg: (N,) image-based headings (:func:`image_evidence`), NaN where the images give none.
+        travel_deg: (N,) directions of travel, NaN where unknown (a lone image, a city graph).
+        evidence: the images' evidence (:func:`image_evidence`; ``ImageEvidence.none(N)`` for none).
         sequences: the capture sequences (lists of image indices in capture order): stretches do not cross them.
         names: (N,) image names for the report.
         heading_source: one of HEADING_SOURCES.
     """
     check_source(heading_source)
-    compass, travel, evidence = (np.asarray(a, float) for a in (compass_deg, travel_deg, evidence_deg))
-    against = np.where(np.isfinite(evidence), evidence, travel)
+    compass, travel = np.asarray(compass_deg, float), np.asarray(travel_deg, float)
+    motion = np.asarray(evidence.heading_deg, float)
+    labels = flip_labels(compass, motion, evidence.pairs)
+    against = np.where(np.isfinite(motion), motion, travel)
     disagreement = np.where(np.isfinite(compass) & np.isfinite(against), angle_diff_deg(compass, against), np.nan)
-    flagged = np.nan_to_num(disagreement, nan=0.0) > DISAGREE_DEG
-    yaw, origin = _choose(compass, travel, evidence, flagged, heading_source)
-    stretches = _stretches(flagged, disagreement, np.isfinite(evidence), sequences, names)
-    unchecked = int((np.isfinite(compass) & ~np.isfinite(against)).sum())
-    return HeadingCheck(heading_source, yaw, origin, evidence, disagreement, stretches, unchecked)
+    by_motion = np.nan_to_num(disagreement, nan=0.0) > DISAGREE_DEG
+    flagged = np.where(labels >= 0, labels == 1, by_motion)
+    by_images = flagged & ((labels >= 0) | np.isfinite(motion))
+    yaw, origin = _choose(compass, travel, motion, flagged & by_images, labels == 1, heading_source)
+    stretches = _stretches(flagged, disagreement, by_images, sequences, names)
+    unchecked = int((np.isfinite(compass) & ~np.isfinite(against) & (labels < 0)).sum())
+    return HeadingCheck(heading_source, yaw, origin, motion, disagreement, flagged, by_images, stretches, unchecked,
+                        int((labels == 1).sum()))
 
 
-def _choose(compass: np.ndarray, travel: np.ndarray, evidence: np.ndarray, flagged: np.ndarray,
-            source: str) -> tuple[np.ndarray, np.ndarray]:
-    """Each image's yaw and its origin, by the order of preference of ``source``."""
+#: Costs of the flip labelling (:func:`flip_labels`), in units of one image whose motion heading disagrees with its
+#: label: breaking a pair's relative rotation costs this many such images (a relative rotation is good to a degree,
+#: a phone-GNSS motion heading to tens), so a wrong pair in a chain is cut only when the images beyond it say so.
+PAIR_COST = 3.0
+#: ... and each flip a little (no evidence either way: the compass is believed).
+FLIP_COST = 0.01
+
+
+def flip_labels(compass: np.ndarray, motion: np.ndarray, pairs: Iterable[PairMotion]) -> np.ndarray:
+    """(N,) int: 1 where a compass heading is flipped, 0 where it is not, -1 where no pair with a compass on both
+    ends decides it. See :func:`check_headings`.
+
+    Each pair with a compass on both ends says whether its two labels are equal (the compass difference agrees with
+    the relative yaw within DISAGREE_DEG) or differ. The labelling minimises PAIR_COST per broken pair + 1 per image
+    whose heading (compass, reversed where flipped) is more than DISAGREE_DEG from its motion heading + FLIP_COST
+    per flip. The pairs, most inliers first, are first joined into a spanning forest (union-find keeping each
+    image's flip relative to its tree's root; a pair contradicting its tree is left out); relative to those roots
+    every kept pair asks for equal labels, so the minimum is one minimum s-t cut (networkx), exact."""
+    import networkx as nx
+
+    n = len(compass)
+    parent, parity = list(range(n)), [0] * n
+
+    def find(k: int) -> tuple[int, int]:
+        p = 0
+        while parent[k] != k:
+            p ^= parity[k]
+            k = parent[k]
+        return k, p
+    kept: list[tuple[int, int]] = []
+    for pm in sorted(pairs, key=lambda q: -q.inliers):
+        i, j = pm.i, pm.j
+        if i == j or not (np.isfinite(compass[i]) and np.isfinite(compass[j])):
+            continue
+        odd = int(angle_diff_deg(compass[j] - compass[i], pm.relative_yaw_deg) > DISAGREE_DEG)
+        (ri, pi), (rj, pj) = find(i), find(j)
+        if ri != rj:
+            parent[ri], parity[ri] = rj, pi ^ pj ^ odd
+            kept.append((i, j))
+        elif pi ^ pj == odd:
+            kept.append((i, j))     # consistent with its tree: a second link, strengthening it
+    linked = sorted({k for pair in kept for k in pair})
+    labels = np.full(n, -1)
+    if not linked:
+        return labels
+    rel = {k: find(k)[1] for k in linked}      # x_k = z_k xor rel[k]; kept pairs ask z_i == z_j
+    g = nx.DiGraph()
+    for k in linked:
+        cost = [FLIP_COST * (b ^ rel[k]) for b in (0, 1)]     # cost of z_k = 0, 1
+        if np.isfinite(motion[k]):
+            for b in (0, 1):
+                cost[b] += float(angle_diff_deg(compass[k] + 180.0 * (b ^ rel[k]), motion[k]) > DISAGREE_DEG)
+        g.add_edge("s", k, capacity=cost[1])   # cut when k takes z = 1
+        g.add_edge(k, "t", capacity=cost[0])   # cut when k takes z = 0
+    for i, j in kept:
+        for a, b in ((i, j), (j, i)):
+            g.add_edge(a, b, capacity=g.get_edge_data(a, b, {"capacity": 0.0})["capacity"] + PAIR_COST)
+    _, (source_side, _) = nx.minimum_cut(g, "s", "t")
+    for k in linked:
+        labels[k] = (0 if k in source_side else 1) ^ rel[k]
+    return labels
+
+
+def _choose(compass: np.ndarray, travel: np.ndarray, evidence: np.ndarray, contradicted: np.ndarray,
+            flipped: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """Each image's yaw and its origin, by the order of preference of ``source``. ``contradicted``: flagged on the
+    images' evidence; ``flipped``: among them, known flips (relative rotations) that become the reversed compass."""
     # auto drops a compass heading only where the images contradict it: the direction of travel alone also
     # disagrees with a camera that faces sideways or backwards, which photos of a street often do.
-    contradicted = flagged & np.isfinite(evidence)
     use_compass = np.isfinite(compass) & ((source == "compass") | ((source == "auto") & ~contradicted))
     if source == "travel":
         use_compass = np.isfinite(compass) & ~np.isfinite(travel)   # a lone image keeps its compass
     reversed_ = compass + 180.0
-    use_reversed = (~use_compass & np.isfinite(compass) & np.isfinite(evidence) & (source == "auto")
-                    & (angle_diff_deg(np.nan_to_num(reversed_), np.nan_to_num(evidence)) < FLIP_MATCH_DEG))
+    near_reverse = angle_diff_deg(np.nan_to_num(reversed_), np.nan_to_num(evidence)) < FLIP_MATCH_DEG
+    use_reversed = (~use_compass & np.isfinite(compass) & (source == "auto") & contradicted
+                    & (flipped | (np.isfinite(evidence) & near_reverse)))
     use_images = ~use_compass & ~use_reversed & np.isfinite(evidence) & (source == "auto")
     use_travel = ~use_compass & ~use_reversed & ~use_images & np.isfinite(travel)
     yaw = np.full(len(compass), np.nan)
@@ -338,42 +455,52 @@ def _choose(compass: np.ndarray, travel: np.ndarray, evidence: np.ndarray, flagg
     return yaw, origin.astype(str)
 
 
-def _stretches(flagged: np.ndarray, disagreement: np.ndarray, has_images: np.ndarray, sequences: list[list[int]],
+def _stretches(flagged: np.ndarray, disagreement: np.ndarray, by_images: np.ndarray, sequences: list[list[int]],
                names: list[str]) -> list[FlaggedStretch]:
-    out = []
+    """Runs of flagged images along each sequence; an image in several sequences (a junction of a city graph)
+    belongs to the first run that reaches it."""
+    out, placed = [], set()
     for s, seq in enumerate(sequences):
         run: list[int] = []
         for i in list(seq) + [None]:
-            if i is not None and flagged[i]:
+            if i is not None and flagged[i] and i not in placed:
                 run.append(i)
+                placed.add(i)
                 continue
             if run:
-                out.append(FlaggedStretch(s, [names[k] for k in run], float(np.median(disagreement[run])),
-                                          "images" if has_images[run].all() else "travel"))
+                d = disagreement[run]
+                out.append(FlaggedStretch(s, [names[k] for k in run],
+                                          float(np.nanmedian(d)) if np.isfinite(d).any() else float("nan"),
+                                          "images" if by_images[run].all() else "travel"))
                 run = []
     return out
 
 
-def graph_heading_check(graph: "CityGraph", image_root: Path, heading_source: str = "auto",
+def graph_sequences(graph: CityGraph) -> list[list[int]]:
+    """A city graph's sequences for the check: each edge's chain (u, secondary nodes, v), in order along the road."""
+    return [[e.u, *e.secondary, e.v] for e in graph.edges]
+
+
+def graph_evidence(graph: CityGraph, image_root: Path, progress: Callable | None = None) -> ImageEvidence:
+    """:func:`image_evidence` for a city graph's photos (N,): along each edge's chain; nodes whose street image is
+    missing, or a panorama (its yaw is a column, not a heading to check), give none."""
+    paths = [Path(image_root) / p if p is not None else Path("") for p in graph.street_images]
+    photo = [p.is_file() and not _is_panorama(p) for p in paths]
+    sequences = [[i for i in seq if photo[i]] for seq in graph_sequences(graph)]
+    return image_evidence(paths, sequences, graph.xy, list(graph.cameras), progress)
+
+
+def graph_heading_check(graph: CityGraph, image_root: Path, heading_source: str = "auto",
                         progress: Callable | None = None) -> HeadingCheck:
     """:func:`check_headings` of a city graph's node yaws (its stored compass headings) against its photos.
 
-    The sequences are the edges' chains (u, secondary nodes, v: the order along the road). A graph keeps no capture
-    order, so there is no direction of travel to fall back on (the photos of an edge may come from passes either
-    way): a node is checked, and under ``auto`` replaced, only where its images give a pose. Nodes whose street
-    image is missing, or a panorama (a panorama has no heading to check: its yaw is a column), give no evidence.
+    A graph keeps no capture order, so there is no direction of travel to fall back on (the photos of an edge may
+    come from passes either way): a node is checked, and under ``auto`` replaced, only where its images give a
+    pose (:func:`graph_evidence`).
     """
-    from peng_geo.graph.model import CityGraph  # noqa: F401  (the type, for readers; graph.model imports nothing here)
-
-    n = graph.num_nodes
-    sequences = [[e.u, *e.secondary, e.v] for e in graph.edges]
-    paths = [Path(image_root) / p if p is not None else Path("") for p in graph.street_images]
-    cameras = list(graph.cameras)
-    photo = [p.is_file() and not _is_panorama(p) for p in paths]
-    evidence = image_evidence(paths, [[i for i in seq if photo[i]] for seq in sequences], graph.xy, cameras,
-                              progress)
-    return check_headings(np.asarray(graph.yaw_deg, float), np.full(n, np.nan), evidence, sequences,
-                          list(graph.node_ids), heading_source)
+    return check_headings(np.asarray(graph.yaw_deg, float), np.full(graph.num_nodes, np.nan),
+                          graph_evidence(graph, image_root, progress), graph_sequences(graph), list(graph.node_ids),
+                          heading_source)
 
 
 def _is_panorama(path: Path) -> bool:
@@ -386,3 +513,14 @@ def _is_panorama(path: Path) -> bool:
     except Exception:
         return False
     return abs(w / h - 2.0) < 0.05
+
+
+def warning_text(report: dict | None, where: Path) -> str | None:
+    """The one-line warning naming a check's flagged stretches (the first three; all are in ``where``), or None."""
+    if not report or not report["flagged"]:
+        return None
+    stretches = report["flagged_stretches"]
+    named = "; ".join(f"{s['images'][0]} .. {s['images'][-1]} ({len(s['images'])} images, "
+                      f"{s['median_disagreement_deg']:.0f} deg off the {s['against']})" for s in stretches[:3])
+    more = f"; and {len(stretches) - 3} more stretches" if len(stretches) > 3 else ""
+    return f"compass: {report['decision']}: {named}{more} (all listed in {where})"

@@ -45,7 +45,7 @@ from peng_geo.geo import LocalFrame, fast_initial_bearing_deg
 from peng_geo.graph.camera import NodeCamera
 from peng_geo.graph.capture import (Capture, merge, read_exif, read_mapillary, read_positions, read_xmp,
                                     with_image_size)
-from peng_geo.graph.headings import HeadingCheck, check_headings, check_source, image_evidence
+from peng_geo.graph.headings import HeadingCheck, ImageEvidence, check_headings, check_source, image_evidence
 from peng_geo.graph.colmap_model import colmap_captures, read_colmap_text
 from peng_geo.graph.model import CityGraph
 from peng_geo.graph.topology import decompose
@@ -493,7 +493,7 @@ def _checked_headings(folder: Path, records: list[ImageRecord], sequences: list[
     """Every record's compass heading checked against the images and the direction of travel."""
     compass = np.array([np.nan if r.heading_deg is None else r.heading_deg for r in records])
     travel = _travel_direction(sequences, lat, lon, xy)
-    evidence = np.full(len(records), np.nan)
+    evidence = ImageEvidence.none(len(records))
     # The images are matched only where their evidence can change something: a compass to check, or (auto) a yaw
     # that would otherwise be the direction of travel.
     if heading_source != "travel" and (np.isfinite(compass).any() or heading_source == "auto"):

@@ -2,6 +2,9 @@
 
 Phases (each task's cache file is its "done" marker, written atomically, so a killed run resumes):
 
+0. the stored yaws of photos checked against their images (:mod:`peng_geo.graph.headings`; the evidence cached in
+   ``OUT/cache/headings-<graph>.json``): under ``heading_source="auto"`` a heading the images contradict by more
+   than 90 deg (a flipped compass) is replaced before any other phase uses it; ``report["heading_check"]``;
 1. per node, :func:`~peng_geo.refine.satellite.register_to_tile` -> ``OUT/cache/satellite-<config>/<node>.json``;
    its tile is graph.json's, or with ``orthophoto`` one cut from it first (:mod:`peng_geo.refine.orthophoto`,
    ``OUT/cache/orthophoto-<digest>/<node>.png``; a node outside its coverage is a rejected registration);
@@ -38,6 +41,7 @@ import numpy as np
 
 from peng_geo.fileio import atomic_write_json
 from peng_geo.graph.camera import NodeCamera
+from peng_geo.graph.headings import ImageEvidence, check_headings, graph_evidence, graph_sequences
 from peng_geo.graph.io import load_graph
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import load_image
@@ -65,10 +69,16 @@ class RefineOptions:
     camera_height_m: float | None = None
     junctions: bool = True
     colmap: bool = True
+    heading_source: str = "auto"    # photos' stored yaws checked against their images first (graph.headings)
+
+    def __post_init__(self) -> None:
+        if self.heading_source not in ("auto", "compass"):   # a graph keeps no direction of travel
+            raise RefineError(f"heading_source must be 'auto' or 'compass', got {self.heading_source!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {"satellite": self.satellite.to_dict(), "adjust": self.adjust.to_dict(),
-                "camera_height_m": self.camera_height_m, "junctions": self.junctions, "colmap": self.colmap}
+                "camera_height_m": self.camera_height_m, "junctions": self.junctions, "colmap": self.colmap,
+                "heading_source": self.heading_source}
 
 
 # ---------------------------------------------------------------------------------------------------- tasks
@@ -201,10 +211,17 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
                            "source_graph_sha256": sha, "options": opts.to_dict()})
     timings: dict[str, float] = {}
 
+    # Phase 0: the stored yaws checked against the photos (a flipped compass would mislead every later phase).
+    t = time.perf_counter()
+    graph, headings = _checked_headings(city, graph, out, sha, opts.heading_source, progress)
+    timings["headings_s"] = time.perf_counter() - t
+
     # Phase 1: satellite registration per node (tiles from graph.json, or cut from the orthophoto first).
     t = time.perf_counter()
     ortho = _orthophoto_tiles(ortho_source, graph, out, opts, sha, workers, scheduler, progress)
     source_key = [ortho.digest] if ortho is not None else []      # graph.json's tiles: the key it always had
+    if headings["replaced"]:                                        # yaws the check changed: their own registrations
+        source_key.append(_digest(np.round(graph.yaw_deg, 6).tolist()))
     sat_dir = out / "cache" / f"satellite-{_digest([sha, opts.satellite.to_dict(), height, VERSION] + source_key)}"
     sat_dir.mkdir(parents=True, exist_ok=True)
     sat_files, sat_args, missing = {}, [], {}
@@ -261,10 +278,35 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
     timings["total_s"] = time.perf_counter() - t0
     report = _report(graph, solution, registrations, missing, problem, observations, failures, colmap, timings,
                      opts, height)
+    report["heading_check"] = headings
     report["satellite_source"] = ortho.report() if ortho is not None else {"kind": "tiles",
                                                                            "from": "graph.json satellite_images"}
     atomic_write_json(out / "refine_report.json", report, indent=1)
     return report
+
+
+def _checked_headings(city: Path, graph: CityGraph, out: Path, sha: str, heading_source: str,
+                      progress: bool) -> tuple[CityGraph, dict]:
+    """The graph with the yaws the heading check replaces (``auto``: flips the photos contradict), and the check's
+    report (plus ``replaced``: how many yaws changed). The images' evidence is cached per source graph."""
+    from tqdm import tqdm
+
+    path = out / "cache" / f"headings-{_digest([sha, VERSION, 2])}.json"
+    if path.is_file():
+        evidence = ImageEvidence.from_dict(json.loads(path.read_text(encoding="utf-8")))
+    else:
+        def bar(items):
+            return tqdm(items, desc="heading check", unit="img", disable=not progress, leave=False)
+        evidence = graph_evidence(graph, city, bar)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(path, evidence.to_dict())
+    check = check_headings(np.asarray(graph.yaw_deg, float), np.full(graph.num_nodes, np.nan), evidence,
+                           graph_sequences(graph), list(graph.node_ids), heading_source)
+    replaced = np.isin(check.origin, ("reversed", "images"))
+    report = {**check.report(), "replaced": int(replaced.sum())}
+    if not replaced.any():
+        return graph, report
+    return graph.replace_nodes(yaw_deg=np.where(replaced, check.yaw_deg, graph.yaw_deg)), report
 
 
 def _orthophoto_tiles(source: OrthophotoSource | None, graph: CityGraph, out: Path, opts: RefineOptions, sha: str,
