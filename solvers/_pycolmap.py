@@ -171,7 +171,14 @@ def bundle_adjust(points: np.ndarray, point_of: np.ndarray, view_of: np.ndarray,
     options.ceres.loss_function_scale = float(loss_scale_px)
     options.ceres.solver_options.max_num_iterations = int(max_iterations)
     options.ceres.solver_options.num_threads = 1
-    pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    # Ceres logs (glog WARNING) each rejected Levenberg-Marquardt step ("Unable to perform dense Cholesky
+    # factorization") and retries with more damping: normal for far points, noise on the user's terminal.
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 2
+    try:
+        pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    finally:
+        pycolmap.logging.minloglevel = level
     out_points = np.array(points, float, copy=True)
     for p, pid in point_ids.items():
         out_points[p] = np.asarray(rec.points3D[pid].xyz, float)
