@@ -178,6 +178,17 @@ def run_pipeline(files: CityFiles, variant: str, out: Path, backends: tuple[str,
 
 
 # ---------------------------------------------------------------------------------------------------- consistency
+def similarity_2d(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(scale, R (2, 2), shift (2,)) minimising |scale R src + shift - dst|^2 over (N, 2) points (Umeyama)."""
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    dot, cross = float(np.sum(a * b)), float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
+    angle = math.atan2(cross, dot)
+    R = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    scale = math.hypot(cross, dot) / max(float(np.sum(a * a)), 1e-12)
+    return scale, R, md - scale * ms @ R.T
+
+
 def spread_after_fit_m(estimate: np.ndarray, truth: np.ndarray) -> dict[str, float | None]:
     """How consistent (N, 2) estimated positions are with their (N, 2) truths, beyond a shared error: the RMS of
     (estimate - truth) after removing its mean (``offset``), the best rigid motion (``rigid``: offset and a turn)
@@ -189,15 +200,23 @@ def spread_after_fit_m(estimate: np.ndarray, truth: np.ndarray) -> dict[str, flo
     e, t = np.asarray(estimate, float).reshape(-1, 2), np.asarray(truth, float).reshape(-1, 2)
     if len(e) < 3:
         return {"offset": None, "rigid": None, "similarity": None}
+    scale, R, _ = similarity_2d(t, e)
     a, b = t - t.mean(0), e - e.mean(0)
-    dot, cross = float(np.sum(a * b)), float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
-    angle = math.atan2(cross, dot)
-    R = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
-    scale = math.hypot(cross, dot) / float(np.sum(a * a))
 
     def rms(residual: np.ndarray) -> float:
         return float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1))))
     return {"offset": rms(b - a), "rigid": rms(b - a @ R.T), "similarity": rms(b - scale * a @ R.T)}
+
+
+def ideal_fix_spread(ds: PhotoSet, seed: int) -> dict[str, float | None]:
+    """What perfectly consistent references would leave of the noisy GNSS: the true reference positions placed on
+    their noisy metadata by a similarity fit (all the GNSS can tell), applied to the queries' true positions;
+    :func:`spread_after_fit_m` of the result. The floor any image-based method meets on this noise."""
+    refs = list(ds.reference_views("noisy", seed).values())
+    true_c = np.array([v.true_pose.center[:2] for v in refs])
+    scale, R, shift = similarity_2d(true_c, np.array([v.pose.center[:2] for v in refs]))
+    q = np.array([ds.views[i].true_pose.center[:2] for i, _, _ in ds.queries])
+    return spread_after_fit_m(scale * q @ R.T + shift, q)
 
 
 def fix_spread(records: Path, truth_csv: Path) -> dict[str, float | None]:
@@ -335,7 +354,8 @@ def main(argv: list[str] | None = None) -> int:
         meta["datasets"][name] = {"source": str(ds.source), "description": ds.description, "n_refs": len(ds.refs),
                                   "n_queries": n, **ds.notes,
                                   "reference_metadata_error": {v: reference_metadata_error(ds, v, args.seed)
-                                                               for v in args.variants}}
+                                                               for v in args.variants},
+                                  "ideal_fix_spread_noisy_m": ideal_fix_spread(ds, args.seed)}
         for variant in args.variants:
             tag = f"{name}-{variant}"
             files = write_city(ds, variant, _fresh(out / "cities" / tag, out), _fresh(out / "queries" / tag, out),
