@@ -68,7 +68,8 @@ def chain_headings(store: ReferenceStore, edge: int) -> list[tuple[int, float]]:
 def chain_views(store: ReferenceStore, edge: int, direction: str) -> list[View]:
     """The views along ``edge`` usable by a query facing ``direction``, in chain order u -> v: per node its crop
     facing that way (within 45 deg of the road), and its photos whatever they face (see the module docstring);
-    a photo that overlaps no other view of the chain is left out (it cannot be triangulated)."""
+    a photo whose metadata frustum overlaps no other view of the chain is left out (it cannot be triangulated),
+    unless the photos are chained from their images (their metadata frusta are then not to be trusted)."""
     flip = 0.0 if direction == "forward" else 180.0
     views: list[View] = []
     for node, heading in chain_headings(store, edge):
@@ -83,7 +84,7 @@ def chain_views(store: ReferenceStore, edge: int, direction: str) -> list[View]:
         for v in picked:
             if all(w.name != v.name for w in views):
                 views.append(v)
-    if any(not v.is_crop for v in views):
+    if any(not v.is_crop for v in views) and not _chained_from_images(store, edge):
         min_overlap = store.config.priors.min_covisibility
         views = [v for v in views if any(w is not v and frustum_overlap(v.camera, v.pose, w.camera, w.pose)
                                          >= min_overlap for w in views)]
@@ -117,8 +118,14 @@ def relative_pairs(pairs: list[tuple[int, int]]) -> list[tuple[int, int]]:
 def _measure(store: ReferenceStore, matcher: Any, edge: int) -> tuple[dict[str, list[View]], list[_Measured],
                                                                    dict[tuple[str, str], Any]]:
     """Per direction the chain views and the relative poses of ``relative_pairs``; and the matches of every covisible
-    pair (for the edge's cloud), each pair matched once even when it serves both directions."""
+    pair (for the edge's cloud), each pair matched once even when it serves both directions.
+
+    Photos whose metadata is metres off (:func:`_chained_from_images`) cannot be paired by their metadata frusta (a
+    flipped compass, 5 m of GNSS): every pair within ``cloud_max_span`` is matched, and the relative pose of each
+    with at least twice ``adjust_min_inliers`` matches is estimated (a pair facing apart has few, and its RANSAC
+    would spend its whole budget on outliers)."""
     opts = store.config.priors
+    by_images = _chained_from_images(store, edge)
     views_by_dir, measured, matches = {}, [], {}
 
     def match(va: View, vb: View) -> Any:
@@ -131,12 +138,12 @@ def _measure(store: ReferenceStore, matcher: Any, edge: int) -> tuple[dict[str, 
     for direction in DIRECTIONS:
         views = chain_views(store, edge, direction)
         views_by_dir[direction] = views
-        pairs = covisible_pairs(views, opts.cloud_max_span, opts.min_covisibility)
-        measure = set(relative_pairs(pairs))
+        pairs = covisible_pairs(views, opts.cloud_max_span, 0.0 if by_images else opts.min_covisibility)
+        measure = set(pairs if by_images else relative_pairs(pairs))
         for i, j in pairs:
             va, vb = views[i], views[j]
             m = match(va, vb)
-            if (i, j) not in measure:
+            if (i, j) not in measure or (by_images and len(m.keypoints0) < 2 * opts.adjust_min_inliers):
                 continue
             if (va.name, vb.name) not in relatives:
                 relatives[(va.name, vb.name)] = estimate_relative_pose(
@@ -259,12 +266,12 @@ def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePr
     else:   # tilted photos: the level-camera model does not apply; bundle adjustment with priors below
         corrections, info = {}, {"nodes": len({v.node for v in all_views.values()}), "adjusted": False}
         poses = {name: v.pose for name, v in all_views.items()}
-    if not level and opts.bundle_adjust and opts.image_chain and \
-            _metadata_sigmas(store)[0] >= opts.image_chain_min_sigma_m:
+    if not level and _chained_from_images(store, edge):
         # Metres-off GNSS: a cloud triangulated from it keeps only the matches its errors happen to explain, and the
         # adjustment then stays near it (forward motion trades a camera's error along the road for its points'
         # depths). Poses chained from the images' own relative poses start it where the images agree.
-        chained, chain_info = chain_from_images(list(all_views.values()), measured, poses, opts.adjust_min_inliers)
+        chained, chain_info = chain_from_images(list(all_views.values()), measured, poses, opts.adjust_min_inliers,
+                                                _metadata_sigmas(store)[0])
         poses = {**poses, **chained}
         info["image_chain"] = chain_info
     clouds = _clouds(views_by_dir, poses, matches, opts)
@@ -305,6 +312,15 @@ def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePr
                      clouds)
 
 
+def _chained_from_images(store: ReferenceStore, edge: int) -> bool:
+    """Whether the edge's photos are chained from their images (``PriorOptions.image_chain``): photos, adjusted, and
+    metadata at least ``image_chain_min_sigma_m`` off."""
+    opts = store.config.priors
+    views = [v for node, _ in chain_headings(store, edge) for v in store.views_of(node)]
+    return (opts.bundle_adjust and opts.image_chain and bool(views) and not all(v.is_level for v in views)
+            and _metadata_sigmas(store)[0] >= opts.image_chain_min_sigma_m)
+
+
 def _metadata_sigmas(store: ReferenceStore) -> tuple[float, float]:
     """(position sigma m, rotation sigma deg) of the references' metadata: the store's options, else the graph's."""
     opts, meta = store.config.priors, store.graph.metadata
@@ -313,8 +329,12 @@ def _metadata_sigmas(store: ReferenceStore) -> tuple[float, float]:
     return sigma_xy, sigma_rot
 
 
+#: Chained (or image-adjusted) poses that fit the metadata worse than this many of its sigmas (RMS) are rejected.
+CHAIN_MAX_FIT_SIGMAS = 2.0
+
+
 def chain_from_images(views: list[View], measured: list[_Measured], poses: dict[str, Pose],
-                      min_inliers: int) -> tuple[dict[str, Pose], dict[str, Any]]:
+                      min_inliers: int, max_sigma_m: float = math.inf) -> tuple[dict[str, Pose], dict[str, Any]]:
     """Poses of the views chained along their measured relative poses, placed on the metadata by a similarity fit.
 
     From the first view of the largest connected set, each measured pair (a, b) places b: ``R_b = R_ab R_a`` and
@@ -324,7 +344,8 @@ def chain_from_images(views: list[View], measured: list[_Measured], poses: dict[
     where no ratio is measured (too few shared points) the metadata's distance is used. The chain is then scaled,
     turned about the vertical and shifted to fit the metadata positions (least squares): the GNSS decides where
     the chain lies and how long it is, the images how its cameras sit relative to each other. Views outside the set
-    keep their metadata pose. Returns ({view: pose}, a summary).
+    keep their metadata pose. A chain that fits the metadata worse than CHAIN_MAX_FIT_SIGMAS x ``max_sigma_m``
+    (RMS) holds a wrong relative pose and is not used. Returns ({view: pose}, a summary).
     """
     links = list({(m.view_a.name, m.view_b.name): m for m in measured
                   if m.relative is not None and m.inliers >= min_inliers}.values())
@@ -337,6 +358,11 @@ def chain_from_images(views: list[View], measured: list[_Measured], poses: dict[
     scale, Rz, shift = _fit_about_vertical(chain_c, meta_c)
     out = {n: Pose.from_center(placed[n].R @ Rz.T, scale * (Rz @ placed[n].center) + shift) for n in names}
     residual = np.linalg.norm(np.stack([out[n].center for n in names]) - meta_c, axis=1)
+    rms = float(np.sqrt(np.mean(residual ** 2)))
+    if rms > CHAIN_MAX_FIT_SIGMAS * max_sigma_m:
+        return {}, {"used": False, "reason": f"the chained poses fit the metadata to {rms:.2f} m RMS, more than "
+                                             f"{CHAIN_MAX_FIT_SIGMAS:g} x its {max_sigma_m:g} m sigma: a wrong "
+                                             "relative pose; the metadata start is kept"}
     return out, {"used": True, "views": len(names), "links": len(links), "baselines_from_images": from_images,
                  "scale": float(scale), "fit_rms_m": float(np.sqrt(np.mean(residual ** 2))),
                  "fit_max_m": float(residual.max())}
@@ -360,34 +386,34 @@ def _start_of_largest_set(names: list[str], links: list[_Measured]) -> str:
 
 
 def _chain(start: str, links: list[_Measured], poses: dict[str, Pose]) -> tuple[dict[str, Pose], int]:
-    """Place every view reachable from ``start`` through ``links`` (``start`` at its metadata pose); returns the
-    poses and how many baselines came from the images' ratios."""
+    """Place every view reachable from ``start`` through ``links`` (``start`` at its metadata pose), always by the
+    link with most inliers that reaches an unplaced view (Prim's order: a weak pair across the chain never places a
+    view a strong neighbour can); returns the poses and how many baselines came from the images' ratios."""
     placed = {start: poses[start]}
     arrived: dict[str, tuple[_Measured, float]] = {}   # view -> (the link that placed it, that link's baseline)
     depths: dict[int, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
-    from_images, grew = 0, True
-    while grew:
-        grew = False
-        for m in links:
-            a, b = m.view_a.name, m.view_b.name
-            if (a in placed) == (b in placed):
-                continue
-            known, new = (a, b) if a in placed else (b, a)
-            baseline = float(np.linalg.norm(poses[b].center - poses[a].center))
-            if known in arrived:
-                prev, prev_base = arrived[known]
-                ratio = _baseline_ratio(prev, m, known, depths)
-                if ratio is not None:
-                    baseline, from_images = prev_base * ratio, from_images + 1
-            R_ab, t_ab = m.relative.R, m.relative.t          # x_b = R_ab x_a + t_ab, |t_ab| = 1
-            if known == a:
-                pa = placed[a]
-                placed[b] = Pose.from_center(R_ab @ pa.R, pa.center + baseline * (pa.R.T @ (-R_ab.T @ t_ab)))
-            else:
-                pb = placed[b]
-                placed[a] = Pose.from_center(R_ab.T @ pb.R, pb.center + baseline * (pb.R.T @ t_ab))
-            arrived[new] = (m, baseline)
-            grew = True
+    from_images = 0
+    while True:
+        frontier = [m for m in links if (m.view_a.name in placed) != (m.view_b.name in placed)]
+        if not frontier:
+            break
+        m = max(frontier, key=lambda q: q.inliers)
+        a, b = m.view_a.name, m.view_b.name
+        known, new = (a, b) if a in placed else (b, a)
+        baseline = float(np.linalg.norm(poses[b].center - poses[a].center))
+        if known in arrived:
+            prev, prev_base = arrived[known]
+            ratio = _baseline_ratio(prev, m, known, depths)
+            if ratio is not None:
+                baseline, from_images = prev_base * ratio, from_images + 1
+        R_ab, t_ab = m.relative.R, m.relative.t          # x_b = R_ab x_a + t_ab, |t_ab| = 1
+        if known == a:
+            pa = placed[a]
+            placed[b] = Pose.from_center(R_ab @ pa.R, pa.center + baseline * (pa.R.T @ (-R_ab.T @ t_ab)))
+        else:
+            pb = placed[b]
+            placed[a] = Pose.from_center(R_ab.T @ pb.R, pb.center + baseline * (pb.R.T @ t_ab))
+        arrived[new] = (m, baseline)
     return placed, from_images
 
 
@@ -510,6 +536,10 @@ def adjust_photos_from_images(store: ReferenceStore, views_by_dir: dict[str, lis
     out = dict(poses)
     out.update({n: Pose.from_center(p.R @ Rz.T, scale * (Rz @ p.center) + shift) for n, p in zip(names, refined)})
     residual = np.linalg.norm(np.stack([out[n].center for n in names]) - meta_c, axis=1)
+    rms, sigma = float(np.sqrt(np.mean(residual ** 2))), _metadata_sigmas(store)[0]
+    if rms > CHAIN_MAX_FIT_SIGMAS * sigma:
+        return poses, {"adjusted": False, "reason": f"the adjusted poses fit the metadata to {rms:.2f} m RMS (more "
+                                                    f"than {CHAIN_MAX_FIT_SIGMAS:g} x {sigma:g} m): not used"}
     return out, {"adjusted": True, "method": "bundle adjustment from the images, similarity fit to the metadata",
                  "views": len(names), "points": len(cloud.points3D),
                  "median_error_px_before": float(np.median(before)), "median_error_px_after": float(np.median(err)),
