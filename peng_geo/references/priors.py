@@ -21,6 +21,20 @@ relative pose of a photo is measured with its first covisible successor, ``relat
 level-camera adjustment above applies to level crops only; an edge with tilted photos keeps its metadata poses
 (with exact metadata nothing is to adjust; noisy photo metadata is refined by bundle adjustment with priors, see
 ``adjust_photos``).
+
+**Photos whose GNSS is metres off** (``PriorOptions.image_chain``, metadata sigma >= ``image_chain_min_sigma_m``):
+a cloud triangulated from such poses keeps only the matches their errors happen to explain, and an adjustment with
+independent per-pose priors stays near them; GNSS errors are also correlated along a capture, which such priors
+misread as independent. So the references are made consistent from their images (one adjustment of the store's
+relative poses and multi-view tracks, not pycolmap's incremental mapper: the store already holds the matches and
+relative poses of exactly the pairs that matter, and an edge is a chain, not an unordered collection): every pair
+within ``cloud_max_span`` is matched, whatever the metadata frusta say (``_measure``); the photos are chained along
+their relative poses, strongest link first, with baselines from the points a view shares with both its pairs
+(``chain_from_images``); the bundle adjustment then runs on the pixels alone (``adjust_photos_from_images``,
+COLMAP's Ceres solver) and a horizontal similarity places the result on the GNSS: the GNSS decides where the chain
+lies and how long it is, the images how its cameras sit relative to each other. A chain that fits the GNSS worse
+than twice its sigma holds a wrong relative pose and is not used (the metadata start is kept, and said in the
+edge's ``adjustment`` report).
 """
 from __future__ import annotations
 
