@@ -13,8 +13,8 @@ One run:
    on the GNSS by a similarity);
 3. ``refine_city(..., orthophoto=city/orthophoto.tif)`` (the heading check first, then the satellite registration
    on tiles cut from the GeoTIFF) and a store of the refined city;
-4. per store: the points each query's reference pair holds (the store pair whose views are nearest the query's
-   true position on its true edge; the issue's "stage-2 points"), the references' placement error (the store's
+4. per store: the points each query's best reference pair holds (the issue's "stage-2 points": the most among the
+   store pairs of its true edge whose views are within PAIR_RADIUS_M of its true position), the references' placement error (the store's
    adjusted poses against the truth, and its spread after a similarity fit); per heading check: flips found,
    missed, false alarms and flipped headings still in the refined graph; per city: localisation with the
    ``oracle`` and ``gnss`` back ends (Top-1m, median).
@@ -47,19 +47,24 @@ RUNS = (("oracle", "oracle", {"retrieval": "oracle"}), ("gnss", "gnss", {"retrie
 MIN_PAIR_POINTS = 100   # the issue's floor per query pair
 
 
+#: A query's reference pairs: the store pairs of its true edge whose two views' nodes have their midpoint this close.
+PAIR_RADIUS_M = 10.0
+
+
 def pair_points_per_query(city, store: ReferenceStore) -> np.ndarray:
-    """(Q,) points of each query's reference pair: on the query's true edge, the store pair whose two views' nodes
-    have their midpoint nearest the query's true position (0 when the edge has no pair)."""
+    """(Q,) points of each query's best reference pair: the most points among the store pairs of its true edge
+    whose views' nodes have their midpoint within PAIR_RADIUS_M of the query's true position (0 when none)."""
     xy = store.graph.xy
     out = []
     for q in city.queries:
         prior = store.edge_prior(q.edge)
-        best = (np.inf, 0)
+        best = 0
         for d in DIRECTIONS if prior is not None else ():
             for p in prior.pairs[d]:
                 mid = (xy[store.view(p.view_a).node] + xy[store.view(p.view_b).node]) / 2.0
-                best = min(best, (float(np.linalg.norm(mid - q.pose.center[:2])), -len(p.points3D)))
-        out.append(-best[1])
+                if np.linalg.norm(mid - q.pose.center[:2]) <= PAIR_RADIUS_M:
+                    best = max(best, len(p.points3D))
+        out.append(best)
     return np.array(out, int)
 
 
