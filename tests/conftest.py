@@ -8,6 +8,8 @@ from pathlib import Path
 import pytest
 from hypothesis import settings
 
+from synth_fixtures import photo_dir  # noqa: F401  (one photo city for the whole session: read only)
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 

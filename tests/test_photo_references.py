@@ -19,7 +19,6 @@ from peng_geo.references.covisibility import frustum_overlap
 from peng_geo.references.views import ViewOptions, view_assumptions, views_of_node
 from solvers import Camera, Observations, Pose, PosePriors, bundle_adjust_with_priors, rotation_error_deg
 from solvers.tracks import query_only_tracks, refine_query_pose
-from synth_fixtures import photo_dir  # noqa: F401  (pytest fixture)
 
 
 def _line_graph(cameras: list[NodeCamera | None], metadata: dict | None = None) -> CityGraph:

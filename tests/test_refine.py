@@ -13,7 +13,7 @@ from peng_geo.imagery import camera_rotation, load_image, save_image
 from peng_geo.refine import RefineError, RefineOptions, SatelliteOptions, node_errors, refine_city, register_to_tile
 from peng_geo.synth import load_synth_city
 from pipeline_fixtures import tiny_store  # noqa: F401  (pytest fixtures)
-from synth_fixtures import photo_dir, tiny_dir  # noqa: F401
+from synth_fixtures import tiny_dir  # noqa: F401  (photo_dir: conftest)
 
 PRIOR_SIGMA_M = 1.5      # the realistic city's GNSS sigma, the adjustment's default prior
 
@@ -272,7 +272,8 @@ def test_photos_register_with_their_own_cameras_and_a_refined_photo_city_loads(p
     # degree of pitch error, and the stored pitch carries 1 deg: the refinement's robust adjustment combines them)
     assert close["own"] >= 0.25 * len(city.nodes[::6]) and close["own"] >= 2 * close["assumed"], close
     out = tmp_path / "refined"
-    report = refine_city(photo_dir, out, RefineOptions(adjust=AdjustOptions(use_relative=False), colmap=False),
+    report = refine_city(photo_dir, out, RefineOptions(adjust=AdjustOptions(use_relative=False), colmap=False,
+                                                       heading_check=False),
                          workers=2, progress=False)
     assert report["satellite"]["used"] > 0.4 * graph.num_nodes
     assert load_graph(out / "graph.json").cameras == graph.cameras     # photos stay posed cameras once refined

@@ -46,6 +46,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "photos + the bearing between them); auto (default) replaces the headings the images "
                         "contradict by more than 90 deg (a reversed compass where it is a flip), compass keeps them "
                         "(they are flagged in the report either way)")
+    p.add_argument("--no-heading-check", action="store_true",
+                   help="skip that check: the stored yaws are used as they are")
     p.add_argument("--no-scale", action="store_true",
                    help="leave out the spacing ratios along edges (the metric link along a road)")
     p.add_argument("--no-junctions", action="store_true", help="skip the relative poses across junctions")
@@ -76,7 +78,8 @@ def _run(args: argparse.Namespace) -> int:
                          adjust=AdjustOptions(gnss_sigma_m=args.gnss_sigma, yaw_sigma_deg=args.yaw_sigma,
                                               use_relative=not args.no_relative, use_scale=not args.no_scale),
                          camera_height_m=args.camera_height, junctions=not args.no_junctions,
-                         colmap=not args.no_colmap, heading_source=args.heading_source)
+                         colmap=not args.no_colmap, heading_source=args.heading_source,
+                         heading_check=not args.no_heading_check)
     r = refine_city(city, out, opts, store_dir=args.store, workers=args.workers, scheduler=args.scheduler,
                     progress=not args.quiet, orthophoto=args.orthophoto)
     s, src = r["satellite"], r["satellite_source"]

@@ -517,7 +517,7 @@ def _is_panorama(path: Path) -> bool:
 
 def warning_text(report: dict | None, where: Path) -> str | None:
     """The one-line warning naming a check's flagged stretches (the first three; all are in ``where``), or None."""
-    if not report or not report["flagged"]:
+    if not report or not report.get("flagged"):
         return None
     stretches = report["flagged_stretches"]
     named = "; ".join(f"{s['images'][0]} .. {s['images'][-1]} ({len(s['images'])} images, "

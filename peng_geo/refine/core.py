@@ -70,6 +70,7 @@ class RefineOptions:
     junctions: bool = True
     colmap: bool = True
     heading_source: str = "auto"    # photos' stored yaws checked against their images first (graph.headings)
+    heading_check: bool = True      # False: phase 0 skipped, the stored yaws used unchecked
 
     def __post_init__(self) -> None:
         if self.heading_source not in ("auto", "compass"):   # a graph keeps no direction of travel
@@ -78,7 +79,7 @@ class RefineOptions:
     def to_dict(self) -> dict[str, Any]:
         return {"satellite": self.satellite.to_dict(), "adjust": self.adjust.to_dict(),
                 "camera_height_m": self.camera_height_m, "junctions": self.junctions, "colmap": self.colmap,
-                "heading_source": self.heading_source}
+                "heading_source": self.heading_source, "heading_check": self.heading_check}
 
 
 # ---------------------------------------------------------------------------------------------------- tasks
@@ -213,7 +214,8 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
 
     # Phase 0: the stored yaws checked against the photos (a flipped compass would mislead every later phase).
     t = time.perf_counter()
-    graph, headings = _checked_headings(city, graph, out, sha, opts.heading_source, progress)
+    graph, headings = (_checked_headings(city, graph, out, sha, opts.heading_source, progress) if opts.heading_check
+                       else (graph, {"skipped": True, "replaced": 0}))
     timings["headings_s"] = time.perf_counter() - t
 
     # Phase 1: satellite registration per node (tiles from graph.json, or cut from the orthophoto first).
