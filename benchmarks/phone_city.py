@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.real_city import spread_after_fit_m
+from benchmarks.real_city import placement_error, store_centres
 from peng_geo.evaluate import evaluate_runs, markdown_table, reference_position_errors, synth_queries
 from peng_geo.fileio import atomic_write_json
 from peng_geo.geo import angle_diff_deg
@@ -69,17 +69,10 @@ def pair_points_per_query(city, store: ReferenceStore) -> np.ndarray:
 
 
 def store_placement(city, store: ReferenceStore) -> dict[str, float | None]:
-    """The store's adjusted reference centres against the truth: median error (m) and spread after fits."""
+    """The store's adjusted reference centres against the truth (same local frame): median error and spreads."""
     truth = {n.index: n.pose.center[:2] for n in city.nodes}
-    est, tru = [], []
-    for e in range(len(store.graph.edges)):
-        prior = store.edge_prior(e)
-        for name, pose in ({} if prior is None else prior.poses).items():
-            est.append(pose.center[:2])
-            tru.append(truth[store.view(name).node])
-    est, tru = np.array(est).reshape(-1, 2), np.array(tru).reshape(-1, 2)
-    return {"median_m": float(np.median(np.linalg.norm(est - tru, axis=1))),
-            **{f"spread_{k}_m": v for k, v in spread_after_fit_m(est, tru).items()}}
+    placed = store_centres(store)
+    return placement_error(np.array([c for _, c in placed]), np.array([truth[node] for node, _ in placed]))
 
 
 def heading_score(city_dir: Path, refined_dir: Path) -> dict:

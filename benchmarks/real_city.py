@@ -42,6 +42,7 @@ from benchmarks.real.datasets import (LOADERS, NOISE, VARIANTS, CityFiles, Photo
                                       write_city)
 from benchmarks.rpe.datasets import DatasetUnavailable, View, default_data_root
 from peng_geo.evaluate import markdown_table, record, summarise
+from peng_geo.geo import LocalFrame, horizontal_similarity
 from peng_geo.localisation import Localisation, Query, Truth
 from solvers import Pose, estimate_absolute_pose
 
@@ -178,17 +179,6 @@ def run_pipeline(files: CityFiles, variant: str, out: Path, backends: tuple[str,
 
 
 # ---------------------------------------------------------------------------------------------------- consistency
-def similarity_2d(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """(scale, R (2, 2), shift (2,)) minimising |scale R src + shift - dst|^2 over (N, 2) points (Umeyama)."""
-    ms, md = src.mean(0), dst.mean(0)
-    a, b = src - ms, dst - md
-    dot, cross = float(np.sum(a * b)), float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
-    angle = math.atan2(cross, dot)
-    R = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
-    scale = math.hypot(cross, dot) / max(float(np.sum(a * a)), 1e-12)
-    return scale, R, md - scale * ms @ R.T
-
-
 def spread_after_fit_m(estimate: np.ndarray, truth: np.ndarray) -> dict[str, float | None]:
     """How consistent (N, 2) estimated positions are with their (N, 2) truths, beyond a shared error: the RMS of
     (estimate - truth) after removing its mean (``offset``), the best rigid motion (``rigid``: offset and a turn)
@@ -200,7 +190,7 @@ def spread_after_fit_m(estimate: np.ndarray, truth: np.ndarray) -> dict[str, flo
     e, t = np.asarray(estimate, float).reshape(-1, 2), np.asarray(truth, float).reshape(-1, 2)
     if len(e) < 3:
         return {"offset": None, "rigid": None, "similarity": None}
-    scale, R, _ = similarity_2d(t, e)
+    scale, R, _ = horizontal_similarity(t, e)
     a, b = t - t.mean(0), e - e.mean(0)
 
     def rms(residual: np.ndarray) -> float:
@@ -214,7 +204,7 @@ def ideal_fix_spread(ds: PhotoSet, seed: int) -> dict[str, float | None]:
     :func:`spread_after_fit_m` of the result. The floor any image-based method meets on this noise."""
     refs = list(ds.reference_views("noisy", seed).values())
     true_c = np.array([v.true_pose.center[:2] for v in refs])
-    scale, R, shift = similarity_2d(true_c, np.array([v.pose.center[:2] for v in refs]))
+    scale, R, shift = horizontal_similarity(true_c, np.array([v.pose.center[:2] for v in refs]))
     q = np.array([ds.views[i].true_pose.center[:2] for i, _, _ in ds.queries])
     return spread_after_fit_m(scale * q @ R.T + shift, q)
 
@@ -227,14 +217,30 @@ def fix_spread(records: Path, truth_csv: Path) -> dict[str, float | None]:
         truth = {r["image"]: (float(r["lat"]), float(r["lon"])) for r in csv.DictReader(f)}
     rows = [json.loads(line) for line in records.read_text(encoding="utf-8").splitlines() if line.strip()]
     ok = [r for r in rows if r.get("success") and r["query_id"] in truth]
-    frame = None
-    if ok:
-        from peng_geo.geo import LocalFrame
-        frame = LocalFrame(*truth[ok[0]["query_id"]])
-    to_xy = (lambda lat, lon: np.ravel(frame.to_xy(lat, lon))) if frame else None
-    est = np.array([to_xy(r["lat"], r["lon"]) for r in ok]).reshape(-1, 2)
-    tru = np.array([to_xy(*truth[r["query_id"]]) for r in ok]).reshape(-1, 2)
+    if not ok:
+        return spread_after_fit_m(np.empty((0, 2)), np.empty((0, 2)))
+    frame = LocalFrame(*truth[ok[0]["query_id"]])
+    est = np.array([np.ravel(frame.to_xy(r["lat"], r["lon"])) for r in ok])
+    tru = np.array([np.ravel(frame.to_xy(*truth[r["query_id"]])) for r in ok])
     return spread_after_fit_m(est, tru)
+
+
+def store_centres(store) -> list[tuple[int, np.ndarray]]:
+    """(node, adjusted centre (2,) in the store graph's frame) of every reference view of every edge prior (a
+    reference in several edges once per edge)."""
+    out = []
+    for e in range(len(store.graph.edges)):
+        prior = store.edge_prior(e)
+        for name, pose in ({} if prior is None else prior.poses).items():
+            out.append((store.view(name).node, pose.center[:2]))
+    return out
+
+
+def placement_error(est: np.ndarray, tru: np.ndarray) -> dict[str, float | None]:
+    """(N, 2) placed reference centres against their truths: the median error (m) and :func:`spread_after_fit_m`."""
+    est, tru = np.asarray(est, float).reshape(-1, 2), np.asarray(tru, float).reshape(-1, 2)
+    median = float(np.median(np.linalg.norm(est - tru, axis=1))) if len(est) else None
+    return {"median_m": median, **{f"spread_{k}_m": v for k, v in spread_after_fit_m(est, tru).items()}}
 
 
 def store_reference_error(city: Path, ds: PhotoSet) -> dict[str, float | None]:
@@ -248,18 +254,11 @@ def store_reference_error(city: Path, ds: PhotoSet) -> dict[str, float | None]:
         return {"error": f"{type(exc).__name__}: {exc}"}
     truth = {Path(ds.views[i].image).name: ds.views[i].true_pose.center[:2] for i in ds.refs}
     est, tru = [], []
-    for e in range(len(store.graph.edges)):
-        prior = store.edge_prior(e)
-        if prior is None:
-            continue
-        for name, pose in prior.poses.items():
-            image = Path(store.graph.street_images[store.view(name).node]).name
-            lat, lon = store.graph.frame.to_latlon(pose.center[:2])
-            est.append(np.ravel(ds.frame.to_xy(lat, lon)))
-            tru.append(truth[image])
-    est, tru = np.array(est).reshape(-1, 2), np.array(tru).reshape(-1, 2)
-    median = float(np.median(np.linalg.norm(est - tru, axis=1))) if len(est) else None
-    return {"median_m": median, **{f"spread_{k}_m": v for k, v in spread_after_fit_m(est, tru).items()}}
+    for node, centre in store_centres(store):
+        lat, lon = store.graph.frame.to_latlon(centre)
+        est.append(np.ravel(ds.frame.to_xy(lat, lon)))
+        tru.append(truth[Path(store.graph.street_images[node]).name])
+    return placement_error(np.array(est), np.array(tru))
 
 
 # ---------------------------------------------------------------------------------------------------- rows

@@ -4,6 +4,7 @@ Bearings are degrees clockwise from north in [0, 360). The local frame has x eas
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +46,25 @@ def destination(lat: float, lon: float, bearing_deg: float, distance: float) -> 
     validate_latlon(lat, lon)
     g = _WGS84.Direct(lat, lon, bearing_deg, distance)
     return float(g["lat2"]), float(g["lon2"])
+
+
+def xy_bearing_deg(delta: np.ndarray) -> float:
+    """Bearing (degrees clockwise from north, [0, 360)) of a local-frame step ``delta`` (2,) = (east, north) metres."""
+    d = np.asarray(delta, float)
+    return float(np.degrees(np.arctan2(d[0], d[1])) % 360.0)
+
+
+def horizontal_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(scale, R (2, 2), shift (2,)) minimising |scale R src + shift - dst|^2 over (N, 2) points (Umeyama's
+    method in the plane: a turn, no reflection)."""
+    src, dst = np.asarray(src, float).reshape(-1, 2), np.asarray(dst, float).reshape(-1, 2)
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    dot, cross = float(np.sum(a * b)), float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
+    angle = math.atan2(cross, dot)
+    R = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    scale = math.hypot(cross, dot) / max(float(np.sum(a * a)), 1e-12)
+    return scale, R, md - scale * ms @ R.T
 
 
 def wrap_deg(angle: np.ndarray | float) -> np.ndarray | float:

@@ -177,7 +177,7 @@ def test_flipped_stored_headings_of_a_photo_city_are_found_from_its_photos(photo
     """The tiny photo city (passes both ways, photos facing along or across the road), two of its streets, with
     three stored headings turned by 180 deg: the check of the graph against its photos flags exactly those it can
     judge, none of the others, and turns them back to the truth within degrees."""
-    from peng_geo.graph.headings import graph_heading_check
+    from peng_geo.graph.headings import graph_evidence, graph_heading_check
     from peng_geo.graph.io import load_graph
     from peng_geo.graph.model import CityGraph
     from peng_geo.synth import load_synth_city
@@ -194,7 +194,7 @@ def test_flipped_stored_headings_of_a_photo_city_are_found_from_its_photos(photo
     flipped = np.zeros(graph.num_nodes, bool)
     flipped[[2, graph.num_nodes // 2, graph.num_nodes - 3]] = True
     stored = graph.replace_nodes(yaw_deg=(graph.yaw_deg + 180.0 * flipped) % 360.0)
-    check = graph_heading_check(stored, photo_dir)
+    check = graph_heading_check(stored, graph_evidence(stored, photo_dir))
     judged = check.flagged | np.isfinite(check.evidence_deg)
     assert judged.sum() >= 0.6 * graph.num_nodes   # 21 of 30 measured (the whole city: 124 of 141)
     assert not (check.flagged & ~flipped).any(), [graph.node_ids[k] for k in np.flatnonzero(check.flagged & ~flipped)]

@@ -32,7 +32,7 @@ import numpy as np
 
 import matchers
 from peng_geo.errors import UsageError
-from peng_geo.geo import angle_diff_deg, wrap_deg
+from peng_geo.geo import angle_diff_deg, wrap_deg, xy_bearing_deg
 from peng_geo.graph.camera import NodeCamera, photo_camera
 from solvers import estimate_relative_pose
 
@@ -174,12 +174,6 @@ def check_source(heading_source: str) -> str:
     return heading_source
 
 
-def bearing_deg(a: np.ndarray, b: np.ndarray) -> float:
-    """Bearing (degrees clockwise from north) from local point a to b, (2,) east/north metres each."""
-    d = np.asarray(b, float) - np.asarray(a, float)
-    return float(np.degrees(np.arctan2(d[0], d[1])) % 360.0)
-
-
 def relative_yaw_deg(R: np.ndarray) -> float:
     """yaw_j - yaw_i (degrees, clockwise) of camera j from camera i, ``x_j = R @ x_i + t``: the horizontal angle, in
     i's frame, of j's optical axis (``R^T e_z``, the third row of R)."""
@@ -250,7 +244,7 @@ def pair_motion(i: int, j: int, features: Callable[[int], "matchers.Features | N
                                  seed=0)
     if not rel.success or int(rel.inliers.sum()) < MIN_INLIERS:
         return None
-    h_i, h_j = motion_headings(rel.pose.R, rel.pose.t, bearing_deg(xy[i], xy[j]))
+    h_i, h_j = motion_headings(rel.pose.R, rel.pose.t, xy_bearing_deg(xy[j] - xy[i]))
     return PairMotion(i, j, h_i, h_j, relative_yaw_deg(rel.pose.R), int(rel.inliers.sum()))
 
 
@@ -264,36 +258,43 @@ def image_evidence(paths: list[Path], sequences: list[list[int]], xy: np.ndarray
         progress: wraps the list of images to pair (a progress bar), or None.
 
     Each image is paired with the first of its MAX_PARTNERS successors that gives a pose (failing that, of its
-    predecessors, then of the images within NEARBY_RADIUS_M of any sequence); an image in two pairs
-    (as the first and as a partner) gets two votes: their circular mean when they agree within VOTE_AGREEMENT_DEG, else the
-    vote with more inliers (one pair looked at something that moved, or at a repeated facade). More votes: the two
-    with most inliers.
+    predecessors, then of the images within NEARBY_RADIUS_M of any sequence); an image in two pairs (as the first
+    and as a partner) gets two votes: their circular mean when they agree within VOTE_AGREEMENT_DEG, else the vote
+    with more inliers (one pair looked at something that moved, or at a repeated facade). More votes: the two with
+    most inliers.
     """
     matcher = matchers.get_matcher("sift", resize_max=EVIDENCE_RESIZE_PX, max_keypoints=2000)
-    votes: dict[int, list[tuple[float, int]]] = {}
     tried: set[tuple[int, int]] = set()
     found: list[PairMotion] = []
-    forward = partners(sequences, xy)
-    _vote(forward, paths, cameras, xy, matcher, votes, tried, found, progress)
+    _pair_up(partners(sequences, xy), paths, cameras, xy, matcher, tried, found, progress)
     # An image none of whose successors gave a pose (the last photos of a run facing one way) tries its
     # predecessors: few images, so no progress bar.
-    alone = [(i, near) for i, near in partners(sequences, xy, backwards=True) if i not in votes]
-    _vote(alone, paths, cameras, xy, matcher, votes, tried, found, None)
+    _pair_up(_unpaired(partners(sequences, xy, backwards=True), found), paths, cameras, xy, matcher, tried, found)
     # Still alone (a photo of a facade its neighbours along the road do not face): the nearest images of any
     # sequence, a road crossing it or the pass the other way.
     members = sorted({i for seq in sequences for i in seq})
-    alone = [(i, near) for i, near in nearby(members, xy) if i not in votes]
-    _vote(alone, paths, cameras, xy, matcher, votes, tried, found, None)
+    _pair_up(_unpaired(nearby(members, xy), found), paths, cameras, xy, matcher, tried, found)
+    votes: dict[int, list[tuple[float, int]]] = {}
+    for m in found:
+        votes.setdefault(m.i, []).append((m.heading_i_deg, m.inliers))
+        votes.setdefault(m.j, []).append((m.heading_j_deg, m.inliers))
     out = np.full(len(paths), np.nan)
     for k, v in votes.items():
         out[k] = _combine(v)
     return ImageEvidence(out, tuple(found))
 
 
-def _vote(plan: list[tuple[int, list[int]]], paths: list[Path], cameras: list[NodeCamera | None], xy: np.ndarray,
-          matcher: matchers.FeatureMatcher, votes: dict[int, list[tuple[float, int]]], tried: set[tuple[int, int]],
-          found: list[PairMotion], progress: Callable | None) -> None:
-    """Pair each image of ``plan`` with the first of its partners that gives a pose; add both images' votes."""
+def _unpaired(plan: list[tuple[int, list[int]]], found: list[PairMotion]) -> list[tuple[int, list[int]]]:
+    """The entries of ``plan`` whose image is in none of the pairs ``found``."""
+    paired = {k for m in found for k in (m.i, m.j)}
+    return [(i, near) for i, near in plan if i not in paired]
+
+
+def _pair_up(plan: list[tuple[int, list[int]]], paths: list[Path], cameras: list[NodeCamera | None],
+             xy: np.ndarray, matcher: matchers.FeatureMatcher, tried: set[tuple[int, int]],
+             found: list[PairMotion], progress: Callable | None = None) -> None:
+    """Pair each image of ``plan`` with the first of its partners that gives a pose (appended to ``found``); a pair
+    already ``tried`` is not tried again."""
     last_use = {k: n for n, (i, near) in enumerate(plan) for k in (i, *near)}
     cache: dict[int, matchers.Features | None] = {}
 
@@ -313,8 +314,6 @@ def _vote(plan: list[tuple[int, list[int]]], paths: list[Path], cameras: list[No
             motion = pair_motion(i, j, features, cameras, xy, matcher)
             if motion is not None:
                 found.append(motion)
-                votes.setdefault(i, []).append((motion.heading_i_deg, motion.inliers))
-                votes.setdefault(j, []).append((motion.heading_j_deg, motion.inliers))
                 break
         for k in [k for k in cache if last_use.get(k, -1) <= n]:   # each image extracted once, dropped when done
             cache.pop(k)
@@ -490,17 +489,15 @@ def graph_evidence(graph: CityGraph, image_root: Path, progress: Callable | None
     return image_evidence(paths, sequences, graph.xy, list(graph.cameras), progress)
 
 
-def graph_heading_check(graph: CityGraph, image_root: Path, heading_source: str = "auto",
-                        progress: Callable | None = None) -> HeadingCheck:
-    """:func:`check_headings` of a city graph's node yaws (its stored compass headings) against its photos.
+def graph_heading_check(graph: CityGraph, evidence: ImageEvidence, heading_source: str = "auto") -> HeadingCheck:
+    """:func:`check_headings` of a city graph's node yaws (its stored compass headings) against its photos'
+    ``evidence`` (:func:`graph_evidence`).
 
     A graph keeps no capture order, so there is no direction of travel to fall back on (the photos of an edge may
-    come from passes either way): a node is checked, and under ``auto`` replaced, only where its images give a
-    pose (:func:`graph_evidence`).
+    come from passes either way): a node is checked, and under ``auto`` replaced, only where its images give a pose.
     """
-    return check_headings(np.asarray(graph.yaw_deg, float), np.full(graph.num_nodes, np.nan),
-                          graph_evidence(graph, image_root, progress), graph_sequences(graph), list(graph.node_ids),
-                          heading_source)
+    return check_headings(np.asarray(graph.yaw_deg, float), np.full(graph.num_nodes, np.nan), evidence,
+                          graph_sequences(graph), list(graph.node_ids), heading_source)
 
 
 def _is_panorama(path: Path) -> bool:

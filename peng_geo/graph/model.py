@@ -16,7 +16,7 @@ from scipy.spatial import ConvexHull, cKDTree
 
 from peng_geo.errors import GraphError
 from peng_geo.graph.camera import NodeCamera
-from peng_geo.geo import LocalFrame, angle_diff_deg, fast_initial_bearing_deg, validate_latlon
+from peng_geo.geo import LocalFrame, angle_diff_deg, fast_initial_bearing_deg, validate_latlon, xy_bearing_deg
 
 PRIMARY, SECONDARY = "primary", "secondary"
 
@@ -106,9 +106,7 @@ def _polyline_bearing(shape_xy: np.ndarray, from_start: bool, look_m: float = 10
     cum = polyline_lengths(pts)
     if cum[-1] < _MIN_STEP_M:  # both ends at the same place (duplicate panoramas): no direction to report
         return float("nan")
-    target = interpolate_polyline(pts, min(look_m, cum[-1]))
-    d = target - pts[0]
-    return float(np.degrees(np.arctan2(d[0], d[1])) % 360.0)
+    return xy_bearing_deg(interpolate_polyline(pts, min(look_m, cum[-1])) - pts[0])
 
 
 class CityGraph:
@@ -462,8 +460,7 @@ class CityGraph:
         e = self._edge(edge)
         cum = polyline_lengths(e.shape_xy)
         k = int(np.clip(np.searchsorted(cum, along_m, side="right") - 1, 0, len(cum) - 2))
-        d = e.shape_xy[k + 1] - e.shape_xy[k]
-        return float(np.degrees(np.arctan2(d[0], d[1])) % 360.0)
+        return xy_bearing_deg(e.shape_xy[k + 1] - e.shape_xy[k])
 
     # ------------------------------------------------------------------ statistics
     def stats(self) -> dict:

@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from peng_geo.geo import horizontal_similarity
 from peng_geo.imagery import camera_rotation
 from peng_geo.references.covisibility import frustum_overlap
 from peng_geo.references.store import DIRECTIONS, EdgeCloud, EdgePrior, PairPrior, ReferenceStore
@@ -79,11 +80,12 @@ def chain_headings(store: ReferenceStore, edge: int) -> list[tuple[int, float]]:
     return out
 
 
-def chain_views(store: ReferenceStore, edge: int, direction: str) -> list[View]:
+def chain_views(store: ReferenceStore, edge: int, direction: str, trust_frusta: bool = True) -> list[View]:
     """The views along ``edge`` usable by a query facing ``direction``, in chain order u -> v: per node its crop
     facing that way (within 45 deg of the road), and its photos whatever they face (see the module docstring);
     a photo whose metadata frustum overlaps no other view of the chain is left out (it cannot be triangulated),
-    unless the photos are chained from their images (their metadata frusta are then not to be trusted)."""
+    unless ``trust_frusta`` is False (photos chained from their images: their metadata frusta are not to be
+    trusted)."""
     flip = 0.0 if direction == "forward" else 180.0
     views: list[View] = []
     for node, heading in chain_headings(store, edge):
@@ -98,7 +100,7 @@ def chain_views(store: ReferenceStore, edge: int, direction: str) -> list[View]:
         for v in picked:
             if all(w.name != v.name for w in views):
                 views.append(v)
-    if any(not v.is_crop for v in views) and not _chained_from_images(store, edge):
+    if any(not v.is_crop for v in views) and trust_frusta:
         min_overlap = store.config.priors.min_covisibility
         views = [v for v in views if any(w is not v and frustum_overlap(v.camera, v.pose, w.camera, w.pose)
                                          >= min_overlap for w in views)]
@@ -129,17 +131,16 @@ def relative_pairs(pairs: list[tuple[int, int]]) -> list[tuple[int, int]]:
     return sorted(first.items())
 
 
-def _measure(store: ReferenceStore, matcher: Any, edge: int) -> tuple[dict[str, list[View]], list[_Measured],
-                                                                   dict[tuple[str, str], Any]]:
+def _measure(store: ReferenceStore, matcher: Any, edge: int, by_images: bool) -> \
+        tuple[dict[str, list[View]], list[_Measured], dict[tuple[str, str], Any]]:
     """Per direction the chain views and the relative poses of ``relative_pairs``; and the matches of every covisible
     pair (for the edge's cloud), each pair matched once even when it serves both directions.
 
-    Photos whose metadata is metres off (:func:`_chained_from_images`) cannot be paired by their metadata frusta (a
+    Photos whose metadata is metres off (``by_images``: :func:`_chained_from_images`) cannot be paired by their metadata frusta (a
     flipped compass, 5 m of GNSS): every pair within ``cloud_max_span`` is matched, and the relative pose of each
     with at least twice ``adjust_min_inliers`` matches is estimated (a pair facing apart has few, and its RANSAC
     would spend its whole budget on outliers)."""
     opts = store.config.priors
-    by_images = _chained_from_images(store, edge)
     views_by_dir, measured, matches = {}, [], {}
 
     def match(va: View, vb: View) -> Any:
@@ -150,7 +151,7 @@ def _measure(store: ReferenceStore, matcher: Any, edge: int) -> tuple[dict[str, 
 
     relatives: dict[tuple[str, str], Any] = {}
     for direction in DIRECTIONS:
-        views = chain_views(store, edge, direction)
+        views = chain_views(store, edge, direction, trust_frusta=not by_images)
         views_by_dir[direction] = views
         pairs = covisible_pairs(views, opts.cloud_max_span, 0.0 if by_images else opts.min_covisibility)
         measure = set(pairs if by_images else relative_pairs(pairs))
@@ -271,7 +272,8 @@ def _wrap(angle_deg: np.ndarray) -> np.ndarray:
 def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePrior:
     """Measure, adjust and triangulate one edge (see the module docstring)."""
     opts = store.config.priors
-    views_by_dir, measured, matches = _measure(store, matcher, edge)
+    by_images = _chained_from_images(store, edge)
+    views_by_dir, measured, matches = _measure(store, matcher, edge, by_images)
     all_views = {v.name: v for vs in views_by_dir.values() for v in vs}
     level = all(v.is_level for v in all_views.values())
     if level:
@@ -280,7 +282,7 @@ def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePr
     else:   # tilted photos: the level-camera model does not apply; bundle adjustment with priors below
         corrections, info = {}, {"nodes": len({v.node for v in all_views.values()}), "adjusted": False}
         poses = {name: v.pose for name, v in all_views.items()}
-    if not level and _chained_from_images(store, edge):
+    if by_images:   # photos only (never all level)
         # Metres-off GNSS: a cloud triangulated from it keeps only the matches its errors happen to explain, and the
         # adjustment then stays near it (forward motion trades a camera's error along the road for its points'
         # depths). Poses chained from the images' own relative poses start it where the images agree.
@@ -366,20 +368,26 @@ def chain_from_images(views: list[View], measured: list[_Measured], poses: dict[
     placed, from_images = _chain(_start_of_largest_set([v.name for v in views], links), links, poses)
     if len(placed) < 3:
         return {}, {"used": False, "reason": f"only {len(placed)} views linked by relative poses (3 needed)"}
-    names = list(placed)
-    chain_c = np.stack([placed[n].center for n in names])
-    meta_c = np.stack([poses[n].center for n in names])
-    scale, Rz, shift = _fit_about_vertical(chain_c, meta_c)
-    out = {n: Pose.from_center(placed[n].R @ Rz.T, scale * (Rz @ placed[n].center) + shift) for n in names}
-    residual = np.linalg.norm(np.stack([out[n].center for n in names]) - meta_c, axis=1)
+    out, scale, residual = _placed_on_metadata(placed, poses)
     rms = float(np.sqrt(np.mean(residual ** 2)))
     if rms > CHAIN_MAX_FIT_SIGMAS * max_sigma_m:
         return {}, {"used": False, "reason": f"the chained poses fit the metadata to {rms:.2f} m RMS, more than "
                                              f"{CHAIN_MAX_FIT_SIGMAS:g} x its {max_sigma_m:g} m sigma: a wrong "
                                              "relative pose; the metadata start is kept"}
-    return out, {"used": True, "views": len(names), "links": len(links), "baselines_from_images": from_images,
-                 "scale": float(scale), "fit_rms_m": float(np.sqrt(np.mean(residual ** 2))),
-                 "fit_max_m": float(residual.max())}
+    return out, {"used": True, "views": len(out), "links": len(links), "baselines_from_images": from_images,
+                 "scale": scale, "fit_rms_m": rms, "fit_max_m": float(residual.max())}
+
+
+def _placed_on_metadata(shaped: dict[str, Pose], metadata: dict[str, Pose]) -> tuple[dict[str, Pose], float,
+                                                                                     np.ndarray]:
+    """``shaped`` (poses whose relative placement is the images') scaled, turned about the vertical and shifted to
+    fit their ``metadata`` poses' centres (:func:`_fit_about_vertical`). Returns (the placed poses, the scale, the
+    (N,) residual distances to the metadata centres)."""
+    names = list(shaped)
+    meta_c = np.stack([metadata[n].center for n in names])
+    scale, Rz, shift = _fit_about_vertical(np.stack([shaped[n].center for n in names]), meta_c)
+    out = {n: Pose.from_center(shaped[n].R @ Rz.T, scale * (Rz @ shaped[n].center) + shift) for n in names}
+    return out, float(scale), np.linalg.norm(np.stack([out[n].center for n in names]) - meta_c, axis=1)
 
 
 def _start_of_largest_set(names: list[str], links: list[_Measured]) -> str:
@@ -466,15 +474,11 @@ def _unit_depths(m: _Measured, view: str, cache: dict) -> tuple[np.ndarray, np.n
 
 def _fit_about_vertical(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """The scale, rotation about z (3, 3) and shift (3,) minimising |scale Rz src + shift - dst|^2 over (N, 3)
-    points (the horizontal similarity of Umeyama's method; the heights follow the same scale)."""
-    ms, md = src.mean(0), dst.mean(0)
-    a, b = src[:, :2] - ms[:2], dst[:, :2] - md[:2]
-    cross, dot = float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b))
-    angle = math.atan2(cross, dot)
-    scale = math.hypot(cross, dot) / max(float(np.sum(a * a)), 1e-12)
-    c, s = math.cos(angle), math.sin(angle)
-    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return scale, Rz, md - scale * (Rz @ ms)
+    points: the horizontal similarity (:func:`peng_geo.geo.horizontal_similarity`); the heights follow the scale."""
+    scale, R2, _ = horizontal_similarity(src[:, :2], dst[:, :2])
+    Rz = np.eye(3)
+    Rz[:2, :2] = R2
+    return scale, Rz, dst.mean(0) - scale * (Rz @ src.mean(0))
 
 
 def _cloud_size(clouds: dict[str, EdgeCloud | None]) -> int:
@@ -502,20 +506,16 @@ def adjust_photos(store: ReferenceStore, views_by_dir: dict[str, list[View]], po
     deg between the ground-truth and the images' relative rotations over its first 16 frames). Returns the refined
     poses (every other pose unchanged) and a summary."""
     from solvers import PosePriors, bundle_adjust_with_priors, rotation_error_deg
-    from solvers.bundle import project_observations
 
     opts = store.config.priors
     sigma_xy, sigma_rot = _metadata_sigmas(store)
     sigma_xy, sigma_rot = max(sigma_xy, opts.ba_min_center_sigma_m), max(sigma_rot, opts.ba_min_rotation_sigma_deg)
-    cloud = max((c for c in clouds.values() if c is not None), key=lambda c: len(c.points3D), default=None)
-    if cloud is None or len(cloud.keypoints) < 2:
+    problem = _cloud_problem(store, views_by_dir, poses, clouds, min_views=2)
+    if problem is None:
         return poses, {"adjusted": False, "reason": "no cloud to adjust"}
-    views = {v.name: v for vs in views_by_dir.values() for v in vs}
-    names, obs = store.cloud_observations(cloud)
-    cams = [(views[n].camera, poses[n]) for n in names]
+    cloud, views, names, obs, cams, before = problem
     priors = PosePriors(np.stack([views[n].pose.center for n in names]), np.stack([views[n].pose.R for n in names]),
                         sigma_xy, sigma_rot)
-    before = np.linalg.norm(project_observations(cloud.points3D, obs, cams), axis=1)
     X, refined, err = bundle_adjust_with_priors(cloud.points3D, obs, cams, priors, scale_px=1.0)
     out = dict(poses)
     out.update({n: p for n, p in zip(names, refined)})
@@ -534,30 +534,39 @@ def adjust_photos_from_images(store: ReferenceStore, views_by_dir: dict[str, lis
     for GNSS metres off and correlated along the capture, independent per-pose priors would bend the chain towards
     each fix's error; a similarity lets the GNSS place and scale the chain and the images shape it."""
     from solvers import bundle_adjust_images
-    from solvers.bundle import project_observations
 
-    cloud = max((c for c in clouds.values() if c is not None), key=lambda c: len(c.points3D), default=None)
-    if cloud is None or len(cloud.keypoints) < 3:
+    problem = _cloud_problem(store, views_by_dir, poses, clouds, min_views=3)
+    if problem is None:
         return poses, {"adjusted": False, "reason": "no cloud of three views to adjust"}
-    views = {v.name: v for vs in views_by_dir.values() for v in vs}
-    names, obs = store.cloud_observations(cloud)
-    cams = [(views[n].camera, poses[n]) for n in names]
-    before = np.linalg.norm(project_observations(cloud.points3D, obs, cams), axis=1)
+    cloud, views, names, obs, cams, before = problem
     _, refined, err = bundle_adjust_images(cloud.points3D, obs, cams, loss_scale_px=1.0)
-    adjusted_c = np.stack([p.center for p in refined])
-    meta_c = np.stack([views[n].pose.center for n in names])
-    scale, Rz, shift = _fit_about_vertical(adjusted_c, meta_c)
-    out = dict(poses)
-    out.update({n: Pose.from_center(p.R @ Rz.T, scale * (Rz @ p.center) + shift) for n, p in zip(names, refined)})
-    residual = np.linalg.norm(np.stack([out[n].center for n in names]) - meta_c, axis=1)
+    placed, scale, residual = _placed_on_metadata(dict(zip(names, refined)), {n: views[n].pose for n in names})
     rms, sigma = float(np.sqrt(np.mean(residual ** 2))), _metadata_sigmas(store)[0]
     if rms > CHAIN_MAX_FIT_SIGMAS * sigma:
         return poses, {"adjusted": False, "reason": f"the adjusted poses fit the metadata to {rms:.2f} m RMS (more "
                                                     f"than {CHAIN_MAX_FIT_SIGMAS:g} x {sigma:g} m): not used"}
-    return out, {"adjusted": True, "method": "bundle adjustment from the images, similarity fit to the metadata",
-                 "views": len(names), "points": len(cloud.points3D),
-                 "median_error_px_before": float(np.median(before)), "median_error_px_after": float(np.median(err)),
-                 "fit_rms_m": float(np.sqrt(np.mean(residual ** 2))), "fit_scale": float(scale)}
+    return {**poses, **placed}, {"adjusted": True,
+                                 "method": "bundle adjustment from the images, similarity fit to the metadata",
+                                 "views": len(names), "points": len(cloud.points3D),
+                                 "median_error_px_before": float(np.median(before)),
+                                 "median_error_px_after": float(np.median(err)), "fit_rms_m": rms,
+                                 "fit_scale": scale}
+
+
+def _cloud_problem(store: ReferenceStore, views_by_dir: dict[str, list[View]], poses: dict[str, Pose],
+                   clouds: dict[str, EdgeCloud | None], min_views: int):
+    """The edge's largest cloud as a bundle-adjustment problem: (cloud, {view name: view}, the cloud's view names,
+    its observations, [(camera, pose)] per name, (M,) pixel errors under ``poses``); None when no cloud spans
+    ``min_views`` views."""
+    from solvers.bundle import project_observations
+
+    cloud = max((c for c in clouds.values() if c is not None), key=lambda c: len(c.points3D), default=None)
+    if cloud is None or len(cloud.keypoints) < min_views:
+        return None
+    views = {v.name: v for vs in views_by_dir.values() for v in vs}
+    names, obs = store.cloud_observations(cloud)
+    cams = [(views[n].camera, poses[n]) for n in names]
+    return cloud, views, names, obs, cams, np.linalg.norm(project_observations(cloud.points3D, obs, cams), axis=1)
 
 
 def angle_diff_signed(a: np.ndarray, b: float) -> np.ndarray:

@@ -41,7 +41,7 @@ import numpy as np
 
 from peng_geo.fileio import atomic_write_json
 from peng_geo.graph.camera import NodeCamera
-from peng_geo.graph.headings import ImageEvidence, check_headings, graph_evidence, graph_sequences
+from peng_geo.graph.headings import ImageEvidence, graph_evidence, graph_heading_check
 from peng_geo.graph.io import load_graph
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import load_image
@@ -302,8 +302,7 @@ def _checked_headings(city: Path, graph: CityGraph, out: Path, sha: str, heading
         evidence = graph_evidence(graph, city, bar)
         path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_json(path, evidence.to_dict())
-    check = check_headings(np.asarray(graph.yaw_deg, float), np.full(graph.num_nodes, np.nan), evidence,
-                           graph_sequences(graph), list(graph.node_ids), heading_source)
+    check = graph_heading_check(graph, evidence, heading_source)
     replaced = np.isin(check.origin, ("reversed", "images"))
     report = {**check.report(), "replaced": int(replaced.sum())}
     if not replaced.any():
