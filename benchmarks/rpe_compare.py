@@ -26,32 +26,77 @@ from benchmarks.rpe.datasets import (REPO_ROOT, Dataset, DatasetUnavailable, def
 from benchmarks.rpe.methods import PATHS, matcher_availability, solver_availability
 from benchmarks.rpe.report import highlights, markdown_table, write_outputs
 from benchmarks.rpe.runner import run_dataset
+from solvers import ABSOLUTE_METHODS, RELATIVE_METHODS
 
 QUICK = {"synthetic": 8, "kitti": 8, "strecha": 4, "matchers": ("sift",),
          "absolute": ("pycolmap", "poselib"), "relative": ("poselib",)}
 DEFAULT_SYNTH_QUERIES = 60
+DEFAULT_SYNTH_ROOT = REPO_ROOT / "runs" / "demo"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    """The arguments, checked before any work: the peng-geo CLI's failure contract (one line on stderr, exit 2)."""
+    from peng_geo.cli import CliParser
+    from peng_geo.cliutil import int_type
+
+    ap = CliParser(prog="python -m benchmarks.rpe_compare", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a subset in about a minute (few items, 2 matchers)")
     ap.add_argument("--out", type=Path, help="write results.json, results.csv, cdf_*.png (and the cache) here")
     ap.add_argument("--dataset", action="append", choices=["synthetic", "kitti", "strecha"],
                     help="run only these (repeatable); default: every one present")
     ap.add_argument("--data-root", type=Path, help="data root, or the folder of the single --dataset")
-    ap.add_argument("--synth-root", type=Path, default=REPO_ROOT / "runs" / "demo", help="a generated city")
-    ap.add_argument("--synth-queries", type=int, default=DEFAULT_SYNTH_QUERIES, help="first N synthetic queries")
-    ap.add_argument("--limit", type=int, help="at most N items per real data set")
+    ap.add_argument("--synth-root", type=Path, default=None,
+                    help=f"a generated city (default {DEFAULT_SYNTH_ROOT.relative_to(REPO_ROOT)}, or a tiny city "
+                         "generated under the cache when that is absent)")
+    ap.add_argument("--synth-queries", type=int_type(minimum=1), default=DEFAULT_SYNTH_QUERIES,
+                    help="first N synthetic queries")
+    ap.add_argument("--limit", type=int_type(minimum=1), help="at most N items per real data set")
     ap.add_argument("--matchers", nargs="+", help="matcher names (default: every available one)")
     ap.add_argument("--paths", nargs="+", default=list(PATHS), choices=list(PATHS))
     ap.add_argument("--solvers", nargs="+", help="only these absolute / relative solvers (default: every one)")
     return ap.parse_args(argv)
 
 
+def check_args(args: argparse.Namespace) -> None:
+    """Every argument that names a place or a method, checked before any work (UsageError naming the flag): the
+    output folder is writable, given folders exist, and every matcher / solver named is known and usable here."""
+    from peng_geo.cliutil import input_folder, output_folder
+    from peng_geo.errors import UsageError
+
+    if args.out is not None:
+        output_folder(args.out, "--out")
+    if args.data_root is not None:
+        input_folder(args.data_root, "--data-root", "data folder")
+    if args.synth_root is not None:
+        input_folder(args.synth_root, "--synth-root", "synthetic city folder")
+        if not (args.synth_root / "manifest.json").is_file():
+            raise UsageError(f"{{name}} {args.synth_root} holds no manifest.json: not a generated city (make one with "
+                             "`peng-geo synth --preset tiny --out DIR`)", flag="--synth-root")
+    specs, missing = matcher_availability()
+    known = {s.label for s in specs}
+    for name in args.matchers or ():
+        if name in missing:
+            raise UsageError(f"{{name}} {name!r} is unavailable here: {missing[name]}", flag="--matchers")
+        if name not in known:
+            raise UsageError(f"{{name}} {name!r} is not a matcher; known: {', '.join(sorted(known | set(missing)))}",
+                             flag="--matchers")
+    usable, missing_solvers = solver_availability()
+    every = set(ABSOLUTE_METHODS) | set(RELATIVE_METHODS)
+    for name in args.solvers or ():
+        if name not in every:
+            raise UsageError(f"{{name}} {name!r} is not a solver; known: {', '.join(sorted(every))}",
+                             flag="--solvers")
+        if not any(name in names for names in usable.values()):
+            reasons = [r for k, r in missing_solvers.items() if k.endswith(f":{name}")]
+            raise UsageError(f"{{name}} {name!r} is unavailable here: {'; '.join(reasons)}", flag="--solvers")
+
+
 def _synth_root(args: argparse.Namespace, cache: Path) -> Path:
     """The city to use; generates a tiny one under the cache when the default demo is absent."""
-    root = args.data_root if args.dataset == ["synthetic"] and args.data_root else args.synth_root
-    if (root / "manifest.json").is_file() or root != REPO_ROOT / "runs" / "demo":
+    if args.synth_root is not None:
+        return args.synth_root
+    root = args.data_root if args.dataset == ["synthetic"] and args.data_root else DEFAULT_SYNTH_ROOT
+    if (root / "manifest.json").is_file() or root != DEFAULT_SYNTH_ROOT:
         return root
     from peng_geo.synth import generate_city
     tiny = cache / "synth-tiny"
@@ -102,7 +147,15 @@ def select_methods(args: argparse.Namespace) -> tuple[list, dict[str, list[str]]
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Parse, check, run: under the peng-geo CLI's failure contract (``peng_geo.cli.run``)."""
+    from peng_geo.cli import run
     args = parse_args(argv)
+    args.argv = sys.argv[1:] if argv is None else list(argv)   # recorded in results.json
+    return run(_run, args, debug=bool(getattr(args, "debug", False)))
+
+
+def _run(args: argparse.Namespace) -> int:
+    check_args(args)
     start = time.perf_counter()
     cache = (args.out / "cache") if args.out else REPO_ROOT / "runs" / "rpe" / "cache"
     specs, solvers, unavailable = select_methods(args)
@@ -130,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     runtime = time.perf_counter() - start
     print(f"\nRun time: {runtime:.0f} s")
     if args.out:
-        meta = {"argv": sys.argv[1:] if argv is None else argv, "runtime_s": runtime, "python": platform.python_version(),
+        meta = {"argv": args.argv, "runtime_s": runtime, "python": platform.python_version(),
                 "datasets": {d.name: {"description": d.description, "val": len(d.split("val")),
                                       "test": len(d.split("test")), "reference_metadata_offset": offsets[d.name],
                                       **d.notes} for d in datasets}}

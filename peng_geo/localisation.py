@@ -14,6 +14,7 @@ from typing import Any, Union
 import numpy as np
 
 from peng_geo.errors import PengGeoError
+from peng_geo.numbers import is_finite_number
 from solvers import Camera, Pose
 
 ImageInput = Union[np.ndarray, str, os.PathLike]
@@ -34,8 +35,9 @@ class GnssFix:
     def __post_init__(self) -> None:
         for name in ("lat", "lon", "sigma_m"):
             value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value):
+            if not is_finite_number(value):
                 raise QueryError(f"GnssFix.{name} must be a finite number, got {value!r}")
+            object.__setattr__(self, name, float(value))
         if not -90 <= self.lat <= 90 or not -180 <= self.lon <= 180:
             raise QueryError(f"GnssFix position ({self.lat}, {self.lon}) is outside WGS84 ranges")
         if self.sigma_m <= 0:
@@ -76,12 +78,14 @@ class Query:
 
     def __post_init__(self) -> None:
         if self.heading_deg is not None:
-            if not isinstance(self.heading_deg, (int, float)) or not math.isfinite(self.heading_deg):
+            if not is_finite_number(self.heading_deg):
                 raise QueryError(f"query {self.id}: heading_deg must be a finite number or None, got "
                                  f"{self.heading_deg!r}")
             object.__setattr__(self, "heading_deg", float(self.heading_deg) % 360.0)
-        if not isinstance(self.heading_sigma_deg, (int, float)) or not self.heading_sigma_deg >= 0:
-            raise QueryError(f"query {self.id}: heading_sigma_deg must be >= 0, got {self.heading_sigma_deg!r}")
+        if not is_finite_number(self.heading_sigma_deg) or not self.heading_sigma_deg >= 0:
+            raise QueryError(f"query {self.id}: heading_sigma_deg must be a finite number >= 0, got "
+                             f"{self.heading_sigma_deg!r}")
+        object.__setattr__(self, "heading_sigma_deg", float(self.heading_sigma_deg))
         if self.camera is not None and not isinstance(self.camera, Camera):
             raise QueryError(f"query {self.id}: camera must be a solvers.Camera or None")
         if not isinstance(self.image, (np.ndarray, str, os.PathLike)):

@@ -3,6 +3,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from test_graph_panos import write_panos
@@ -177,3 +178,27 @@ def test_graph_plot_draws_primary_and_secondary_nodes(tmp_path):
     orange = (r > 200) & (g > 90) & (g < 160) & (b < 60)          # matplotlib tab:orange (255, 127, 14)
     blue = (b > 150) & (r < 60) & (g > 90) & (g < 140)            # tab:blue (31, 119, 180)
     assert orange.sum() > 20 and blue.sum() > 20
+
+
+def test_a_node_far_from_the_rest_is_flagged_at_build(tmp_path):
+    """One panorama's position with its latitude's sign lost (another continent) and, separately, one moved 5 km:
+    the build names each (stderr and the report), while the graph's own 200 m gap between components is not."""
+    from test_graph_panos import FRAME, LINKS, POSITIONS
+    clean = run_cli("graph", "build", "--from", "panos", write_panos(tmp_path / "clean"), "--out",
+                    tmp_path / "clean.json", "--min-component-size", "2")
+    assert "far from every other node" not in clean.stderr
+    assert json.loads((tmp_path / "clean.report.json").read_text())["outlier_nodes"] == []
+    for name, move in (("sign", None), ("km", (0.0, 5000.0))):
+        lines = []
+        for pid, xy in POSITIONS.items():
+            lat, lon = FRAME.to_latlon(np.array(xy, dtype=float) + (np.array(move) if pid == "A" and move else 0.0))
+            lat = -lat if pid == "A" and move is None else lat
+            lines.append(f"{pid},45,{lat:.9f},{lon:.9f}")
+        folder = write_panos(tmp_path / name, links=LINKS, node_lines=lines)
+        out = tmp_path / f"{name}.json"
+        build = run_cli("graph", "build", "--from", "panos", folder, "--out", out, "--min-component-size", "2")
+        warning = [line for line in build.stderr.splitlines() if "far from every other node" in line]
+        assert len(warning) == 1 and "A (" in warning[0], build.stderr
+        report = json.loads((tmp_path / f"{name}.report.json").read_text())
+        assert [o["node"] for o in report["outlier_nodes"]] == ["A"]
+        assert report["outlier_nodes"][0]["nearest_m"] > (4800 if move else 8e6)   # r4 at (100, 110) is 4.89 km away

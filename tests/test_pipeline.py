@@ -181,3 +181,25 @@ def test_fusion_is_the_product_of_both_stages(tiny_store):
     stage1 = max(c.confidence for c in fix.candidates if c.node in (e.u, e.v))
     assert abs(chosen.confidence - stage2) < 1e-12
     assert abs(fix.confidence - stage1 * stage2) < 1e-12 and 0.0 < fix.confidence <= 1.0
+
+
+def test_gnss_of_any_precision_localises_and_precise_is_no_worse(tiny_store):
+    """A fix at the camera's true position with sigma 0.01, 0.5, 2 and 30 m: every query of the tiny city gets a
+    fix at each sigma (before, 0.5 and 0.01 m gave "no candidate junction": the camera is metres beside the road's
+    centre line, beyond 5 sigma of it), and the precise fixes are at least as accurate as the coarse one."""
+    city_dir, store, _ = tiny_store
+    city = load_synth_city(city_dir)
+    queries = synth_queries(city, limit=3)
+    peng = PEnG(city_dir, PipelineConfig(retrieval="gnss"), store_dir=store, cache=SharedCache())
+    errors = {}
+    for sigma in (0.01, 0.5, 2.0, 30.0):
+        errors[sigma] = []
+        for q in queries:
+            lat, lon = peng.store.graph.frame.to_latlon(q.truth.position[:2])
+            fix = peng.localise(q.image, heading=q.heading_deg, camera=q.camera, query_id=q.id,
+                                gnss=GnssFix(float(lat), float(lon), sigma))
+            assert fix.success, f"sigma {sigma} m, {q.id}: {fix.reason}"
+            assert any("of a road's centre line" in a for a in fix.assumed)
+            errors[sigma].append(float(np.linalg.norm(fix.position - q.truth.position)))
+    for sigma in (0.01, 0.5, 2.0):
+        assert np.median(errors[sigma]) <= np.median(errors[30.0]) + 1e-6, errors

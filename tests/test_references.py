@@ -132,6 +132,33 @@ def test_store_refuses_another_graph_or_config(tiny_store, tmp_path):
         ReferenceStore.create(tmp_path, tmp_path / "s")
 
 
+def test_a_store_with_files_deleted_is_refused_at_open_and_precompute_remakes_them(tiny_store, tmp_path, capsys):
+    """Half the view files and one edge prior deleted: opening names the missing files and says "rerun precompute"
+    (before, it opened and every query failed with "no view ... in the reference store"); the CLI says it in one
+    line; precompute remakes exactly what is missing and the store opens again, the same as before."""
+    import shutil
+
+    from peng_geo.cli import main
+    city_dir, root, _ = tiny_store
+    store = tmp_path / "store"
+    shutil.copytree(root, store)
+    views = sorted((store / "views").glob("*.h5"))
+    for p in views[::2]:
+        p.unlink()
+    (store / "edges" / "e3.h5").unlink()
+    with pytest.raises(ReferenceError, match=r"incomplete: 36 of its files are missing \(views/.*rerun `peng-geo "
+                                             r"precompute"):
+        ReferenceStore.open(city_dir, store)
+    query = next((city_dir / "queries").glob("*.jpg"))
+    assert main(["localise", str(city_dir), str(query), "--store", str(store), "--heading", "10"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "files are missing" in err[0] and "rerun `peng-geo precompute" in err[0]
+    report = precompute(city_dir, store, workers=1, progress=False)
+    assert report["computed"] == {"nodes": 35, "edges": 1}
+    a, b = ReferenceStore.open(city_dir, root), ReferenceStore.open(city_dir, store)
+    assert b.missing_files() == [] and [v.name for v in a.all_views()] == [v.name for v in b.all_views()]
+
+
 def test_a_views_feature_index_is_built_once_and_finds_the_full_matchs_correspondences(tiny_store):
     """The cached per-view FLANN index (what the query refinement searches) is one object per view and settings,
     and its one-to-one ratio-test matches are nearly those of the matcher's full mutual match between two views of

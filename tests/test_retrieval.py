@@ -77,6 +77,48 @@ def test_gnss_and_oracle_backends_score_the_right_junctions():
         gnss.score(Query(np.zeros((8, 8, 3), np.uint8), id="nofix"), None)
 
 
+@pytest.mark.parametrize("sigma", [0.01, 0.5, 2.0, 30.0])
+def test_gnss_scores_the_road_a_camera_beside_it_is_on_for_any_sigma(sigma):
+    """A camera 3 m beside the centre line of the northern road (a lane, a pavement): whatever the fix's sigma, the
+    two ends of that road are the best junctions, every score finite, and the best one exactly 1. Before, sigma 0.5
+    put the road 6 sigma away (beyond max_sigmas) and a sigma of 0.01 underflowed every score."""
+    g = _cross()
+    centre = [i for i in g.primary_indices() if len(g.edges_at(i)) == 4][0]
+    far_north = g.index_of("n3")
+    lat, lon = g.frame.to_latlon(g.xy[g.index_of("n2")] + np.array([3.0, 0.0]))
+    q = Query(np.zeros((8, 8, 3), np.uint8), gnss=GnssFix(float(lat), float(lon), sigma), id="q")
+    gnss = get_backend("gnss")
+    gnss.prepare(_Store(g))
+    s = gnss.score(q, None)
+    north_road = [e.index for e in g.edges_at(centre) if far_north in (e.u, e.v)][0]
+    assert s.edge_scores[north_road] == 1.0
+    assert all(0.0 <= v <= 1.0 for v in s.edge_scores.values())
+    top = select_candidates(s, 2, 0.5)
+    assert {c.node for c in top} == {centre, far_north}
+    assert any("6 m of a road" in a for a in gnss.assumptions(q))    # the default corridor is announced
+
+
+def test_gnss_likelihoods_keep_their_order_where_the_absolute_ones_underflow():
+    """A fix 4 m beyond the northern road's 6 m corridor and 14 m and more beyond the others', sigma 0.1 m, every
+    road allowed (max_sigmas huge): exp(-d^2 / 2 sigma^2) is 0.0 in floating point for all of them, which made every
+    junction tie; relative likelihoods keep the nearest road first."""
+    g = _cross()
+    lat, lon = g.frame.to_latlon(g.xy[g.index_of("n2")] + np.array([10.0, 0.0]))
+    q = Query(np.zeros((8, 8, 3), np.uint8), gnss=GnssFix(float(lat), float(lon), 0.1), id="q")
+    gnss = get_backend("gnss", max_sigmas=1e9, road_half_width_m=6.0)
+    gnss.prepare(_Store(g))
+    assert gnss.assumptions(q) == ()                                # the width was given: nothing assumed
+    s = gnss.score(q, None)
+    assert np.exp(-0.5 * (4.0 / 0.1) ** 2) == 0.0                   # the old score of the best road
+    far_north = g.index_of("n3")
+    centre = [i for i in g.primary_indices() if len(g.edges_at(i)) == 4][0]
+    assert {c.node for c in select_candidates(s, 3, 0.5)} == {centre, far_north}    # the rest score ~0
+    with pytest.raises(RetrievalError, match="road_half_width_m"):
+        get_backend("gnss", road_half_width_m=-1.0)
+    with pytest.raises(RetrievalError, match="max_sigmas"):
+        get_backend("gnss", max_sigmas=True)
+
+
 def test_registry_and_plugins():
     assert {"sameview", "gnss", "oracle"} <= set(backend_names())
     with pytest.raises(RetrievalError, match="unknown retrieval back end"):
@@ -102,3 +144,24 @@ def test_query_validation():
         GnssFix(40.0, -74.0, -1.0)
     with pytest.raises(QueryError, match="finite"):
         GnssFix(float("nan"), -74.0, 3.0)
+
+
+def test_numbers_of_numpy_types_are_numbers_and_booleans_are_not():
+    """heading=np.float32(290.0) was refused and heading=True taken as 1 deg; numpy numbers are now numbers (stored
+    as Python floats, JSON-ready) everywhere a float is, and booleans are refused everywhere."""
+    from peng_geo.localise.config import ConfigError, PipelineConfig
+    image = np.zeros((4, 4, 3), np.uint8)
+    q = Query(image, heading_deg=np.float32(290.0), heading_sigma_deg=np.int64(3),
+              gnss=GnssFix(np.float32(40.5), np.float64(-74.0), np.float16(2.0)))
+    assert q.heading_deg == 290.0 and type(q.heading_deg) is float and type(q.heading_sigma_deg) is float
+    assert type(q.gnss.sigma_m) is float and abs(q.gnss.lat - 40.5) < 1e-6
+    for flag in (True, np.bool_(False)):
+        with pytest.raises(QueryError, match="heading_deg must be a finite number"):
+            Query(image, heading_deg=flag)
+        with pytest.raises(QueryError, match="sigma_m must be a finite number"):
+            GnssFix(40.0, -74.0, flag)
+    config = PipelineConfig(top_k=np.int64(3), heading_tolerance_deg=np.float32(20.0), min_confidence=np.float64(0.4))
+    assert config.to_dict()["top_k"] == 3 and type(config.top_k) is int and type(config.heading_tolerance_deg) is float
+    for bad in ({"top_k": True}, {"top_k": 2.0}, {"min_confidence": True}, {"default_hfov_deg": np.bool_(True)}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            PipelineConfig(**bad)

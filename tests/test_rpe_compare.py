@@ -478,3 +478,32 @@ def test_online_time_excludes_reference_only_matches():
     assert methods.match_seconds(it, Prov(), "tri2") == pytest.approx(1.3)
     assert methods.offline_seconds(it, Prov(), "tri2") == pytest.approx(0.4)
     assert methods.match_seconds(it, Prov(), "baseline") == pytest.approx(1.3)
+
+
+# ---------------------------------------------------------------------------------------------------- arguments
+@pytest.mark.parametrize("argv, mentions", [
+    (["--out", "{file}"], ("--out", "is a file")),
+    (["--out", "/proc/peng-geo-test/results"], ("--out", "cannot write")),
+    (["--synth-queries", "-1"], ("--synth-queries", "-1")),
+    (["--limit", "0"], ("--limit",)),
+    (["--synth-root", "{tmp}/absent"], ("--synth-root", "not found")),
+    (["--synth-root", "{tmp}"], ("--synth-root", "manifest.json")),
+    (["--data-root", "{tmp}/absent"], ("--data-root", "not found")),
+    (["--matchers", "sift", "nope"], ("--matchers", "'nope'", "sift")),
+    (["--solvers", "nope"], ("--solvers", "'nope'", "poselib")),
+], ids=["out-file", "out-readonly", "negative-queries", "zero-limit", "missing-synth-root", "not-a-city",
+        "missing-data-root", "unknown-matcher", "unknown-solver"])
+def test_bad_arguments_fail_at_once_in_one_line(argv, mentions, tmp_path, capsys):
+    """The CLI's failure contract: one line on stderr naming the flag, exit 2, before any work (no file made)."""
+    from benchmarks.rpe_compare import main
+    (tmp_path / "notes.txt").write_text("x")
+    before = sorted(tmp_path.rglob("*"))
+    values = {"file": tmp_path / "notes.txt", "tmp": tmp_path}
+    try:
+        code = main([a.format(**values) for a in argv])
+    except SystemExit as exc:       # argparse's own usage errors
+        code = exc.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "Traceback" not in err[0], err
+    assert all(m in err[0] for m in mentions), err[0]
+    assert sorted(tmp_path.rglob("*")) == before

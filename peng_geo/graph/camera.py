@@ -14,11 +14,11 @@ above the frame's ground, as the references' ``camera_height_m``); intrinsics in
 """
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from peng_geo.errors import GraphError
+from peng_geo.numbers import is_finite_number
 from solvers.camera import Camera
 
 #: Where each field came from, when a builder knows (e.g. {"intrinsics": "exif", "pitch_deg": "xmp"}).
@@ -50,7 +50,7 @@ class NodeCamera:
     def __post_init__(self) -> None:
         for f in ("pitch_deg", "roll_deg", "height_m", "fx", "fy", "cx", "cy", "hfov_deg", "k1", "k2"):
             v = getattr(self, f)
-            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
+            if v is not None and not is_finite_number(v):
                 raise GraphError(f"camera {f} must be a finite number or None, got {v!r}")
             if v is not None:
                 object.__setattr__(self, f, float(v))

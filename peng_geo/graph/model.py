@@ -19,6 +19,9 @@ from peng_geo.graph.camera import NodeCamera
 from peng_geo.geo import LocalFrame, angle_diff_deg, fast_initial_bearing_deg, validate_latlon, xy_bearing_deg
 
 PRIMARY, SECONDARY = "primary", "secondary"
+#: A node whose nearest other node is further than both of these is flagged as a probable wrong position
+#: (CityGraph.outlier_nodes): 2 km, and 50 times the graph's median nearest-node distance.
+OUTLIER_MIN_GAP_M, OUTLIER_GAP_FACTOR = 2000.0, 50.0
 
 
 @dataclass(frozen=True)
@@ -463,6 +466,21 @@ class CityGraph:
         return xy_bearing_deg(e.shape_xy[k + 1] - e.shape_xy[k])
 
     # ------------------------------------------------------------------ statistics
+    def outlier_nodes(self) -> list[dict]:
+        """Nodes far from all others, most likely a wrong position (a swapped lat/lon, a sign lost, a fix from
+        another city): each as {"node": id, "index": i, "nearest_m": distance to its nearest other node}, furthest
+        first. "Far" is more than OUTLIER_MIN_GAP_M and OUTLIER_GAP_FACTOR times the graph's median nearest-node
+        distance, so a rural road with long gaps between its junctions is not flagged but a node moved by a few km
+        or to another continent is. Empty for graphs of fewer than 3 nodes (nothing to compare with)."""
+        if self.num_nodes < 3:
+            return []
+        distances, _ = self._node_tree.query(self.xy, k=2)
+        nearest = distances[:, 1]
+        limit = max(OUTLIER_MIN_GAP_M, OUTLIER_GAP_FACTOR * float(np.median(nearest)))
+        far = np.flatnonzero(nearest > limit)
+        return [{"node": self.node_ids[i], "index": int(i), "nearest_m": float(nearest[i])}
+                for i in far[np.argsort(-nearest[far], kind="stable")]]
+
     def stats(self) -> dict:
         """Counts, spacings and area. Spacings are medians in metres:
 
@@ -536,3 +554,13 @@ def _project_onto_segments(a: np.ndarray, b: np.ndarray, q: np.ndarray) -> tuple
     L2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-12)
     t = np.clip(np.einsum("ij,ij->i", q - a, d) / L2, 0.0, 1.0)
     return a + t[:, None] * d, t, np.sqrt(L2)
+
+
+def outlier_warning(outliers: list[dict]) -> str | None:
+    """One sentence naming the nodes :meth:`CityGraph.outlier_nodes` flagged (the first five), or None."""
+    if not outliers:
+        return None
+    shown = ", ".join(f"{o['node']} ({o['nearest_m'] / 1000:.1f} km)" for o in outliers[:5])
+    more = f" and {len(outliers) - 5} more" if len(outliers) > 5 else ""
+    return (f"{len(outliers)} node(s) lie far from every other node, probably at a wrong position (swapped lat/lon, "
+            f"a lost sign, a fix from elsewhere): {shown}{more} to the nearest other node; check their coordinates")

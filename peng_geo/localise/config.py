@@ -4,7 +4,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
+import numpy as np
+
 from peng_geo.errors import PengGeoError
+from peng_geo.numbers import is_finite_number, is_real_number
 
 
 class ConfigError(PengGeoError, ValueError):
@@ -76,20 +79,24 @@ class PipelineConfig:
         for name in ("top_k", "max_edges", "coarse_verify", "verify_iterations", "min_verified_inliers",
                      "min_inliers", "accept_inliers", "hloc_top_k"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            if not _is_integer(value) or value < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+            object.__setattr__(self, name, int(value))
         for name in ("pnp_window", "refine_nearest"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            if not _is_integer(value) or value < 0:
                 raise ConfigError(f"{name} must be a non-negative integer, got {value!r}")
+            object.__setattr__(self, name, int(value))
         for name in ("heading_tolerance_deg", "verify_max_error_px", "pnp_max_error_px", "max_rotation_error_deg",
                      "max_height_diff_m", "max_edge_distance_m", "default_hfov_deg", "hloc_neighbour_m",
                      "joint_scale_px", "joint_max_shift_m"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+            if not is_finite_number(value) or not value > 0:
                 raise ConfigError(f"{name} must be a positive number, got {value!r}")
-        if not 0.0 <= self.min_confidence <= 1.0:
-            raise ConfigError(f"min_confidence must be in [0, 1], got {self.min_confidence!r}")
+            object.__setattr__(self, name, float(value))
+        if not is_finite_number(self.min_confidence) or not 0.0 <= self.min_confidence <= 1.0:
+            raise ConfigError(f"min_confidence must be a number in [0, 1], got {self.min_confidence!r}")
+        object.__setattr__(self, "min_confidence", float(self.min_confidence))
 
     def replace(self, **changes: Any) -> "PipelineConfig":
         unknown = sorted(set(changes) - {f.name for f in fields(self)})
@@ -99,3 +106,8 @@ class PipelineConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def _is_integer(value: Any) -> bool:
+    """A Python or numpy integer (not a bool, not a float that happens to be whole: 2.0 for a count is a mistake)."""
+    return is_real_number(value) and isinstance(value, (int, np.integer))

@@ -237,7 +237,30 @@ class ReferenceStore:
         if require_complete and not (root / "report.json").is_file():
             raise ReferenceError(f"the reference store {root} is incomplete (a precompute was interrupted?): rerun "
                                  f"`peng-geo precompute {city}` to finish it")
-        return cls(root, city, load_graph(graph_path), StoreConfig.from_dict(meta["config"]), meta)
+        store = cls(root, city, load_graph(graph_path), StoreConfig.from_dict(meta["config"]), meta)
+        if require_complete:
+            store._check_files(city)
+        return store
+
+    def missing_files(self) -> list[Path]:
+        """The files a complete store must hold but this one lacks: the index, and the view file of every node and
+        the prior of every edge whose task did not fail (report.json lists the failures; a failed task leaves no
+        file, so it is not missing)."""
+        failures = _read_json(self.report_file).get("failures", {})
+        failed_nodes, failed_edges = set(failures.get("nodes", {})), set(failures.get("edges", {}))
+        expected = [self.index_file]
+        expected += [self.node_file(i) for i in range(self.graph.num_nodes) if str(i) not in failed_nodes]
+        expected += [self.edge_file(k) for k in range(len(self.graph.edges)) if str(k) not in failed_edges]
+        return [p for p in expected if not p.is_file()]
+
+    def _check_files(self, city: Path) -> None:
+        missing = self.missing_files()
+        if missing:
+            names = ", ".join(str(p.relative_to(self.root)) for p in missing[:3])
+            more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
+            raise ReferenceError(f"the reference store {self.root} is incomplete: {len(missing)} of its files are "
+                                 f"missing ({names}{more}; deleted or moved?): rerun `peng-geo precompute {city}` "
+                                 "to remake them")
 
     # ------------------------------------------------------------------ paths
     def node_file(self, node: int) -> Path:

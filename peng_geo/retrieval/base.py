@@ -88,6 +88,11 @@ class RetrievalBackend(abc.ABC):
     def score(self, query: Query, features: QueryFeatures) -> NodeScores:
         """Score every primary node for ``query``; raise RetrievalError when this back end cannot."""
 
+    def assumptions(self, query: Query) -> tuple[str, ...]:
+        """Sentences naming what this back end assumed about ``query`` because neither the query nor the config said
+        (a default in use); the pipeline adds them to the result's ``assumed``."""
+        return ()
+
     def _primaries(self) -> np.ndarray:
         return self.store.graph.primary_indices()
 
