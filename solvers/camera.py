@@ -26,6 +26,10 @@ class Camera:
 
     def __post_init__(self) -> None:
         values = (self.fx, self.fy, self.cx, self.cy)
+        if not all(_is_number(v) for v in (*values, self.width, self.height)):
+            raise SolverInputError(f"Camera intrinsics and size must be numbers (not booleans), got fx={self.fx!r}, "
+                                   f"fy={self.fy!r}, cx={self.cx!r}, cy={self.cy!r}, size={self.width!r}x"
+                                   f"{self.height!r}")
         if not all(math.isfinite(v) for v in values):
             raise SolverInputError(f"Camera intrinsics must be finite, got fx={self.fx}, fy={self.fy}, "
                                    f"cx={self.cx}, cy={self.cy}")
@@ -51,8 +55,8 @@ class Camera:
     @classmethod
     def from_fov(cls, hfov_deg: float, width: int, height: int) -> "Camera":
         """Square pixels, principal point at the image centre, horizontal field of view ``hfov_deg`` (0, 180)."""
-        if not 0.0 < hfov_deg < 180.0:
-            raise SolverInputError(f"hfov_deg must lie in (0, 180), got {hfov_deg}")
+        if not _is_number(hfov_deg) or not 0.0 < hfov_deg < 180.0:
+            raise SolverInputError(f"hfov_deg must be a number in (0, 180), got {hfov_deg!r}")
         f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
         return cls(f, f, (width - 1) / 2.0, (height - 1) / 2.0, width, height)
 
@@ -96,3 +100,8 @@ class Camera:
     @classmethod
     def from_dict(cls, d: dict) -> "Camera":
         return cls(d["fx"], d["fy"], d["cx"], d["cy"], d["width"], d["height"])
+
+
+def _is_number(value: object) -> bool:
+    """A Python or numpy int / float, not a bool (``True`` is an int to Python, but never a focal length)."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))

@@ -95,3 +95,11 @@ def test_weighted_rotation_error_is_frame_independent():
         R = Rotation.random(random_state=seed).as_matrix()
         assert weighted_rotation_error_deg(delta @ R, R) == pytest.approx(
             weighted_rotation_error_deg(delta, np.eye(3)), abs=1e-9)
+
+
+def test_camera_takes_numpy_numbers_and_refuses_booleans():
+    cam = Camera.from_fov(np.float32(90.0), np.int64(640), np.int32(480))
+    assert (type(cam.fx), type(cam.width)) == (float, int) and abs(cam.fx - 320.0) < 1e-9
+    for args in ((True, 640, 480), (90.0, True, 480), ("90", 640, 480)):
+        with pytest.raises(SolverInputError, match="number"):
+            Camera.from_fov(*args)
