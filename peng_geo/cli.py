@@ -10,6 +10,16 @@ Failure contract (every command gets it without doing anything; :func:`run` impl
 * **Unexpected exceptions** (bugs) print one line, ``peng-geo: internal error: <Type>: <message>``, plus the path of
   a file holding the full traceback, and exit with code 1. ``--debug`` (accepted after any sub-command too) or
   ``PENG_GEO_DEBUG=1`` prints the traceback of any failure instead. Ctrl-C exits 130 with one line.
+* **A closed output pipe** (``peng-geo ... | head -1``) is not a failure: the command stops quietly, with nothing on
+  stderr, and exits 141 (128 + SIGPIPE, what a Unix tool killed by SIGPIPE reports, so ``set -o pipefail`` scripts
+  can tell the output was cut short; a plain pipeline's status is ``head``'s own). (``--help`` to a closed pipe
+  exits 0: argparse itself ignores the error.) A BrokenPipeError from any other pipe stays an internal error.
+* **Completed with failures**: exit code 3 (``EXIT_PARTIAL``) when a command finished and wrote everything that
+  succeeded but some of its tasks failed (``precompute``: nodes or edges whose task failed, listed in report.json and
+  retried by a rerun).
+
+Exit codes: 0 success, 1 internal error (a bug), 2 expected failure (usage, input, another process writing the same
+output: the lock of :mod:`peng_geo.locks`), 3 completed with failures, 130 interrupted, 141 output pipe closed.
 
 How a command module should report problems:
 
@@ -21,6 +31,9 @@ How a command module should report problems:
   message names ``seed`` in API use and ``--seed`` in CLI use.
 * A library error whose fix reads differently on the command line takes ``hint=`` (API) and ``cli_hint=`` (CLI):
   ``GraphFormatError("x.jpg: no GPS", hint="pass on_bad_image='skip'", cli_hint="leave out --strict")``.
+* A command that writes a folder other processes could write too takes its lock first, after validating:
+  ``with peng_geo.locks.exclusive_lock(out, "the evaluation output", flag="--out"):`` (a second writer gets one
+  line naming the folder and the holder's pid). One that finished with some tasks failed returns ``EXIT_PARTIAL``.
 * Never ``raise SystemExit("message")`` (exit code 1, no prefix) or print tracebacks; ``--debug`` is reserved.
 """
 from __future__ import annotations
@@ -28,6 +41,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import select
 import sys
 import tempfile
 import traceback
@@ -39,7 +53,7 @@ from peng_geo.errors import MatcherError, MatcherUnavailable, PengGeoError, Solv
 # Sub-command modules, in the order ``peng-geo --help`` lists them.
 COMMANDS = ("demo", "precompute", "localise", "evaluate", "refine", "graph", "synth", "train_crossview")
 
-EXIT_USAGE, EXIT_INTERNAL, EXIT_INTERRUPTED = 2, 1, 130
+EXIT_USAGE, EXIT_INTERNAL, EXIT_PARTIAL, EXIT_INTERRUPTED, EXIT_BROKEN_PIPE = 2, 1, 3, 130, 141
 _EXPECTED = (PengGeoError, SolverInputError, MatcherError, MatcherUnavailable)
 
 
@@ -67,7 +81,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        try:
+            args = build_parser().parse_args(argv)
+        except SystemExit:
+            sys.stdout.flush()     # --help's text: a closed pipe must surface here, not at interpreter exit
+            raise
+    except BrokenPipeError:
+        return _broken_pipe()
     debug = bool(getattr(args, "debug", False)) or os.environ.get("PENG_GEO_DEBUG", "") not in ("", "0")
     return run(args.func, args, debug=debug)
 
@@ -75,7 +96,13 @@ def main(argv: list[str] | None = None) -> int:
 def run(func: Callable[[argparse.Namespace], int | None], args: argparse.Namespace, *, debug: bool = False) -> int:
     """Call one command under the failure contract of this module's docstring; returns the exit code."""
     try:
-        return int(func(args) or 0)
+        code = int(func(args) or 0)
+        sys.stdout.flush()         # buffered output to a closed pipe fails here, inside the contract
+        return code
+    except BrokenPipeError as exc:  # before OSError: the reader of stdout left (| head), nothing went wrong...
+        if not _stdout_closed():    # ...unless the pipe was another one (a worker's, a socket): a real failure
+            return _internal_failure(exc, debug)
+        return _broken_pipe()
     except KeyboardInterrupt:
         print("peng-geo: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -87,6 +114,32 @@ def run(func: Callable[[argparse.Namespace], int | None], args: argparse.Namespa
         return _expected_failure(exc, _os_error_text(exc), debug)
     except Exception as exc:  # a bug: keep the traceback, show one line
         return _internal_failure(exc, debug)
+
+
+def _stdout_closed() -> bool:
+    """True when stdout is a pipe or socket whose reader has gone (poll reports an error on it)."""
+    try:
+        fd = sys.stdout.fileno()
+    except (OSError, ValueError, AttributeError):   # stdout replaced by an object without a descriptor: not it
+        return False
+    if not hasattr(select, "poll"):                  # no poll (Windows): assume the closed pipe was stdout
+        return True
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT)
+    return any(ev & (select.POLLERR | select.POLLHUP) for _, ev in poller.poll(0))
+
+
+def _broken_pipe() -> int:
+    """The reader of stdout went away. Point stdout at /dev/null so that the interpreter's final flush of what is
+    still buffered cannot raise again ("Exception ignored ... BrokenPipeError", exit 120), as the Python docs advise
+    (library/signal, "Note on SIGPIPE"); nothing is printed: the user closed the pipe on purpose."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):   # stdout without a file descriptor (replaced by a test harness): nothing to do
+        pass
+    return EXIT_BROKEN_PIPE
 
 
 def _expected_failure(exc: BaseException, text: str, debug: bool) -> int:

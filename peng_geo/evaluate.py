@@ -219,7 +219,18 @@ def crossview_settings(weights: str | Path) -> dict[str, Any]:
 def evaluate_runs(city_dir: Path, runs: list[tuple[str, str, dict[str, Any]]], queries: list[Query], out: Path,
                   store_dir: Path | None = None, cache: Any = None, progress: bool = False) -> tuple[list, dict]:
     """Localise ``queries`` with each (name, label, pipeline settings) run; records go to ``out/<name>.jsonl``.
-    Returns (summary rows, {name: records})."""
+    Returns (summary rows, {name: records}).
+
+    ``out`` is locked for the call (:func:`peng_geo.locks.exclusive_lock`): a second evaluation into the same folder
+    is refused at once instead of appending every query a second time to the results files."""
+    from peng_geo.locks import exclusive_lock
+
+    with exclusive_lock(out, "the evaluation results", flag="--out"):
+        return _evaluate_runs(city_dir, runs, queries, out, store_dir, cache, progress)
+
+
+def _evaluate_runs(city_dir: Path, runs: list[tuple[str, str, dict[str, Any]]], queries: list[Query], out: Path,
+                   store_dir: Path | None, cache: Any, progress: bool) -> tuple[list, dict]:
     from peng_geo.localise.config import PipelineConfig
     from peng_geo.pipeline import PEnG, SharedCache
 

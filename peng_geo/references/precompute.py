@@ -18,6 +18,7 @@ import os
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import ExitStack
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
@@ -25,10 +26,14 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 from matchers import FeatureStore
+from peng_geo.errors import UsageError
 from peng_geo.fileio import atomic_write_json
 from peng_geo.imagery import load_image, perspective_crop, save_image
 from peng_geo.references.store import ReferenceStore, StoreConfig, view_key
 from peng_geo.references.views import ReferenceError, ViewOptions, views_of_node
+# The dask scheduler checks live in a light module (the CLI runs them before importing this one); re-exported here.
+from peng_geo.scheduler import (SchedulerError, check_scheduler, connect_scheduler, parse_scheduler,  # noqa: F401
+                                scheduler_session)
 
 
 # ---------------------------------------------------------------------------------------------------- tasks
@@ -105,9 +110,12 @@ def undistorted(image: np.ndarray, view: Any) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------------- running
-def run_tasks(fn: Callable[..., tuple], args: list[tuple], workers: int = 1, scheduler: str | None = None,
+def run_tasks(fn: Callable[..., tuple], args: list[tuple], workers: int = 1, scheduler: Any = None,
               progress: bool = True, desc: str = "") -> Iterator[tuple]:
-    """Run ``fn(*a)`` for every ``a`` in ``args``, yielding results as they finish (order not kept)."""
+    """Run ``fn(*a)`` for every ``a`` in ``args``, yielding results as they finish (order not kept).
+
+    ``scheduler``: None (``workers`` local processes), "local" or a dask scheduler address (a client is made for
+    this call, see :func:`connect_scheduler`), or a ``distributed.Client`` already connected (reused, not closed)."""
     bar = _bar(len(args), desc, progress)
     try:
         if not args:
@@ -124,23 +132,15 @@ def run_tasks(fn: Callable[..., tuple], args: list[tuple], workers: int = 1, sch
         bar.close()
 
 
-def _run_dask(fn: Callable[..., tuple], args: list[tuple], scheduler: str, workers: int) -> Iterator[tuple]:
-    try:
-        from distributed import Client, LocalCluster
-        from distributed import as_completed as dask_completed
-    except ImportError:
-        raise ReferenceError("--scheduler needs dask.distributed: pip install -e '.[dask]'") from None
-    cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
-                           dashboard_address=None) if scheduler == "local" else None
-    client = Client(cluster if cluster is not None else scheduler)
-    try:
-        futures = [client.submit(fn, *a, pure=False) for a in args]
-        for future in dask_completed(futures):
-            yield future.result()
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+def _run_dask(fn: Callable[..., tuple], args: list[tuple], scheduler: Any, workers: int) -> Iterator[tuple]:
+    if isinstance(scheduler, str):
+        with scheduler_session(scheduler, workers) as client:
+            yield from _run_dask(fn, args, client, workers)
+        return
+    from distributed import as_completed as dask_completed
+    futures = [scheduler.submit(fn, *a, pure=False) for a in args]
+    for future in dask_completed(futures, loop=scheduler.loop):
+        yield future.result()
 
 
 def _bar(total: int, desc: str, progress: bool):
@@ -155,13 +155,49 @@ def _with_bar(results: Iterable[tuple], bar) -> Iterator[tuple]:
 
 
 # ---------------------------------------------------------------------------------------------------- the job
+#: The largest crop side accepted (pixels): 4096 x 4096 crops already hold ~16 M pixels per view; beyond that the
+#: crops no longer fit the workers' memory (a 100000 x 100000 crop asks for 30 GB) and features get no better.
+MAX_CROP_SIDE = 4096
+
+
+def check_view_size(size: Any) -> tuple[int, int]:
+    """``size`` (W, H) of the crops as two integers in [32, :data:`MAX_CROP_SIDE`], else UsageError naming --size."""
+    try:
+        w, h = size
+        ok = all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 32 <= v <= MAX_CROP_SIDE
+                 for v in (w, h))
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise UsageError(f"{{name}} must be two integers (W, H) from 32 to {MAX_CROP_SIDE} pixels, got {size!r}",
+                         argument="config.views.size", flag="--size")
+    return int(w), int(h)
+
+
 def precompute(city: str | Path, store_dir: str | Path | None = None, config: StoreConfig | None = None,
                workers: int = 1, scheduler: str | None = None, progress: bool = True) -> dict[str, Any]:
-    """Build (or finish) the reference store of ``city``; returns the report also written to ``report.json``."""
+    """Build (or finish) the reference store of ``city``; returns the report also written to ``report.json``.
+
+    Everything that can be checked is checked before anything is written: ``workers``, the crop size, and the
+    ``scheduler`` (reached and handshaken with a timeout, :func:`check_scheduler`). The store is then locked for this
+    process (:func:`peng_geo.locks.exclusive_lock`): a second precompute of the same store is refused at once."""
+    from peng_geo.locks import exclusive_lock
+
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ReferenceError(f"workers must be a positive integer, got {workers!r}")
+    if config is not None:
+        check_view_size(config.views.size)
+    scheduler = check_scheduler(scheduler)
     t0 = time.perf_counter()
     store = ReferenceStore.create(city, store_dir, config)
+    with ExitStack() as stack:
+        stack.enter_context(exclusive_lock(store.root, "the reference store", flag="--store"))
+        client = stack.enter_context(scheduler_session(scheduler, workers)) if scheduler is not None else None
+        return _precompute_locked(store, city, workers, client, progress, t0)
+
+
+def _precompute_locked(store: ReferenceStore, city: str | Path, workers: int, scheduler: Any, progress: bool,
+                       t0: float) -> dict[str, Any]:
     store.report_file.unlink(missing_ok=True)
     city_s, root_s = str(store.city), str(store.root)
     g = store.graph
@@ -232,7 +268,7 @@ def unusable_edges(store: ReferenceStore) -> list[dict[str, Any]]:
     return out
 
 
-def _phase(fn: Callable[..., tuple], args: list[tuple], workers: int, scheduler: str | None, progress: bool,
+def _phase(fn: Callable[..., tuple], args: list[tuple], workers: int, scheduler: Any, progress: bool,
            desc: str, report: dict) -> dict[str, str]:
     t = time.perf_counter()
     failures, seconds = {}, []
