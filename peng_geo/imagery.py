@@ -23,11 +23,18 @@ from peng_geo.fileio import atomic_write_bytes
 from solvers import Camera, Pose
 
 
-def load_image(path: str | Path) -> np.ndarray:
-    """Read an image file as RGB uint8 (H, W, 3). Grey, RGBA and 16-bit files are normalised; a missing, empty or
-    corrupt file raises ``ImageError`` naming it. (One decoder for the whole project: ``matchers.load_image``.)"""
+def load_image(path: str | Path, *, max_pixels: int | None = None, min_side: int | None = None) -> np.ndarray:
+    """Read an image file as RGB uint8 (H, W, 3). Grey, RGBA and 16-bit files are normalised. (One decoder for the
+    whole project: ``matchers.load_image``.)
+
+    The file is checked from its header before a pixel is decoded: at most ``max_pixels`` (default
+    ``matchers.MAX_IMAGE_PIXELS``, 64 MP, or ``$PENG_GEO_MAX_IMAGE_PIXELS``), at least ``min_side`` px per side
+    (default ``matchers.MIN_IMAGE_SIDE``, 4), at most 16 bits and 4 channels; then for integrity (PNG CRCs, JPEG
+    end-of-image, libjpeg's corrupt-data warnings). Raises ``ImageError`` naming the file and the problem: missing,
+    unreadable, too small / too large (with the size and the limit), unsupported depth or channels, corrupt
+    (truncated) or corrupt (damaged data)."""
     try:
-        return matchers.load_image(Path(path))
+        return matchers.load_image(Path(path), max_pixels=max_pixels, min_side=min_side)
     except MatcherError as exc:
         raise ImageError(str(exc)) from None
 

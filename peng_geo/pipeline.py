@@ -25,6 +25,7 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 import matchers
+from matchers.base import default_max_pixels
 from peng_geo.errors import ImageError, PengGeoError
 from peng_geo.geo import angle_diff_deg
 from peng_geo.localisation import (Candidate, EdgeEstimate, GnssFix, Localisation, Query, Truth, failed)
@@ -35,6 +36,14 @@ from peng_geo.localise.edge import (QueryContext, direction_for, lift_to_3d, loc
 from peng_geo.references.store import ReferenceStore
 from peng_geo.retrieval import QueryFeatures, RetrievalError, get_backend, select_candidates
 from solvers import Camera, Pose
+
+MIN_QUERY_SIDE = 32
+"""Smallest query width and height, in pixels. SIFT's descriptor spans 16 x 16 px at the finest scale and its
+detector skips a 5 px border, so a side under 32 px leaves room for a handful of keypoints at most: too few for the
+PnP of stage 2, which needs a dozen spread over the image. Such a query fails with "too small", before matching.
+
+Oversized queries are refused, not downscaled: above ``matchers.MAX_IMAGE_PIXELS`` (64 MP, or
+``$PENG_GEO_MAX_IMAGE_PIXELS``) the failed result names the size and the limit; the image is never decoded."""
 
 
 @dataclass
@@ -134,7 +143,9 @@ class PEnG:
         if cached is None:
             t = time.perf_counter()
             try:
-                rgb = matchers.load_image(query.image)        # an array or a path: validated either way
+                # an array or a path, checked either way against the size limits before any matching (a file from
+                # its header, before it is decoded): a failed result then names the real problem
+                rgb = matchers.load_image(query.image, max_pixels=default_max_pixels(), min_side=MIN_QUERY_SIDE)
             except matchers.MatcherError as exc:
                 raise ImageError(str(exc)) from None
             feats = self.matcher.extract(rgb)
@@ -316,4 +327,4 @@ def _query_key(query: Query) -> str:
     return f"{query.id}#{Path(img)}"
 
 
-__all__ = ["PEnG", "PipelineConfig", "SharedCache"]
+__all__ = ["PEnG", "PipelineConfig", "SharedCache", "MIN_QUERY_SIDE"]
