@@ -222,7 +222,7 @@ def run_batch_subprocess(city: str | Path, store: str | Path, plan: list[list[An
 
 
 # ------------------------------------------------------------------------------------------------ main
-def _ensure_city(workdir: Path, workers: int) -> tuple[Path, Path]:
+def ensure_city(workdir: Path, workers: int) -> tuple[Path, Path]:
     from peng_geo.references.precompute import precompute
     from peng_geo.synth import generate_city
 
@@ -253,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.queries < 1 or args.poison_every < 0 or args.workers < 1:
         ap.error("--queries and --workers must be >= 1, --poison-every >= 0")
     if args.city is None:
-        city, store = _ensure_city(args.workdir, args.workers)
+        city, store = ensure_city(args.workdir, args.workers)
     else:
         city, store = args.city, args.store or args.city / "refstore"
     from peng_geo.synth import load_synth_city

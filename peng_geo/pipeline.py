@@ -71,6 +71,7 @@ class PEnG:
         self.config = config or PipelineConfig()
         self.matcher = self.store.config.make_matcher()
         self.subset_matcher = _brute_force_variant(self.matcher)
+        self.large_query_matcher = _capped_variant(self.matcher, self.config.query_max_side_px)
         self.cache = cache
         self.backend = None
         if self.config.mode == "graph":
@@ -134,11 +135,21 @@ class PEnG:
             f"query intrinsics: a horizontal FOV of {self.config.default_hfov_deg:g} deg with the principal point at "
             "the centre (PipelineConfig.default_hfov_deg; give the query's camera, or fx/fy/cx/cy or fov in a "
             "query metadata CSV)",)
+        if self.backend is not None:
+            assumed += self.backend.assumptions(query)
+        if self._downscaled(ctx.camera.width, ctx.camera.height):
+            assumed += (f"query features: extracted from the {ctx.camera.width}x{ctx.camera.height} image downscaled to "
+                        f"{self.config.query_max_side_px} px on its long side (PipelineConfig.query_max_side_px, which "
+                        "bounds the memory of one query; keypoints are in the image's own pixels)",)
         return _with(result, timings=timings, assumed=assumed)
+
+    def _downscaled(self, width: int, height: int) -> bool:
+        """Whether a query of this size has its features extracted at ``query_max_side_px`` instead of full size."""
+        return self.large_query_matcher is not self.matcher and max(width, height) > self.config.query_max_side_px
 
     # ------------------------------------------------------------------ shared steps
     def _context(self, query: Query) -> tuple[QueryContext, float]:
-        key = _query_key(query)
+        key = f"{_query_key(query)}@{self.config.query_max_side_px}"     # features depend on the extraction cap
         cached = self.cache.features.get(key) if self.cache is not None else None
         if cached is None:
             t = time.perf_counter()
@@ -148,7 +159,7 @@ class PEnG:
                 rgb = matchers.load_image(query.image, max_pixels=default_max_pixels(), min_side=MIN_QUERY_SIDE)
             except matchers.MatcherError as exc:
                 raise ImageError(str(exc)) from None
-            feats = self.matcher.extract(rgb)
+            feats = (self.large_query_matcher if self._downscaled(*rgb.shape[1::-1]) else self.matcher).extract(rgb)
             qf = QueryFeatures(feats, self.store.index.encode(feats.descriptors.astype(np.float32)))
             cached = (qf, time.perf_counter() - t, rgb.shape[1], rgb.shape[0])
             if self.cache is not None:
@@ -300,6 +311,16 @@ def _brute_force_variant(matcher: Any) -> Any:
     if matcher.config.get("matcher") == "flann":
         return matchers.get_matcher(matcher.name, **{**matcher.config, "matcher": "bf"})
     return matcher
+
+
+def _capped_variant(matcher: Any, max_side: int | None) -> Any:
+    """The same matcher extracting at most ``max_side`` px on the long side (keypoints still in the original pixels);
+    the matcher itself without a cap, or where its own ``resize_max`` is already at most that."""
+    import matchers
+    own = matcher.config.get("resize_max", "absent")
+    if max_side is None or own == "absent" or (own is not None and own <= max_side):
+        return matcher
+    return matchers.get_matcher(matcher.name, **{**matcher.config, "resize_max": int(max_side)})
 
 
 def _accepted(est: EdgeEstimate, cfg: PipelineConfig, query: Query) -> bool:

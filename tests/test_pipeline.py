@@ -203,3 +203,22 @@ def test_gnss_of_any_precision_localises_and_precise_is_no_worse(tiny_store):
             errors[sigma].append(float(np.linalg.norm(fix.position - q.truth.position)))
     for sigma in (0.01, 0.5, 2.0):
         assert np.median(errors[sigma]) <= np.median(errors[30.0]) + 1e-6, errors
+
+
+def test_a_query_larger_than_the_extraction_cap_is_extracted_downscaled_and_says_so(tiny_store):
+    """query_max_side_px bounds one query's memory: a query above it has its features extracted downscaled, with the
+    keypoints in its own pixels (so its camera is unchanged and the fix is right) and the result saying so."""
+    city_dir, store, _ = tiny_store
+    q = synth_queries(load_synth_city(city_dir), limit=2)[1]
+    full = PEnG(city_dir, PipelineConfig(retrieval="oracle", query_max_side_px=None), store_dir=store)
+    capped = PEnG(city_dir, PipelineConfig(retrieval="oracle", query_max_side_px=320), store_dir=store)
+    a, b = (p.localise(q.image, heading=q.heading_deg, camera=q.camera, truth=q.truth) for p in (full, capped))
+    assert a.success and b.success
+    assert not any("query features" in s for s in a.assumed)
+    assert any("downscaled to 320 px" in s for s in b.assumed)
+    ctx, _ = capped._context(Query(q.image, camera=q.camera, heading_deg=q.heading_deg, id=q.id))
+    keypoints = ctx.features.features.keypoints
+    assert keypoints[:, 0].max() > 400 and keypoints[:, 1].max() > 300          # in the 640x480 image's pixels
+    assert np.linalg.norm(b.position - q.truth.position) < 3.0 * max(0.5, np.linalg.norm(a.position - q.truth.position))
+    with pytest.raises(ConfigError, match="query_max_side_px"):
+        PipelineConfig(query_max_side_px=100)

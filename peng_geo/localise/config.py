@@ -22,6 +22,10 @@ REFINE = ("pnp", "relative")
 JOINT_REFINEMENT = ("photos", "always", "never")
 
 
+#: The smallest extraction cap accepted (a query downscaled below it keeps too few keypoints to localise).
+MIN_QUERY_MAX_SIDE_PX = 256
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     """How PEnG localises a query.
@@ -67,6 +71,11 @@ class PipelineConfig:
     max_height_diff_m: float = 3.0
     max_edge_distance_m: float = 25.0
     default_hfov_deg: float = 90.0
+    # Longest side (px) at which query features are extracted; a larger query is downscaled for extraction only
+    # (keypoints are mapped back to its own pixels, so its camera is unchanged) and the result says so. It bounds the
+    # memory of one query: SIFT's scale space peaks near 230 bytes per pixel (2.8 GB at 4000x3000, 1.5 GB at
+    # 3072x2048, measured); 3072 keeps every query of the project's data sets at full resolution. None: no cap.
+    query_max_side_px: int | None = 3072
     hloc_top_k: int = 5
     hloc_use_heading: bool = False
     hloc_neighbour_m: float = 25.0
@@ -82,6 +91,11 @@ class PipelineConfig:
             if not _is_integer(value) or value < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {value!r}")
             object.__setattr__(self, name, int(value))
+        if self.query_max_side_px is not None:
+            if not _is_integer(self.query_max_side_px) or self.query_max_side_px < MIN_QUERY_MAX_SIDE_PX:
+                raise ConfigError(f"query_max_side_px must be None or an integer >= {MIN_QUERY_MAX_SIDE_PX}, got "
+                                  f"{self.query_max_side_px!r}")
+            object.__setattr__(self, "query_max_side_px", int(self.query_max_side_px))
         for name in ("pnp_window", "refine_nearest"):
             value = getattr(self, name)
             if not _is_integer(value) or value < 0:
