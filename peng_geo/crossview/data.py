@@ -13,6 +13,11 @@ plus optional positions in metres (for hard negatives by GPS distance). Implemen
   satellite file names (``satellite_<lat>_<lon>.png``); the positive's pixel offset is not used;
 * :class:`ArrayPairs` -- arrays in memory.
 
+Every path read from a CSV, split file or manifest must lie inside its folder (CSV: the CSV's folder or ``root``;
+VIGOR: ``<root>/<City>/panorama`` and ``.../satellite``): an absolute path elsewhere or a ``..`` climbing out raises
+``OutsidePathError`` naming the file, line and path before it is looked at, unless outside paths are allowed
+(``PENG_GEO_ALLOW_OUTSIDE_PATHS=1``, ``--allow-outside-paths``; :func:`peng_geo.fileio.resolve_inside`).
+
 Panorama convention: the centre column faces ``pano_centre_bearing_deg`` (StreetLearn/synthetic: the node's yaw;
 CVUSA and VIGOR panoramas are taken as north-centred, ``0``, unless told otherwise). Panoramas wider than 2:1 (CVUSA's
 1232 x 224 band) are padded above and below to 2:1 around the horizon before cropping.
@@ -31,6 +36,7 @@ import numpy as np
 import torch
 
 from peng_geo.crossview.model import CrossViewError, ModelSpec
+from peng_geo.fileio import resolve_inside
 from peng_geo.imagery import load_image, perspective_crop
 
 FOVS = (70.0, 90.0, 120.0)
@@ -230,7 +236,9 @@ class CsvPairs(_Cached):
                 if len(row) < 2 or not row[0] or not row[1]:
                     raise CrossViewError(f"{csv_path}, line {line_no}: expected 'aerial path, ground path[, ...]', "
                                          f"got {','.join(row)!r}")
-                a, g = self.root / row[0], self.root / row[1]
+                where = f"{csv_path}, line {line_no}"   # confined before anything is looked at (exists, open)
+                a = resolve_inside(self.root, row[0], what=f"{where}: aerial path")
+                g = resolve_inside(self.root, row[1], what=f"{where}: ground path")
                 if line_no == 1 and not a.exists() and not _looks_like_image(row[0]):
                     continue  # header
                 for p, what in ((a, "aerial"), (g, "ground")):
@@ -291,7 +299,9 @@ class VigorPairs(_Cached):
                 continue
             if len(parts) < 2:
                 raise CrossViewError(f"{split_file}, line {line_no}: expected 'panorama satellite ...'")
-            pano, sat = root / city / "panorama" / parts[0], root / city / "satellite" / parts[1]
+            where = f"{split_file}, line {line_no}"
+            pano = resolve_inside(root / city / "panorama", parts[0], what=f"{where}: panorama")
+            sat = resolve_inside(root / city / "satellite", parts[1], what=f"{where}: satellite")
             for p, what in ((pano, "panorama"), (sat, "satellite")):
                 if not p.is_file():
                     raise CrossViewError(f"{split_file}, line {line_no}: {what} {p} not found")

@@ -78,6 +78,7 @@ import csv
 import io
 import json
 import math
+import os
 import re
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timedelta, timezone
@@ -87,6 +88,7 @@ from xml.etree import ElementTree as ET
 from PIL import Image
 
 from peng_geo.errors import GraphFormatError
+from peng_geo.fileio import resolve_inside
 from peng_geo.graph.camera import NodeCamera
 
 SOURCES = ("positions", "colmap", "mapillary", "exif", "xmp")
@@ -569,12 +571,17 @@ _CHECKS = {"pitch": (lambda x: -90.0 <= x <= 90.0, "in [-90, 90] degrees (positi
            "k1": (lambda x: True, ""), "k2": (lambda x: True, "")}
 
 
-def read_positions(path: str | Path) -> dict[str, Capture]:
+def read_positions(path: str | Path, folder: str | Path | None = None) -> dict[str, Capture]:
     """A sidecar of image positions: CSV with a header row, or GeoJSON Point features. Keys are the file names as
     written (paths relative to the image folder, or bare names). Columns / properties: see the module docstring
     (file name, lat, lon required; heading, time, sequence, pitch, roll, height_m, altitude, fx/fy/cx/cy, fov,
     focal_35mm, k1, k2 optional). Intrinsics stay in ``Capture.lens`` until the image's size is known
-    (:func:`with_image_size`). Raises GraphFormatError naming the file, row and column."""
+    (:func:`with_image_size`). Raises GraphFormatError naming the file, row and column.
+
+    ``folder``: the image folder the names are relative to. Given, every name must lie inside it
+    (:func:`peng_geo.fileio.resolve_inside`: an absolute path elsewhere or a ``..`` climbing out raises
+    ``OutsidePathError`` naming the file, row and path, unless outside paths are allowed) and keys are the names
+    normalised relative to it (``./a/../b.jpg`` and ``<folder>/b.jpg`` -> ``b.jpg``)."""
     path = Path(path)
     if not path.is_file():
         raise GraphFormatError(f"{path}: positions file not found", cli_hint="check --positions")
@@ -586,12 +593,22 @@ def read_positions(path: str | Path) -> dict[str, Capture]:
     out: dict[str, Capture] = {}
     for where, row in rows:
         name, cap = _row_capture(row, f"{path}: {where}")
+        if folder is not None:
+            name = _confined_name(Path(folder), name, f"{path}: {where}: file")
         if name in out:
             raise GraphFormatError(f"{path}: {where}: {name!r} is listed twice")
         out[name] = cap
     if not out:
         raise GraphFormatError(f"{path}: the positions file lists no images")
     return out
+
+
+def _confined_name(folder: Path, name: str, what: str) -> str:
+    """``name`` checked to lie inside ``folder`` and made relative to it (kept as written where an allowed outside
+    path cannot be: it then matches no image of the folder, and is counted as unmatched)."""
+    resolved = resolve_inside(folder, name, what=what)
+    rel = os.path.relpath(os.path.abspath(resolved), os.path.abspath(folder))
+    return name if Path(rel).parts[:1] == ("..",) else Path(rel).as_posix()
 
 
 def _csv_rows(text: str, path: Path) -> list[tuple[str, dict[str, str]]]:
