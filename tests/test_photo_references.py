@@ -173,6 +173,13 @@ def test_ml_query_refinement_with_query_only_tracks():
 
 
 # ---------------------------------------------------------------------------------------------------- end to end
+def _link_photos(out: Path, photo_dir: Path) -> None:
+    """``out/photos`` -> the photo city's photos: a sub-city's graph.json names them inside its own folder (input
+    paths are confined to it; a symlink placed in the folder is followed)."""
+    out.mkdir()
+    (out / "photos").symlink_to((photo_dir / "photos").resolve(), target_is_directory=True)
+
+
 def _assumption_city(tmp_path: Path, photo_dir: Path, keep_cameras: bool) -> Path:
     """Four consecutive reference photos of the synthetic photo city as a city of their own, with or without
     their camera metadata."""
@@ -182,10 +189,10 @@ def _assumption_city(tmp_path: Path, photo_dir: Path, keep_cameras: bool) -> Pat
     e = max(g.edges, key=lambda e: len(e.secondary))
     chain = [e.u, *e.secondary, e.v][:4]
     out = tmp_path / ("with" if keep_cameras else "without")
-    out.mkdir()
+    _link_photos(out, photo_dir)
     sub = CityGraph.from_chains(node_ids=[g.node_ids[i] for i in chain], lat=g.lat[chain], lon=g.lon[chain],
                                 chains=[list(range(len(chain)))], yaw_deg=g.yaw_deg[chain],
-                                street_images=[str((photo_dir / g.street_images[i]).resolve()) for i in chain],
+                                street_images=[g.street_images[i] for i in chain],
                                 frame=g.frame, cameras=[g.cameras[i] for i in chain] if keep_cameras else None)
     save_graph(sub, out / "graph.json")
     return out
@@ -245,11 +252,10 @@ def test_precompute_names_edges_without_usable_structure(tmp_path, photo_dir, ca
     e = max(g.edges, key=lambda e: len(e.secondary))
     a, b = e.u, e.secondary[0]
     out = tmp_path / "apart"
-    out.mkdir()
+    _link_photos(out, photo_dir)
     yaw = np.array([90.0, 270.0])                 # back to back, across the road both ways
     sub = CityGraph.from_chains(node_ids=[g.node_ids[a], g.node_ids[b]], lat=g.lat[[a, b]], lon=g.lon[[a, b]],
-                                chains=[[0, 1]], yaw_deg=yaw,
-                                street_images=[str((photo_dir / g.street_images[i]).resolve()) for i in (a, b)],
+                                chains=[[0, 1]], yaw_deg=yaw, street_images=[g.street_images[i] for i in (a, b)],
                                 frame=g.frame, cameras=[g.cameras[a], g.cameras[b]])
     save_graph(sub, out / "graph.json")
     assert main(["precompute", str(out), "--workers", "1", "--quiet"]) == 0

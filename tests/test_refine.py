@@ -52,11 +52,42 @@ def test_refined_graph_keeps_the_schema_and_resolves_images(refined):
     sig = new.metadata["refine"]["sigma_xy_m"]
     assert len(sig) == new.num_nodes and all(s > 0 for s in sig)
     for ref in new.street_images[:5] + new.satellite_images[:5]:
-        assert not Path(ref).is_absolute() and (out / ref).is_file()
+        assert ref.startswith("source/") and (out / ref).is_file()     # inside OUT: loads with no opt-in
+    assert (out / "source" / "panoramas").is_symlink() and not (out / "source" / "refined").exists()
     # The refined folder is a synthetic city too: truth loads with the refined values as "stored".
     truth = load_synth_city(out)
     assert truth.nodes[0].stored_lat == pytest.approx(float(new.lat[0]))
     assert load_image(truth.queries[0].image).shape[2] == 3
+
+
+def test_a_refined_city_precomputes_and_localises_through_its_links(refined, tmp_path):
+    """A refined city is a city like any other under the confinement of input paths: a store is built from the
+    images reached through OUT/source/, and a query localises against it (the nodes of one query's edge, as a city
+    of their own beside the refined one: seconds, not the whole city's precompute)."""
+    from dataclasses import replace
+
+    from peng_geo import PEnG, PipelineConfig
+    from peng_geo.evaluate import synth_queries
+    from peng_geo.graph.io import save_graph
+    from peng_geo.graph.model import CityGraph
+    from peng_geo.references.precompute import precompute
+    _, _, out, _ = refined
+    g = load_graph(out / "graph.json")                  # no opt-in: every path is inside OUT
+    q = synth_queries(load_synth_city(out), limit=1)[0]
+    edge = g.edges[q.truth.edge]
+    chain = [edge.u, *edge.secondary, edge.v]
+    part = tmp_path / "part"
+    part.mkdir()
+    (part / "source").symlink_to(out / "source", target_is_directory=True)   # a link inside the folder: followed
+    meta = {k: v for k, v in g.metadata.items() if k != "refine"}            # its per-node lists are the city's
+    save_graph(CityGraph.from_chains(node_ids=[g.node_ids[i] for i in chain], lat=g.lat[chain], lon=g.lon[chain],
+                                     chains=[list(range(len(chain)))], yaw_deg=g.yaw_deg[chain], frame=g.frame,
+                                     street_images=[g.street_images[i] for i in chain], metadata=meta),
+               part / "graph.json")
+    precompute(part, workers=1, progress=False)
+    fix = PEnG(part, PipelineConfig(retrieval="oracle")).localise_query(replace(q, truth=replace(q.truth, edge=0)))
+    assert fix.success, fix.reason
+    assert np.linalg.norm(fix.position[:2] - q.truth.position[:2]) < 1.0
 
 
 def test_colmap_export_opens_matches_graph_and_reprojects(refined):

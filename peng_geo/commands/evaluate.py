@@ -9,6 +9,7 @@ from pathlib import Path
 
 from peng_geo.cliutil import float_type, input_file, input_folder, int_type, output_folder
 from peng_geo.errors import UsageError
+from peng_geo.fileio import add_allow_outside_paths_flag
 
 #: Options of the simulated sensors of synthetic cities (a photo city's query file gives its own).
 _SYNTH_ONLY = {"gnss_sigma": "--gnss-sigma", "heading_sigma": "--heading-sigma", "seed": "--seed",
@@ -61,6 +62,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int_type(minimum=0), default=None, help="synthetic: simulated-sensor seed (0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_run)
+    add_allow_outside_paths_flag(p)   # after set_defaults: it wraps _run
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -85,14 +87,54 @@ def _run(args: argparse.Namespace) -> int:
     elif args.truth is not None:
         raise UsageError("{name} goes with --queries FILE (a query metadata CSV)", flag="--truth", argument="truth")
     output_folder(args.out, "--out")
-    return _run_photo(args) if photo else _run_synth(args)
+    _runs(args)                                  # back ends and --crossview-weights: refused now, not per city
+    _check_cities(args, photo)                   # every CITY before the first query (not after evaluating the first)
+    from peng_geo.locks import exclusive_lock
+    # One writer per --out: two evaluations appending to the same results files would record every query twice.
+    with exclusive_lock(args.out, "the evaluation output", flag="--out"):
+        return _run_photo(args) if photo else _run_synth(args)
+
+
+def _check_cities(args: argparse.Namespace, photo: bool) -> None:
+    """Each city must be what the evaluation needs (a synthetic city, unless --queries FILE; a precomputed store,
+    unless --exact-metadata makes its own), so that the last of several cities cannot fail after the first was
+    evaluated for minutes."""
+    from peng_geo.references.store import ReferenceStore
+    from peng_geo.synth import load_synth_city
+
+    for city_dir in args.cities:
+        if not photo:
+            load_synth_city(city_dir)
+        if not args.exact_metadata:
+            ReferenceStore.open(city_dir, args.store)
 
 
 def _runs(args: argparse.Namespace) -> list[tuple[str, str, dict]]:
+    """The (name, label, pipeline settings) of every run asked for; UsageError for an unknown or repeated back end
+    and for ``crossview`` without its checkpoint."""
     from peng_geo.evaluate import ABLATION_RUNS, crossview_settings
+    from peng_geo.retrieval.registry import backend_names
 
-    runs = [(b, b, {"mode": "hloc"} if b == "hloc" else {"retrieval": b}) for b in args.backends]
-    if args.crossview_weights is not None:
+    known = backend_names() + ["hloc"]
+    for i, b in enumerate(args.backends):
+        if b not in known:
+            raise UsageError(f"{{name}}: unknown back end {b!r}; known: {', '.join(known)}", flag="--backends",
+                             argument="backends")
+        if b in args.backends[:i]:
+            raise UsageError(f"{{name}} lists {b!r} twice", flag="--backends", argument="backends")
+    if "crossview" in args.backends and args.crossview_weights is None:
+        raise UsageError("{name} crossview needs --crossview-weights FILE (a checkpoint of `peng-geo "
+                         "train-crossview`)", flag="--backends", argument="backends")
+
+    def settings(b: str) -> dict:
+        if b == "hloc":
+            return {"mode": "hloc"}
+        if b == "crossview":     # the checkpoint given, not the back end's (missing) default
+            return crossview_settings(args.crossview_weights)
+        return {"retrieval": b}
+
+    runs = [(b, b, settings(b)) for b in args.backends]
+    if args.crossview_weights is not None and "crossview" not in args.backends:
         runs.append(("crossview", "crossview", crossview_settings(args.crossview_weights)))
     if args.ablation:
         runs += [(name, "ablation", {"retrieval": "sameview", **s}) for name, s in ABLATION_RUNS]

@@ -9,8 +9,9 @@ from pathlib import Path
 
 from peng_geo.cliutil import float_type, input_file, input_folder, int_type, output_file
 from peng_geo.errors import UsageError
-from peng_geo.fileio import atomic_write_json
+from peng_geo.fileio import add_allow_outside_paths_flag, atomic_write_json
 from peng_geo.graph.io import load_graph, save_graph
+from peng_geo.graph.model import outlier_warning
 
 SOURCE_KINDS = ("panos", "osm", "images")
 PLOT_SUFFIXES = (".png", ".jpg", ".jpeg", ".pdf", ".svg")
@@ -73,6 +74,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                             "given; travel: the direction of travel (the camera faces forward)")
     build.add_argument("--no-progress", action="store_true", help="images: no progress bar")
     build.set_defaults(func=_build)
+    add_allow_outside_paths_flag(build)   # --positions rows; after set_defaults: it wraps _build
 
     stats = sub.add_parser("stats", help="print a graph's counts, spacings and area")
     stats.add_argument("graph", type=Path, help="a graph JSON written by `graph build`")
@@ -135,6 +137,7 @@ def _build(args: argparse.Namespace) -> int:
         report["skipped_images"] = skipped
     if graph.metadata.get("assumed"):
         report["assumed"] = graph.metadata["assumed"]
+    report["outlier_nodes"] = graph.outlier_nodes()
     _publish(graph, args.out, report)
     s = graph.stats()
     print(f"built {args.out}: {s['n_primary']} primary, {s['n_secondary']} secondary nodes, {s['n_edges']} edges "
@@ -147,6 +150,9 @@ def _build(args: argparse.Namespace) -> int:
     for field, sentence in graph.metadata.get("assumed", {}).items():
         print(f"peng-geo: warning: {field}: {sentence}", file=sys.stderr)
     _warn_headings(build_report.get("heading_check"), report_path(args.out))
+    outliers = outlier_warning(report["outlier_nodes"])
+    if outliers:
+        print(f"peng-geo: warning: {outliers} (listed in {report_path(args.out)})", file=sys.stderr)
     return 0
 
 
@@ -212,7 +218,8 @@ def _build_images(path: Path, args: argparse.Namespace):
 
 
 def _stats(args: argparse.Namespace) -> int:
-    stats = load_graph(input_file(args.graph, "GRAPH", "graph file")).stats()
+    # stats and plot read the geometry only, never an image: the graph's image paths are not checked
+    stats = load_graph(input_file(args.graph, "GRAPH", "graph file"), check_paths=False).stats()
     if args.json:
         print(json.dumps(stats))
         return 0
@@ -229,7 +236,7 @@ def _plot(args: argparse.Namespace) -> int:
     output_file(args.out, "--out", suffixes=PLOT_SUFFIXES, example="graph.png")
     if args.bbox is not None:
         _check_bbox(args.bbox, "--bbox", "MIN_X MIN_Y MAX_X MAX_Y")
-    graph = load_graph(input_file(args.graph, "GRAPH", "graph file"))
+    graph = load_graph(input_file(args.graph, "GRAPH", "graph file"), check_paths=False)
     out = plot_graph(graph, args.out, bbox=tuple(args.bbox) if args.bbox else None)
     print(f"wrote {out}")
     return 0

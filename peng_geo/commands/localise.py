@@ -10,6 +10,7 @@ from pathlib import Path
 
 from peng_geo.cliutil import float_type, input_folder, output_file, output_folder
 from peng_geo.errors import UsageError
+from peng_geo.fileio import add_allow_outside_paths_flag
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -39,6 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("fixes.geojson"), help="GeoJSON output (default fixes.geojson)")
     p.add_argument("--plots", type=Path, default=None, help="folder for one PNG map per fix")
     p.set_defaults(func=_run)
+    add_allow_outside_paths_flag(p)   # after set_defaults: it wraps _run
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -79,6 +81,9 @@ def _flag_queries(args: argparse.Namespace) -> list:
 
     if not args.images:
         raise UsageError("{name}: give query IMAGEs or --queries FILE.csv", flag="IMAGE", argument="images")
+    from peng_geo.cliutil import input_file
+    for image in args.images:    # every path first: a typo in the last one must not wait for the others' fixes
+        input_file(image, "IMAGE", "query image")      # (an unreadable image that exists stays a failed fix)
     headings = args.heading or [None]
     if len(headings) not in (1, len(args.images)):
         raise UsageError(f"{{name}} takes one heading or one per image ({len(args.images)}), got {len(headings)}",

@@ -7,6 +7,19 @@ import os
 from pathlib import Path
 
 from peng_geo.cliutil import float_type, input_folder, int_type, output_folder
+from peng_geo.fileio import add_allow_outside_paths_flag
+
+#: Kept in step with peng_geo.references.precompute.MAX_CROP_SIDE (not imported: that module pulls in the matchers,
+#: and building the parser must stay cheap); test_bad_inputs_cli checks that the two agree.
+MAX_CROP_SIDE = 4096
+
+
+def _side_type(text: str) -> int:
+    """``--size`` W and H: integers from 32 to :data:`MAX_CROP_SIDE` (a bigger crop exhausts the workers' memory)."""
+    value = int_type(minimum=32)(text)
+    if value > MAX_CROP_SIDE:
+        raise argparse.ArgumentTypeError(f"must be an integer from 32 to {MAX_CROP_SIDE}, got {text!r}")
+    return value
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -21,12 +34,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="local processes (default: all cores)")
     p.add_argument("--scheduler", default=None,
                    help="run the tasks on dask.distributed: 'local' (a LocalCluster of --workers processes) or a "
-                        "scheduler address such as tcp://10.0.0.5:8786 (the store must be on a shared file system)")
+                        "scheduler address such as tcp://10.0.0.5:8786 (the store must be on a shared file system); "
+                        "checked before any work, each connection step gives up after 5 s "
+                        "($PENG_GEO_SCHEDULER_TIMEOUT)")
     p.add_argument("--matcher", default="rootsift", help="feature matcher of the registry (default rootsift)")
     p.add_argument("--max-keypoints", type=int_type(minimum=16), default=4000, help="features per view")
     p.add_argument("--fov", type=float_type(10.0), default=90.0, help="horizontal FOV of the crops, degrees")
-    p.add_argument("--size", type=int_type(minimum=32), nargs=2, default=[640, 480], metavar=("W", "H"),
-                   help="crop size in pixels")
+    p.add_argument("--size", type=_side_type, nargs=2, default=[640, 480], metavar=("W", "H"),
+                   help=f"crop size in pixels (32 to {MAX_CROP_SIDE} each)")
     p.add_argument("--photo-fov", type=float_type(10.0), default=None,
                    help="horizontal FOV (deg) assumed for perspective reference photos whose metadata gives no "
                         "intrinsics (default 90; every such assumption is printed as a warning and recorded in "
@@ -45,16 +60,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "comparison)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
+    add_allow_outside_paths_flag(p)   # after set_defaults: it wraps _run
 
 
 def _run(args: argparse.Namespace) -> int:
-    from peng_geo.references.precompute import precompute
-    from peng_geo.references.store import PriorOptions, StoreConfig
-    from peng_geo.references.views import ViewOptions
+    from peng_geo.scheduler import check_scheduler
 
     input_folder(args.city, "CITY", "city folder")
     if args.store is not None:
         output_folder(args.store, "--store")
+    # Before the pipeline's (slow) imports, so that a bad --scheduler answers in seconds; precompute() checks again.
+    check_scheduler(args.scheduler)
+    from peng_geo.references.precompute import precompute
+    from peng_geo.references.store import PriorOptions, StoreConfig
+    from peng_geo.references.views import ViewOptions
+
     priors = {k: v for k, v in (("gnss_sigma_m", args.gnss_sigma), ("yaw_sigma_deg", args.yaw_sigma)) if v is not None}
     if args.no_image_chain:
         priors["image_chain"] = False
@@ -72,12 +92,21 @@ def _run(args: argparse.Namespace) -> int:
           f"{t['index_s']:.1f} s)" + (f"; failed: {json.dumps(failures)} (see report.json; rerun to retry)"
                                       if failures else ""))
     print_store_warnings(report)
+    if failures:
+        from peng_geo.cli import EXIT_PARTIAL
+        return EXIT_PARTIAL      # the store holds everything that succeeded; scripts must still see the failures
     return 0
 
 
 def print_store_warnings(report: dict) -> None:
-    """Each assumption the store rests on, once per city, and the edges stage 2 cannot use (on stderr)."""
+    """Each assumption the store rests on, once per city, the edges stage 2 cannot use and the nodes at a probable
+    wrong position (on stderr)."""
     import sys
+
+    from peng_geo.graph.model import outlier_warning
+    outliers = outlier_warning(report.get("outlier_nodes", []))
+    if outliers:
+        print(f"peng-geo: warning: {outliers}", file=sys.stderr)
     for kind, entry in sorted(report.get("assumptions", {}).items()):
         print(f"peng-geo: warning: {entry['views']} reference view(s) (e.g. nodes {', '.join(entry['nodes'])}): "
               f"{entry['what']}", file=sys.stderr)

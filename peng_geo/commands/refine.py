@@ -9,6 +9,7 @@ from pathlib import Path
 
 from peng_geo.cliutil import float_type, input_folder, int_type, output_folder
 from peng_geo.errors import UsageError
+from peng_geo.fileio import add_allow_outside_paths_flag
 from peng_geo.graph.headings import warning_text
 
 
@@ -24,7 +25,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int_type(minimum=1), default=os.cpu_count() or 1,
                    help="processes for the per-node and per-junction tasks (default: all cores)")
     p.add_argument("--scheduler", default=None,
-                   help="run the tasks on dask.distributed: 'local' or a scheduler address")
+                   help="run the tasks on dask.distributed: 'local' or a scheduler address such as "
+                        "tcp://10.0.0.5:8786 (checked before any work; each connection step gives up after 5 s, "
+                        "$PENG_GEO_SCHEDULER_TIMEOUT)")
     p.add_argument("--camera-height", type=float_type(minimum=0, exclusive=True), default=None,
                    help="camera height above the road, metres (default: graph metadata, else 2.5)")
     p.add_argument("--gnss-sigma", type=float_type(minimum=0, exclusive=True), default=None,
@@ -56,11 +59,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-colmap", action="store_true", help="do not write the COLMAP model")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
+    add_allow_outside_paths_flag(p)   # after set_defaults: it wraps _run
 
 
 def _run(args: argparse.Namespace) -> int:
-    from peng_geo.refine import AdjustOptions, RefineOptions, SatelliteOptions, refine_city
-
     city = input_folder(args.city, "CITY", "city folder")
     if not (city / "graph.json").is_file():
         raise UsageError(f"{{name}} {city} holds no graph.json: give a city folder (e.g. one made by "
@@ -74,14 +76,19 @@ def _run(args: argparse.Namespace) -> int:
     if args.orthophoto is not None and not args.orthophoto.exists():
         raise UsageError(f"{{name}} {args.orthophoto}: orthophoto not found (give a GeoTIFF file or a folder of XYZ "
                          "tiles)", flag="--orthophoto", argument="orthophoto")
+    from peng_geo.scheduler import check_scheduler
+    scheduler = check_scheduler(args.scheduler)     # a bad or silent address fails now, not after phase 0
+    from peng_geo.refine import AdjustOptions, RefineOptions, SatelliteOptions, refine_city   # slow: after the checks
     opts = RefineOptions(satellite=SatelliteOptions(photo_hfov_deg=args.photo_fov, photo_pitch_deg=args.photo_pitch),
                          adjust=AdjustOptions(gnss_sigma_m=args.gnss_sigma, yaw_sigma_deg=args.yaw_sigma,
                                               use_relative=not args.no_relative, use_scale=not args.no_scale),
                          camera_height_m=args.camera_height, junctions=not args.no_junctions,
                          colmap=not args.no_colmap, heading_source=args.heading_source,
                          heading_check=not args.no_heading_check)
-    r = refine_city(city, out, opts, store_dir=args.store, workers=args.workers, scheduler=args.scheduler,
-                    progress=not args.quiet, orthophoto=args.orthophoto)
+    from peng_geo.locks import exclusive_lock
+    with exclusive_lock(out, "the refined city", flag="--out"):    # one writer per refined city
+        r = refine_city(city, out, opts, store_dir=args.store, workers=args.workers, scheduler=scheduler,
+                        progress=not args.quiet, orthophoto=args.orthophoto)
     s, src = r["satellite"], r["satellite_source"]
     tiles = "graph.json's tiles" if src["kind"] == "tiles" else f"tiles cut from {src['kind']} {src['path']}"
     print(f"wrote {out}: {r['nodes_total']} nodes refined in {r['timings']['total_s']:.1f} s; {tiles}; satellite used "

@@ -3,12 +3,33 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 
 from peng_geo.cliutil import float_type, input_file, input_folder, int_type, output_folder
 from peng_geo.errors import UsageError
+from peng_geo.fileio import add_allow_outside_paths_flag
 
 _ARCHS = ("convnext_tiny", "convnext_nano", "convnext_pico", "convnext_femto", "convnext_atto", "cpu_small")
+#: The largest --image-size: a 1024 px satellite tile and 1024 x 768 street view per sample are already far beyond
+#: the paper's 384 px; larger sizes only exhaust the memory (--image-size 100000 asked for a 800000 px panorama).
+MAX_IMAGE_SIZE = 1024
+_DEVICE = re.compile(r"(auto|cpu|mps|cuda(:\d+)?)")
+
+
+def _image_size_type(text: str) -> int:
+    """``--image-size``: an integer from 32 to :data:`MAX_IMAGE_SIZE`."""
+    value = int_type(minimum=32)(text)
+    if value > MAX_IMAGE_SIZE:
+        raise argparse.ArgumentTypeError(f"must be an integer from 32 to {MAX_IMAGE_SIZE}, got {text!r}")
+    return value
+
+
+def _device_type(text: str) -> str:
+    """``--device``: auto, cpu, cuda, cuda:N or mps (whether it is present is checked before training starts)."""
+    if not _DEVICE.fullmatch(text.strip().lower()):
+        raise argparse.ArgumentTypeError(f"must be auto, cpu, cuda, cuda:N or mps, got {text!r}")
+    return text.strip().lower()
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -30,8 +51,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--arch", choices=_ARCHS, default="convnext_tiny", help="encoder architecture (default the "
                    "paper's convnext_tiny)")
     p.add_argument("--small", action="store_true", help="CPU-sized encoders (the same as --arch cpu_small)")
-    p.add_argument("--image-size", type=int_type(minimum=32), default=128,
-                   help="satellite S x S and street S x 3S/4 pixels (default 128)")
+    p.add_argument("--image-size", type=_image_size_type, default=128,
+                   help=f"satellite S x S and street S x 3S/4 pixels (default 128, at most {MAX_IMAGE_SIZE})")
     p.add_argument("--epochs", type=int_type(minimum=1), default=50)
     p.add_argument("--batch-size", type=int_type(minimum=2), default=32)
     p.add_argument("--lr", type=float_type(minimum=0, exclusive=True), default=1e-4, help="AdamW (default 1e-4)")
@@ -53,7 +74,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="CSV/VIGOR: bearing the panoramas' centre column faces (default 0, north)")
     p.add_argument("--init", type=Path, default=None,
                    help="a timm/Sample4Geo ConvNeXt backbone (.safetensors or torch file) for both encoders")
-    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda")
+    p.add_argument("--device", type=_device_type, default="auto",
+                   help="auto (CUDA when present), cpu, cuda, cuda:N, mps")
     p.add_argument("--threads", type=int_type(minimum=1), default=None, help="torch CPU threads")
     p.add_argument("--seed", type=int_type(minimum=0), default=0)
     p.add_argument("--checkpoint-every", type=int_type(minimum=0), default=0, help="also save every N steps")
@@ -64,6 +86,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", type=Path, default=None, help="with --eval-only: the checkpoint to evaluate")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_run)
+    add_allow_outside_paths_flag(p)   # after set_defaults: it wraps _run
 
 
 def _kind(path: Path, flag: str) -> str:
@@ -117,6 +140,13 @@ def _run(args: argparse.Namespace) -> int:
     if not args.eval_only and state.is_file() and not args.resume:
         raise UsageError(f"{{name}} {args.out} already holds a training run (train_state.pt); pass --resume to "
                          "continue it or choose another folder", flag="--out", argument="out")
+    if args.resume and args.eval_only:
+        raise UsageError("{name} continues a training run; it does not apply to --eval-only", flag="--resume",
+                         argument="resume")
+    if args.resume and not state.is_file():
+        # Starting afresh instead would silently throw away what the user believes is being continued.
+        raise UsageError(f"{{name}}: {args.out} holds no saved training run (no train_state.pt); check --out, or "
+                         "leave out --resume to start a new run", flag="--resume", argument="resume")
     kind = _kind(args.data, "--data")
     val_kind = _kind(args.val_data, "--val-data") if args.val_data is not None else None
     if args.val_data is None and not 0 < args.val_fraction < 1:
@@ -124,6 +154,11 @@ def _run(args: argparse.Namespace) -> int:
                          argument="val_fraction")
 
     import torch
+    from peng_geo.crossview.model import choose_device
+    # 'cuda' without CUDA (choose_device's CrossViewError) or mps without it fails now, before the data is read.
+    if choose_device(args.device).type == "mps" and not torch.backends.mps.is_available():
+        raise UsageError("{name} mps was asked for but is not available here; use cpu or auto", flag="--device",
+                         argument="device")
     if args.threads:
         torch.set_num_threads(args.threads)
     from peng_geo.crossview.data import spatial_split

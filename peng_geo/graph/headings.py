@@ -32,6 +32,7 @@ import numpy as np
 
 import matchers
 from peng_geo.errors import UsageError
+from peng_geo.fileio import resolve_inside
 from peng_geo.geo import angle_diff_deg, wrap_deg, xy_bearing_deg
 from peng_geo.graph.camera import NodeCamera, photo_camera
 from solvers import estimate_relative_pose
@@ -483,7 +484,8 @@ def graph_sequences(graph: CityGraph) -> list[list[int]]:
 def graph_evidence(graph: CityGraph, image_root: Path, progress: Callable | None = None) -> ImageEvidence:
     """:func:`image_evidence` for a city graph's photos (N,): along each edge's chain; nodes whose street image is
     missing, or a panorama (its yaw is a column, not a heading to check), give none."""
-    paths = [Path(image_root) / p if p is not None else Path("") for p in graph.street_images]
+    paths = [resolve_inside(image_root, p, what=f"{image_root}: node {graph.node_ids[i]!r} street_image")
+             if p is not None else Path("") for i, p in enumerate(graph.street_images)]
     photo = [p.is_file() and not _is_panorama(p) for p in paths]
     sequences = [[i for i in seq if photo[i]] for seq in graph_sequences(graph)]
     return image_evidence(paths, sequences, graph.xy, list(graph.cameras), progress)

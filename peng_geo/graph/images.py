@@ -49,6 +49,7 @@ from peng_geo.graph.headings import HeadingCheck, ImageEvidence, check_headings,
 from peng_geo.graph.colmap_model import colmap_captures, read_colmap_text
 from peng_geo.graph.model import CityGraph
 from peng_geo.graph.topology import decompose
+from peng_geo.numbers import is_finite_number
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".tif", ".tiff", ".png", ".webp"})
 
@@ -374,7 +375,7 @@ def _check_options(order: str, on_bad_image: str, on_missing_gps: str | None, **
         if value not in allowed:
             raise UsageError(f"{{name}} must be one of {[a for a in allowed if a]}, got {value!r}", argument=name)
     for name, value in positive.items():
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        if not (is_finite_number(value) and value > 0):
             raise UsageError(f"{{name}} must be a positive number, got {value}", argument=name)
 
 
@@ -396,7 +397,8 @@ def build_from_images(folder: str | Path, *, max_gap_s: float = 60.0, max_jump_m
         min_component_size: components with fewer images are dropped and counted.
         order: ``"time"`` (capture time; images without one are bad) or ``"name"`` (path, digit runs by value).
         positions: a sidecar CSV or GeoJSON (:func:`peng_geo.graph.capture.read_positions`) whose rows override the
-            images' own metadata; its file names are paths relative to ``folder`` or names unique in it.
+            images' own metadata; its file names are paths relative to ``folder`` or names unique in it (a name
+            outside ``folder`` raises ``OutsidePathError`` unless outside paths are allowed: ``resolve_inside``).
         on_bad_image: ``"skip"`` (default) leaves out unreadable images and images with malformed or missing
             metadata, counted in ``metadata["build"]`` and listed in ``metadata["skipped_images"]``; ``"error"``
             raises at the first.
@@ -435,7 +437,8 @@ def build_from_images(folder: str | Path, *, max_gap_s: float = 60.0, max_jump_m
     notes: dict[str, str] = {}
     counts: dict[str, int] = {}
     if positions is not None:
-        given["positions"], unmatched = _match_positions(read_positions(positions), files, folder, Path(positions))
+        given["positions"], unmatched = _match_positions(read_positions(positions, folder), files, folder,
+                                                        Path(positions))
         counts.update(positions_matched=len(given["positions"]), positions_unmatched=unmatched)
     if colmap is not None:
         given["colmap"], unmatched, notes = _colmap_source(colmap, colmap_origin, files, folder)

@@ -13,17 +13,24 @@ Layout (version 1)::
      "isolated": [3, ...]}                              # primary nodes without edges
 
 Node kinds, edge lengths, offsets and bearings are derived on load, so a file cannot hold inconsistent copies.
+
+Image paths (``street_image``, ``satellite_image``) are relative to the graph file's folder and must stay inside it:
+:func:`load_graph` refuses an absolute path elsewhere or a ``..`` climbing out, naming the node and the path, unless
+outside paths are allowed (``PENG_GEO_ALLOW_OUTSIDE_PATHS=1``, ``--allow-outside-paths``;
+:func:`peng_geo.fileio.resolve_inside`), and keeps each path in its normalised form (``a/./b/../c.jpg`` ->
+``a/c.jpg``), the form that was checked.
 """
 from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
 
 from peng_geo.errors import GraphError, GraphFormatError
-from peng_geo.fileio import atomic_write_json
+from peng_geo.fileio import atomic_write_json, resolve_inside
 from peng_geo.geo import LocalFrame
 from peng_geo.graph.camera import NodeCamera
 from peng_geo.graph.model import CityGraph
@@ -53,8 +60,12 @@ def save_graph(graph: CityGraph, path: str | Path) -> Path:
     return atomic_write_json(path, graph_to_dict(graph))
 
 
-def load_graph(path: str | Path) -> CityGraph:
-    """Read and validate a graph JSON file; every problem raises ``GraphFormatError`` naming the file and field."""
+def load_graph(path: str | Path, *, check_paths: bool = True) -> CityGraph:
+    """Read and validate a graph JSON file; every problem raises ``GraphFormatError`` naming the file and field.
+
+    Every image path must lie inside the file's folder (module docstring) or ``OutsidePathError`` is raised before
+    anything else happens, so no command starts work on a graph that names files elsewhere. ``check_paths=False``
+    is for callers that never open the images (``graph stats``, ``graph plot``): they read only the geometry."""
     path = Path(path)
     if not path.is_file():
         raise GraphFormatError(f"{path}: graph file not found")
@@ -64,11 +75,31 @@ def load_graph(path: str | Path) -> CityGraph:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise GraphFormatError(f"{path}: not valid JSON ({exc})") from None
     try:
-        return graph_from_dict(doc)
+        graph = graph_from_dict(doc)
     except GraphFormatError as exc:
         raise GraphFormatError(f"{path}: {exc}") from None
     except GraphError as exc:
         raise GraphFormatError(f"{path}: inconsistent graph: {exc}") from None
+    return _confined(graph, path) if check_paths else graph
+
+
+def _confined(graph: CityGraph, path: Path) -> CityGraph:
+    """``graph`` with every image path checked against ``path``'s folder and normalised (the checked form, so that
+    ``city / ref`` opens what was checked); raises OutsidePathError at the first outside path."""
+    folder = path.parent
+    columns = {}
+    for column, refs in (("street_images", graph.street_images), ("satellite_images", graph.satellite_images)):
+        field = column[:-1]
+        out = []
+        for i, ref in enumerate(refs):
+            if ref is None:
+                out.append(None)
+                continue
+            resolve_inside(folder, ref, what=f"{path}: node {graph.node_ids[i]!r} (index {i}) {field}")
+            out.append(Path(os.path.normpath(ref)).as_posix())
+        columns[column] = out
+    graph.street_images, graph.satellite_images = columns["street_images"], columns["satellite_images"]
+    return graph          # (assigned in place: the graph was made here, nobody else holds it yet)
 
 
 def _require(cond: bool, message: str) -> None:

@@ -34,7 +34,7 @@ class Node:
     lat: float
     lon: float
     yaw_deg: float                  # north-aligned heading of the panorama's centre column (or of the road)
-    street_image: str | None        # a path or reference, relative to the graph file's folder when relative
+    street_image: str | None        # a path relative to the graph file's folder, inside it (graph.io confines it)
     satellite_image: str | None
     bearings_deg: tuple[float, ...]  # bearings to the node's neighbours along the roads
 

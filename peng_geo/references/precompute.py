@@ -219,6 +219,7 @@ def _precompute_locked(store: ReferenceStore, city: str | Path, workers: int, sc
     report["computed"] = {"nodes": len(todo_nodes), "edges": len(todo_edges)}
     report["assumptions"] = city_assumptions(store)
     report["unusable_edges"] = unusable_edges(store)
+    report["outlier_nodes"] = g.outlier_nodes()   # probable wrong positions: said now, not after every query fails
     report["timings"]["total_s"] = time.perf_counter() - t0
     if not views:
         raise ReferenceError(f"no reference view could be made for {city}: {report['failures']}")

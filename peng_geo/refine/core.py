@@ -14,23 +14,24 @@ Phases (each task's cache file is its "done" marker, written atomically, so a ki
 
 The output folder is a complete city::
 
-    OUT/graph.json          the refined graph (same schema; positions and yaws replaced; image paths relative to OUT,
-                            pointing at the original images); metadata["refine"] holds per node sigma_xy_m,
+    OUT/graph.json          the refined graph (same schema; positions and yaws replaced; image paths source/...,
+                            inside OUT like any city's); metadata["refine"] holds per node sigma_xy_m,
                             sigma_yaw_deg and the tile centres (tiles stay centred on the original positions);
                             metadata gnss_sigma_m / yaw_sigma_deg become the refined medians
-    OUT/manifest.json       (synthetic cities only) the ground truth, image paths made relative to OUT, "stored"
+    OUT/manifest.json       (synthetic cities only) the ground truth, image paths source/... as graph.json's, "stored"
                             values replaced by the refined ones, so ``load_synth_city(OUT)`` works
     OUT/colmap/             cameras.bin, images.bin, points3D.bin (see :mod:`peng_geo.refine.colmap_export`)
     OUT/refine_report.json  per node: shift, sigmas, evidence used / rejected; written last (present = complete)
     OUT/refine.json         the source city and configuration (a rerun with another source is refused)
     OUT/cache/              per-task results of phases 1 and 2
+    OUT/source/<entry>      symlinks to the source city's image folders (panoramas/, satellite/, photos/...), absolute
+                            targets; hard links or copies of the images where symlinks are refused
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import math
-import os
 import time
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
@@ -39,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from peng_geo.fileio import atomic_write_json
+from peng_geo.fileio import atomic_write_json, link_source_images, resolve_inside
 from peng_geo.graph.camera import NodeCamera
 from peng_geo.graph.headings import ImageEvidence, graph_evidence, graph_heading_check
 from peng_geo.graph.io import load_graph
@@ -140,15 +141,14 @@ def tile_centres_xy(graph: CityGraph) -> np.ndarray:
     return graph.xy.copy()
 
 
-def _resolve(city: Path, ref: str | None) -> Path | None:
-    if ref is None:
-        return None
-    p = Path(ref)
-    return p if p.is_absolute() else city / p
+def _resolve(city: Path, ref: str | None, what: str) -> Path | None:
+    """A graph.json image path of ``city`` as the path to open: confined to the city (``resolve_inside``)."""
+    return None if ref is None else resolve_inside(city, ref, what=f"{city / 'graph.json'}: {what}")
 
 
 def _check_out(city: Path, out: Path, source: dict) -> None:
     """Refuse to write into the city itself or into a folder holding something else."""
+    from peng_geo.locks import LOCK_NAME
     if out.resolve() == city.resolve():
         raise RefineError(f"the output folder {out} is the city folder itself: give another --out (the original "
                           "graph.json must stay as it is)", )
@@ -160,7 +160,7 @@ def _check_out(city: Path, out: Path, source: dict) -> None:
         if old.get("source_graph_sha256") != source["source_graph_sha256"]:
             raise RefineError(f"{out} holds a refinement of another city or graph version; use another --out "
                               "folder or delete this one")
-    elif out.is_dir() and any(out.iterdir()):
+    elif out.is_dir() and any(p.name != LOCK_NAME for p in out.iterdir()):   # the CLI's lock file is not content
         raise RefineError(f"{out} is not empty and holds no refine.json: refusing to write a refined city there")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(marker, source, indent=1)
@@ -228,8 +228,9 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
     sat_dir.mkdir(parents=True, exist_ok=True)
     sat_files, sat_args, missing = {}, [], {}
     for i in range(graph.num_nodes):
-        pano = _resolve(city, graph.street_images[i])
-        tile = _resolve(city, graph.satellite_images[i]) if ortho is None else ortho.tiles.get(i)
+        pano = _resolve(city, graph.street_images[i], f"node {graph.node_ids[i]!r} street_image")
+        tile = (_resolve(city, graph.satellite_images[i], f"node {graph.node_ids[i]!r} satellite_image")
+                if ortho is None else ortho.tiles.get(i))
         if pano is None or tile is None and (ortho is None or i not in ortho.rejected):
             missing[i] = "no street image" if pano is None else \
                 ortho.failed.get(i, "no satellite tile") if ortho is not None else "no satellite tile"
@@ -371,15 +372,20 @@ def _junction_evidence(store, out: Path, opts: RefineOptions, workers: int, sche
 
 # ---------------------------------------------------------------------------------------------------- outputs
 def refined_graph(graph: CityGraph, sol: Solution, tiles: np.ndarray, city: Path, out: Path) -> CityGraph:
-    """The graph with refined positions and yaws, image paths relative to ``out``, per-node sigmas in metadata; each
-    node's camera metadata as it was (losing it would turn every photo into an assumed level 90 deg pinhole)."""
+    """The graph with refined positions and yaws, image paths inside ``out`` (``source/...``, links to the original
+    images), per-node sigmas in metadata; each node's camera metadata as it was (losing it would turn every photo
+    into an assumed level 90 deg pinhole)."""
     xy = graph.xy + sol.dxy
     lat, lon = graph.frame.to_latlon(xy)
     tlat, tlon = graph.frame.to_latlon(tiles)
+    # The refined city names the source's images through OUT/source/ (links, nothing copied: fileio's
+    # link_source_images explains the choice), so its paths stay inside its own folder and it loads, precomputes and
+    # localises under the same confinement as any city; a relpath back into the source (../city/...) would not.
+    linked = link_source_images(out, city, [*graph.street_images, *graph.satellite_images],
+                                what=f"{city / 'graph.json'}: an image path")
 
     def rel(ref: str | None) -> str | None:
-        p = _resolve(city, ref)
-        return None if p is None else os.path.relpath(p.resolve(), out.resolve())
+        return None if ref is None else linked[ref]
 
     meta = dict(graph.metadata)
     s_xy = float(np.median(sol.sigma_xy))
@@ -403,11 +409,19 @@ def refined_graph(graph: CityGraph, sol: Solution, tiles: np.ndarray, city: Path
 
 
 def _write_manifest(city: Path, out: Path, refined: CityGraph) -> None:
+    """The synthetic city's manifest for ``out``: its image paths through ``out/source/`` as the graph's, the
+    refined values as "stored"."""
     man = json.loads((city / "manifest.json").read_text(encoding="utf-8"))
+    ortho = man.get("orthophoto") if isinstance(man.get("orthophoto"), dict) else None
+    refs = [n.get(key) for n in man.get("nodes", []) for key in ("panorama", "satellite", "image")]
+    refs += [q["image"] for q in man.get("queries", [])] + ([ortho["file"]] if ortho and ortho.get("file") else [])
+    linked = link_source_images(out, city, refs, what=f"{city / 'manifest.json'}: an image path")
 
     def rel(ref: str) -> str:
-        return os.path.relpath((city / ref).resolve(), out.resolve())
+        return linked[ref]
 
+    if ortho and ortho.get("file"):       # the city's orthophoto too, so load_synth_city(OUT).orthophoto exists
+        ortho["file"] = rel(ortho["file"])
     xy_true = None
     for n in man.get("nodes", []):
         i = n["index"]

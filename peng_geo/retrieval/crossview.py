@@ -23,6 +23,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from peng_geo.fileio import resolve_inside
 from peng_geo.geo import angle_diff_deg
 from peng_geo.localisation import Query
 from peng_geo.retrieval.base import NodeScores, QueryFeatures, RetrievalBackend, RetrievalError, nodes_from_edges
@@ -157,7 +158,7 @@ class CrossViewRetrieval(RetrievalBackend):
             ref = g.satellite_images[node]
             if ref is None:
                 continue
-            p = Path(ref) if Path(ref).is_absolute() else city / ref
+            p = resolve_inside(city, ref, what=f"{city / 'graph.json'}: node {g.node_ids[node]!r} satellite_image")
             try:
                 tile = load_image(p)
             except ImageError as exc:

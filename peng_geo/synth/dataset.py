@@ -50,7 +50,7 @@ import cv2
 import numpy as np
 
 from peng_geo.errors import SynthError
-from peng_geo.fileio import atomic_write_json
+from peng_geo.fileio import OutsidePathError, atomic_write_json, resolve_inside
 from peng_geo.geo import LocalFrame, wrap_deg
 from peng_geo.graph.camera import NodeCamera
 from peng_geo.graph.io import load_graph, save_graph
@@ -594,7 +594,7 @@ class SynthCity:
     def orthophoto(self) -> Path | None:
         """The whole city's orthophoto GeoTIFF (``OUT/orthophoto.tif``), None for a city generated without one."""
         entry = self.config.get("orthophoto")
-        return self.root / entry["file"] if entry else None
+        return _in_city(self.root, entry["file"], "orthophoto file") if entry else None
 
     @property
     def reference_photos(self) -> bool:
@@ -649,6 +649,8 @@ def load_synth_city(root: str | Path) -> SynthCity:
     graph = load_graph(root / "graph.json")
     try:
         nodes, queries = _truth_from_manifest(root, man)
+    except OutsidePathError:
+        raise                                   # its own message: the entry, the path, the opt-in
     except (KeyError, TypeError, ValueError, IndexError) as exc:
         raise SynthError(f"{man_path}: malformed entry ({type(exc).__name__}: {exc}); rerun the same `peng-geo "
                          "synth` command to rewrite it") from None
@@ -658,24 +660,33 @@ def load_synth_city(root: str | Path) -> SynthCity:
                      nodes=nodes, queries=queries)
 
 
+def _in_city(root: Path, ref: str, what: str) -> Path:
+    """A manifest path as the path to open: inside the city folder (``resolve_inside``)."""
+    return resolve_inside(root, ref, what=f"{root / 'manifest.json'}: {what}")
+
+
 def _node_truth(root: Path, n: dict) -> NodeTruth:
-    panorama = root / n["panorama"] if n["panorama"] is not None else None
+    where = f"nodes[{n['index']}] ({n['id']!r})"
+    panorama = _in_city(root, n["panorama"], f"{where} panorama") if n["panorama"] is not None else None
     common = dict(id=n["id"], index=n["index"], kind=n["kind"], lat=n["lat"], lon=n["lon"], yaw_deg=n["yaw_deg"],
-                  pose=Pose(np.array(n["R"]), np.array(n["t"])), panorama=panorama, satellite=root / n["satellite"],
+                  pose=Pose(np.array(n["R"]), np.array(n["t"])), panorama=panorama,
+                  satellite=_in_city(root, n["satellite"], f"{where} satellite"),
                   stored_lat=n["stored"]["lat"], stored_lon=n["stored"]["lon"], stored_yaw_deg=n["stored"]["yaw_deg"],
                   satellite_centre_xy=np.array(n["satellite_centre_xy"]))
     if "camera" not in n:
         return NodeTruth(**common, image=panorama, pano_yaw_deg=n["yaw_deg"])
-    return NodeTruth(**common, image=root / n["image"], camera=Camera.from_dict(n["camera"]),
-                     pitch_deg=n["pitch_deg"], roll_deg=n["roll_deg"], stored_pitch_deg=n["stored"]["pitch_deg"],
-                     stored_roll_deg=n["stored"]["roll_deg"], pano_yaw_deg=n["pano_yaw_deg"], photo=n["photo"],
+    return NodeTruth(**common, image=_in_city(root, n["image"], f"{where} image"),
+                     camera=Camera.from_dict(n["camera"]), pitch_deg=n["pitch_deg"], roll_deg=n["roll_deg"],
+                     stored_pitch_deg=n["stored"]["pitch_deg"], stored_roll_deg=n["stored"]["roll_deg"],
+                     pano_yaw_deg=n["pano_yaw_deg"], photo=n["photo"],
                      heading_flipped=n.get("heading_flipped"))
 
 
 def _truth_from_manifest(root: Path, man: dict) -> tuple[list[NodeTruth], list[QueryTruth]]:
     nodes = [_node_truth(root, n) for n in man["nodes"]]
-    queries = [QueryTruth(id=q["id"], image=root / q["image"], lat=q["lat"], lon=q["lon"], yaw_deg=q["yaw_deg"],
-                          pose=Pose(np.array(q["R"]), np.array(q["t"])), camera=Camera.from_dict(q["camera"]),
-                          edge=q["edge"], along_m=q["along_m"], lateral_m=q["lateral_m"], forward=q["forward"],
-                          appearance=q["appearance"]) for q in man["queries"]]
+    queries = [QueryTruth(id=q["id"], image=_in_city(root, q["image"], f"query {q['id']!r} image"), lat=q["lat"],
+                          lon=q["lon"], yaw_deg=q["yaw_deg"], pose=Pose(np.array(q["R"]), np.array(q["t"])),
+                          camera=Camera.from_dict(q["camera"]), edge=q["edge"], along_m=q["along_m"],
+                          lateral_m=q["lateral_m"], forward=q["forward"], appearance=q["appearance"])
+               for q in man["queries"]]
     return nodes, queries
