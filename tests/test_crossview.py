@@ -17,7 +17,6 @@ from peng_geo.crossview.checkpoint import convert_backbone, load_backbone, read_
 from peng_geo.crossview.data import ArrayPairs, CsvPairs, Subset, satellite_view, to_tensor
 from peng_geo.crossview.model import ConvNeXt, count_parameters
 from peng_geo.crossview.train import TrainConfig, embed_pairs, evaluate_pairs, recall_metrics, train
-from synth_fixtures import tiny_dir  # noqa: F401
 
 SMALL = ModelSpec(arch="cpu_small", street_size=(48, 36), satellite_size=(48, 48))
 

@@ -15,7 +15,6 @@ from peng_geo.graph.headings import ImageEvidence, PairMotion, check_headings, m
 from peng_geo.graph.images import build_from_images
 from peng_geo.imagery import camera_rotation
 from solvers import Camera
-from synth_fixtures import tiny_model, tiny_plan  # noqa: F401  (pytest fixtures; photo_dir: conftest)
 
 
 @pytest.mark.parametrize("yaw_i, yaw_j, bearing, pitch", [(30, 200, 80, 0), (0, 0, 0, -8), (350, 95, 10, 5),

@@ -15,8 +15,6 @@ from peng_geo.localisation import Query
 from peng_geo.localise.config import PipelineConfig
 from peng_geo.pipeline import MIN_QUERY_SIDE, PEnG
 from peng_geo.synth import load_synth_city
-from pipeline_fixtures import tiny_store  # noqa: F401  (pytest fixtures)
-from synth_fixtures import tiny_dir  # noqa: F401
 
 PEAK_RSS_LIMIT_MB = 1024.0
 

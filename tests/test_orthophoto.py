@@ -17,7 +17,6 @@ from peng_geo.refine import AdjustOptions, RefineError, RefineOptions, Satellite
 from peng_geo.refine.orthophoto import (WEB_MERCATOR_R, cut_orthophoto_tiles, frame_crs, north_up,
                                         open_orthophoto, tile_size_px, web_mercator_m_per_px)
 from peng_geo.synth import load_synth_city
-from synth_fixtures import tiny_dir  # noqa: F401  (pytest fixture)
 
 rasterio = pytest.importorskip("rasterio")
 # rasterio's own helpers (window_transform, calculate_default_transform) still use affine's `*`

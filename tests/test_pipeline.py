@@ -12,8 +12,6 @@ from peng_geo.localisation import GnssFix, Query
 from peng_geo.localise.config import ConfigError, PipelineConfig
 from peng_geo.pipeline import PEnG, SharedCache
 from peng_geo.synth import load_synth_city
-from pipeline_fixtures import easy_store, tiny_store  # noqa: F401  (pytest fixtures)
-from synth_fixtures import tiny_dir  # noqa: F401
 
 
 def _errors(peng: PEnG, queries: list[Query]) -> np.ndarray:

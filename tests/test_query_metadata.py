@@ -17,9 +17,7 @@ from peng_geo.geo import LocalFrame
 from peng_geo.imagery import camera_rotation, yaw_pitch_roll_deg
 from peng_geo.localisation import GnssFix, Query, QueryError, Truth
 from peng_geo.query_metadata import attach_truth, read_queries, read_truth
-from pipeline_fixtures import tiny_store  # noqa: F401  (pytest fixture)
 from solvers import Camera
-from synth_fixtures import tiny_dir  # noqa: F401  (pytest fixture)
 
 
 def _image(path: Path, w: int = 64, h: int = 48) -> Path:

@@ -18,9 +18,7 @@ from peng_geo.references.precompute import precompute
 from peng_geo.references.store import ReferenceStore, StoreConfig
 from peng_geo.references.views import ReferenceError, canonical_headings
 from peng_geo.synth import load_synth_city
-from pipeline_fixtures import tiny_store  # noqa: F401  (pytest fixtures)
 from solvers import Pose, rotation_error_deg, translation_direction_error_deg
-from synth_fixtures import tiny_dir  # noqa: F401
 
 
 def _cross() -> CityGraph:

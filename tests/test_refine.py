@@ -12,8 +12,6 @@ from peng_geo.graph.io import load_graph
 from peng_geo.imagery import camera_rotation, load_image, save_image
 from peng_geo.refine import RefineError, RefineOptions, SatelliteOptions, node_errors, refine_city, register_to_tile
 from peng_geo.synth import load_synth_city
-from pipeline_fixtures import tiny_store  # noqa: F401  (pytest fixtures)
-from synth_fixtures import tiny_dir  # noqa: F401  (photo_dir: conftest)
 
 PRIOR_SIGMA_M = 1.5      # the realistic city's GNSS sigma, the adjustment's default prior
 

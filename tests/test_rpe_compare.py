@@ -14,7 +14,6 @@ from scipy.spatial.transform import Rotation
 from benchmarks.rpe import datasets, methods, metrics
 from benchmarks.rpe.cache import MatchCache, PairMatches
 from solvers import Pose, SolverInputError
-from synth_fixtures import tiny_dir  # noqa: F401  (pytest fixture)
 
 INF = math.inf
 

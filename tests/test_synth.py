@@ -15,7 +15,6 @@ from peng_geo.synth.dataset import generate_city, render_task
 from peng_geo.synth.render import Scene, render_panorama, render_perspective, render_satellite, walls_from_footprints
 from peng_geo.synth.textures import GroundRaster, TextureAtlas
 from solvers import Camera, Pose
-from synth_fixtures import tiny_dir, tiny_model, tiny_plan  # noqa: F401  (pytest fixtures)
 
 
 # ---------------------------------------------------------------------------------------------------- data set

@@ -12,7 +12,6 @@ from peng_geo.synth.queries import appearance_params, degrade
 from peng_geo.synth.realism import match_stats
 from peng_geo.synth.render import render_perspective
 from solvers import Camera, Pose
-from synth_fixtures import tiny_model, tiny_plan  # noqa: F401  (pytest fixtures)
 
 CAM = Camera.from_fov(90.0, 640, 480)
 

@@ -18,7 +18,6 @@ from peng_geo.synth.dataset import generate_city, make_plan
 from peng_geo.synth.photos import RefPhoto, render_reference_photo
 from peng_geo.synth.render import render_panorama, render_panorama_window
 from solvers import Camera
-from synth_fixtures import tiny_dir, tiny_model, tiny_plan  # noqa: F401  (pytest fixtures; photo_dir: conftest)
 
 
 def _bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
