@@ -220,3 +220,27 @@ def test_a_query_larger_than_the_extraction_cap_is_extracted_downscaled_and_says
     assert np.linalg.norm(b.position - q.truth.position) < 3.0 * max(0.5, np.linalg.norm(a.position - q.truth.position))
     with pytest.raises(ConfigError, match="query_max_side_px"):
         PipelineConfig(query_max_side_px=100)
+
+
+def test_a_fixs_lat_lon_is_its_position_on_the_ellipsoid(easy_store):
+    """The fix's WGS84 lat/lon against geographiclib, independently of the graph's local frame: the geodesic from the
+    fix's lat/lon to the truth's (the truth's own lat/lon as the synthetic city's manifest stores them) is the
+    horizontal distance between the local-frame positions, to the millimetre; and the geodesic azimuth is the
+    bearing of the error vector."""
+    from geographiclib.geodesic import Geodesic
+
+    city_dir, store = easy_store
+    city = load_synth_city(city_dir)
+    truth_latlon = {q["id"]: (q["lat"], q["lon"]) for q in json.loads((city_dir / "manifest.json").read_text())["queries"]}
+    peng = PEnG(city_dir, PipelineConfig(retrieval="oracle"), store_dir=store)
+    checked = 0
+    for q in synth_queries(city, limit=4):
+        fix = peng.localise_query(q)
+        assert fix.success, fix.reason
+        g = Geodesic.WGS84.Inverse(*truth_latlon[q.id], fix.lat, fix.lon)
+        dx, dy = fix.position[:2] - q.truth.position[:2]
+        assert abs(g["s12"] - np.hypot(dx, dy)) < 1e-3, (g["s12"], np.hypot(dx, dy))
+        if np.hypot(dx, dy) > 0.01:     # a bearing only means something for an error of a centimetre or more
+            assert abs(((g["azi1"] - np.degrees(np.arctan2(dx, dy))) + 180) % 360 - 180) < 1.0
+            checked += 1
+    assert checked >= 1

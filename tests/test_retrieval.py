@@ -165,3 +165,25 @@ def test_numbers_of_numpy_types_are_numbers_and_booleans_are_not():
     for bad in ({"top_k": True}, {"top_k": 2.0}, {"min_confidence": True}, {"default_hfov_deg": np.bool_(True)}):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             PipelineConfig(**bad)
+
+
+def test_gnss_edge_scores_are_the_corridor_likelihoods_relative_to_the_best():
+    """Values, not a ranking: a fix at (10, 20) m (east of the northern road's n2), sigma 10 m, the default 6 m
+    corridor. Distances by hand: northern road (x = 0, y 0..30) 10 m -> 4 m beyond its corridor; eastern road (y = 0,
+    x 0..30) 20 -> 14 m; western and southern roads end at the junction, sqrt(10^2 + 20^2) = 22.36 -> 16.36 m. Each
+    edge's score is exp(-(d^2 - 4^2) / (2 * 10^2)), the northern road's 1."""
+    g = _cross()
+    centre = [i for i in g.primary_indices() if len(g.edges_at(i)) == 4][0]
+    lat, lon = g.frame.to_latlon(g.xy[centre] + np.array([10.0, 20.0]))
+    q = Query(np.zeros((8, 8, 3), np.uint8), gnss=GnssFix(float(lat), float(lon), 10.0), id="q")
+    gnss = get_backend("gnss")
+    gnss.prepare(_Store(g))
+    scores = gnss.score(q, None).edge_scores
+    by_direction = {}
+    for e in g.edges_at(centre):
+        far = g.xy[e.other_end(centre)] - g.xy[centre]
+        by_direction["north" if far[1] > 1 else "south" if far[1] < -1 else "east" if far[0] > 1 else "west"] = e.index
+    off = {"north": 4.0, "east": 14.0, "west": np.hypot(10, 20) - 6.0, "south": np.hypot(10, 20) - 6.0}
+    for direction, edge in by_direction.items():
+        expected = np.exp(-(off[direction] ** 2 - 4.0 ** 2) / (2 * 10.0 ** 2))
+        assert scores[edge] == pytest.approx(expected, rel=1e-4), direction
