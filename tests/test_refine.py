@@ -217,17 +217,19 @@ def test_bad_options_and_folders_are_refused(tiny_store, tmp_path):  # noqa: F81
         refine_city(city, tmp_path / "o", workers=0)
 
 
-def _straight_road_problem(use_scale: bool):
-    """A straight east-bound road of 11 references 10 m apart whose stored positions drift along the road by up to
-    1.8 m; only the two junctions have (exact) satellite fixes; relative poses and spacing ratios are exact. Returns
-    the true positions (11, 2) and the solved ones."""
+def _straight_road_problem(use_scale: bool, spacings_m: np.ndarray | None = None, ratio_sign: float = 1.0):
+    """A straight east-bound road of 11 references (10 m apart, or ``spacings_m`` (10,)) whose stored positions drift
+    along the road by up to 1.8 m; only the two junctions have (exact) satellite fixes; relative poses and spacing
+    ratios are exact (``ratio_sign`` -1 flips every log ratio: a planted sign slip). Returns the true positions
+    (11, 2) and the solved ones."""
     from peng_geo.geo import LocalFrame
     from peng_geo.graph.model import CityGraph
     from peng_geo.refine.adjust import AdjustOptions, Problem, _rotations
     from peng_geo.refine.relative import RelativeObservation, ScaleObservation
     from peng_geo.refine.satellite import RegistrationResult
 
-    true_xy = np.column_stack([np.arange(11) * 10.0, np.zeros(11)])
+    spacings_m = np.full(10, 10.0) if spacings_m is None else np.asarray(spacings_m, dtype=float)
+    true_xy = np.column_stack([np.concatenate([[0.0], np.cumsum(spacings_m)]), np.zeros(11)])
     drift = 1.5 * np.sin(np.linspace(0.0, np.pi, 11)) + 0.3
     stored_xy = true_xy + np.column_stack([drift, np.zeros(11)])
     frame = LocalFrame(52.52, 13.40)
@@ -241,7 +243,9 @@ def _straight_road_problem(use_scale: bool):
     R_cam = _rotations(np.array([90.0]))[0]
     relative = [RelativeObservation(f"n{i}", f"n{i + 1}", i, i + 1, 90.0, 90.0, np.eye(3),
                                     R_cam @ np.array([1.0, 0.0, 0.0]), 200, "edge") for i in range(10)]
-    scales = [ScaleObservation(i, i + 1, i + 2, 0.0, 0.003, 50) for i in range(9)]
+    # log |C_c - C_b| / |C_b - C_a| of each consecutive triplet (a, b, c) = (i, i + 1, i + 2)
+    scales = [ScaleObservation(i, i + 1, i + 2, ratio_sign * float(np.log(spacings_m[i + 1] / spacings_m[i])), 0.003,
+                               50) for i in range(9)]
     problem = Problem(graph, stored_xy, registrations, relative, 2.5, AdjustOptions(use_scale=use_scale), scales)
     solution = problem.solve()
     return true_xy, stored_xy + solution.dxy
@@ -253,6 +257,17 @@ def test_spacing_ratios_carry_the_junction_fixes_along_a_straight_road():
     assert np.max(np.hypot(*(without - true_xy).T)) > 0.5
     true_xy, with_ratios = _straight_road_problem(use_scale=True)
     assert np.max(np.hypot(*(with_ratios - true_xy).T)) < 0.1      # the GNSS prior still pulls a little
+
+
+def test_unequal_spacings_are_recovered_and_a_flipped_ratio_sign_is_not():
+    """References 7, 13, 7, 13, ... m apart (log ratios +-0.62, not the 0 of equal spacing): the ratios as measured put
+    every reference within 0.1 m; the same ratios with their sign flipped (a slip in which camera is a, which c) cannot
+    be satisfied together with the junction fixes and leave metres of error."""
+    spacings = np.array([7.0, 13.0] * 5)
+    true_xy, solved = _straight_road_problem(True, spacings)
+    assert np.max(np.hypot(*(solved - true_xy).T)) < 0.1
+    true_xy, flipped = _straight_road_problem(True, spacings, ratio_sign=-1.0)
+    assert np.max(np.hypot(*(flipped - true_xy).T)) > 1.0
 
 
 def test_spacing_ratios_measured_from_the_store_match_the_true_spacing(tiny_store):  # noqa: F811
