@@ -244,3 +244,27 @@ def test_a_fixs_lat_lon_is_its_position_on_the_ellipsoid(easy_store):
             assert abs(((g["azi1"] - np.degrees(np.arctan2(dx, dy))) + 180) % 360 - 180) < 1.0
             checked += 1
     assert checked >= 1
+
+
+def test_the_rotational_score_is_the_weighted_error_of_the_true_rotation_against_the_compass(easy_store):
+    """Stage 2's score, checked against a value computed from the truth and not from the estimate: each query's
+    compass is set 4 deg off its true heading, so the PEnG-weighted angle between its TRUE rotation and a level camera
+    facing that compass heading is ~4 deg; the chosen estimate's score differs from it by at most the estimate's own
+    rotation error (the triangle inequality; a few tenths of a degree with exact references)."""
+    import dataclasses
+
+    from peng_geo.imagery import camera_rotation, yaw_pitch_roll_deg
+    from solvers import weighted_rotation_error_deg
+
+    city_dir, store = easy_store
+    peng = PEnG(city_dir, PipelineConfig(retrieval="oracle"), store_dir=store)
+    for q in synth_queries(load_synth_city(city_dir), limit=4):
+        compass = (yaw_pitch_roll_deg(q.truth.pose.R)[0] + 4.0) % 360.0
+        fix = peng.localise_query(dataclasses.replace(q, heading_deg=compass))
+        assert fix.success, fix.reason
+        chosen = [e for e in fix.estimates if e.success and e.edge == fix.edge][-1]
+        expected = weighted_rotation_error_deg(q.truth.pose.R, camera_rotation(compass))
+        own_error = weighted_rotation_error_deg(chosen.pose.R, q.truth.pose.R)
+        assert 3.5 < expected < 4.5
+        assert abs(chosen.rotation_error_deg - expected) <= own_error + 0.02, \
+            (chosen.rotation_error_deg, expected, own_error)

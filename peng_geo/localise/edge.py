@@ -9,8 +9,10 @@
     "relative": the paper's variant: the relative pose to each reference gives a ray from each towards the query; the
     position is where they meet (regularised towards the coarse position, since on a straight road both rays run along
     it), clamped to the edge's limits.
-(c) Scoring: the paper's weighted rotational error of the estimate against the expected rotation: the edge's median
-    rotation, turned to the compass heading when there is one.
+(c) Scoring: the paper's weighted rotational error of the estimate against the expected rotation: with a compass, a
+    level camera facing the compass heading (``camera_rotation(heading)``; the edge's median rotation is not read:
+    it would carry the references' pitch and roll, which a query's need not share); without one, the edge's median
+    rotation for the direction tried (the paper's score).
 
 Sanity gates, which a spurious PnP on a wrong edge rarely passes: the camera within ``max_height_diff_m`` of the
 references' height and within ``max_edge_distance_m`` of the edge.
@@ -93,7 +95,8 @@ def direction_for(store: ReferenceStore, edge: int, heading_deg: float) -> str:
 
 
 def expected_rotation(prior: EdgePrior, direction: str, heading_deg: float | None) -> np.ndarray | None:
-    """The rotation a correct estimate should have: the edge's median rotation, turned to the compass heading."""
+    """The rotation a correct estimate should have: a level camera facing the compass heading when there is one,
+    else the edge's median rotation for ``direction`` (None when the edge has none)."""
     if heading_deg is not None:
         return camera_rotation(heading_deg)
     return prior.median_rotation.get(direction)
