@@ -174,3 +174,33 @@ def test_a_views_feature_index_is_built_once_and_finds_the_full_matchs_correspon
     by_index = {tuple(ij) for ij in found.indices.tolist()}
     assert len(mutual) > 100
     assert len(mutual & by_index) >= 0.85 * len(mutual), (len(mutual), len(by_index), len(mutual & by_index))
+
+
+def _distance_to_scene(points: np.ndarray, walls) -> np.ndarray:
+    """(N,) distance of each point (N, 3) to the synthetic scene's nearest surface: the ground (z = 0) or a vertical
+    wall segment (buildings and parked vehicles) below its top; a point above a wall's top is not on that wall."""
+    p = points[:, None, :2]
+    ab = (walls.b - walls.a)[None]
+    t = np.clip(((p - walls.a[None]) * ab).sum(-1) / np.maximum((ab ** 2).sum(-1), 1e-12), 0.0, 1.0)
+    to_wall = np.linalg.norm(p - (walls.a[None] + t[..., None] * ab), axis=-1)
+    to_wall = np.where(points[:, 2:3] > walls.height[None] + 0.05, np.inf, to_wall)
+    return np.minimum(np.abs(points[:, 2]), to_wall.min(axis=1))
+
+
+def test_the_stores_triangulated_points_lie_on_the_scenes_surfaces(easy_store):
+    """The points of every edge's consistent cloud against the synthetic scene itself (its walls and ground, not the
+    store's own reprojection): with exact metadata the median point is 0.24 m from a surface (measured; the depth
+    noise of a 10 m baseline at 20-30 m with 320 px focal length is ~0.3 m) and 77 % lie within 1 m. A sign slip in
+    a pose, a wrong scale or a point triangulated from the wrong pair moves them metres off. (About 20 % are
+    further: features on the sky and beyond the last facade, triangulated at small parallax.)"""
+    from peng_geo.synth.dataset import build_city_for, make_plan
+
+    city_dir, store_dir = easy_store
+    scene = build_city_for(make_plan("tiny", 0, "easy")).scene_ref
+    store = ReferenceStore.open(city_dir, store_dir)
+    clouds = [c.points3D for k in range(len(store.graph.edges)) for c in store.edge_prior(k).clouds.values()
+              if c is not None and len(c.points3D)]
+    points = np.concatenate(clouds)
+    assert len(points) > 5000
+    distance = _distance_to_scene(points, scene.walls)
+    assert np.median(distance) < 0.5 and np.mean(distance < 1.0) > 0.7, (np.median(distance), np.mean(distance < 1.0))
