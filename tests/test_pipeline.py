@@ -268,3 +268,28 @@ def test_the_rotational_score_is_the_weighted_error_of_the_true_rotation_against
         assert 3.5 < expected < 4.5
         assert abs(chosen.rotation_error_deg - expected) <= own_error + 0.02, \
             (chosen.rotation_error_deg, expected, own_error)
+
+
+def test_every_selectable_stage2_path_runs_and_lands_where_measured(easy_store):
+    """The paths no other test runs, on the exact-metadata city (first 8 queries, oracle retrieval; medians measured
+    2026-12-18, bounds ~3x): PnP 0.033 m; the paper's relative-pose RPE 2.49 m (its rays nearly parallel along a
+    straight road: metres, as in README's ablation); without a compass (the edge's median rotation scores the
+    estimate, the heading comes from the pose) the same fixes as with one; the joint refinement on every query
+    ("always", by default photo references only) 0.024 m."""
+    import dataclasses
+
+    city_dir, store = easy_store
+    queries = synth_queries(load_synth_city(city_dir), limit=8)
+    cache = SharedCache()
+
+    def errors(settings: dict, compass: bool = True) -> np.ndarray:
+        peng = PEnG(city_dir, PipelineConfig(retrieval="oracle", **settings), store_dir=store, cache=cache)
+        fixes = [peng.localise_query(q if compass else dataclasses.replace(q, heading_deg=None)) for q in queries]
+        assert all(f.success for f in fixes), [f.reason for f in fixes if not f.success]
+        return np.array([np.linalg.norm(f.position - q.truth.position) for f, q in zip(fixes, queries)])
+
+    pnp, relative = errors({}), errors({"refine": "relative"})
+    assert np.median(pnp) < 0.1 and 0.3 < np.median(relative) < 7.5, (pnp, relative)
+    assert np.median(relative) > 5 * np.median(pnp)
+    np.testing.assert_allclose(errors({}, compass=False), pnp, atol=1e-6)
+    assert np.median(errors({"joint_refinement": "always"})) < 0.075
