@@ -293,3 +293,32 @@ def test_every_selectable_stage2_path_runs_and_lands_where_measured(easy_store):
     assert np.median(relative) > 5 * np.median(pnp)
     np.testing.assert_allclose(errors({}, compass=False), pnp, atol=1e-6)
     assert np.median(errors({"joint_refinement": "always"})) < 0.075
+
+
+def test_sameview_scores_a_references_own_view_first_at_every_heading_within_its_window(easy_store):
+    """Values at several headings: a reference view used as the query scores cosine 1 against itself, so with its own
+    heading (or up to 59 deg off: the window is 60) its edges score 1; 61 deg or more off, or facing the other way,
+    its own view is outside the window (-inf) and its edges score what the remaining views give, less than 1."""
+    from peng_geo.references.store import ReferenceStore
+    from peng_geo.retrieval import QueryFeatures, get_backend
+
+    city_dir, store_dir = easy_store
+    store = ReferenceStore.open(city_dir, store_dir)
+    backend = get_backend("sameview")
+    backend.prepare(store)
+    names = list(store.index.names)
+    checked = 0
+    for view in store.all_views()[::23][:6]:
+        row = names.index(view.name)
+        features = QueryFeatures(store.features(view), store.index.vectors[row])
+        for offset in (0.0, 59.0, -59.0, 61.0, 180.0):
+            q = Query(np.zeros((8, 8, 3), np.uint8), heading_deg=view.heading_deg + offset, id="ref-as-query")
+            sims = backend.view_similarities(q, features)
+            inside = abs(offset) < 60.0
+            assert (sims[row] == pytest.approx(1.0, abs=1e-5)) if inside else sims[row] == -np.inf, (view.name, offset)
+            edges = {e.index for e in store.graph.edges if view.node in (e.u, *e.secondary, e.v)}
+            edge_scores = backend.score(q, features).edge_scores
+            best = max(edge_scores.get(k, -np.inf) for k in edges)
+            assert (best == pytest.approx(1.0, abs=1e-5)) if inside else best < 0.999, (view.name, offset, best)
+            checked += 1
+    assert checked == 30
