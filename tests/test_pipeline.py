@@ -237,6 +237,10 @@ def test_a_fixs_lat_lon_is_its_position_on_the_ellipsoid(easy_store):
     for q in synth_queries(city, limit=4):
         fix = peng.localise_query(q)
         assert fix.success, fix.reason
+        frame = peng.store.graph.frame        # the fix against the frame's origin: tens of metres, so a scale or
+        origin = Geodesic.WGS84.Inverse(frame.lat0, frame.lon0, fix.lat, fix.lon)    # rotation slip shows
+        assert abs(origin["s12"] - np.hypot(*fix.position[:2])) < 2e-3
+        assert abs(((origin["azi1"] - np.degrees(np.arctan2(*fix.position[:2]))) + 180) % 360 - 180) < 1e-3
         g = Geodesic.WGS84.Inverse(*truth_latlon[q.id], fix.lat, fix.lon)
         dx, dy = fix.position[:2] - q.truth.position[:2]
         assert abs(g["s12"] - np.hypot(dx, dy)) < 1e-3, (g["s12"], np.hypot(dx, dy))
