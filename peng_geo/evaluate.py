@@ -17,6 +17,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from peng_geo.geo import angle_diff_deg
 from peng_geo.localisation import GnssFix, Localisation, Query, Truth
 from solvers import rotation_error_deg
 
@@ -79,7 +80,7 @@ def record(result: Localisation, query: Query) -> dict[str, Any]:
         if not math.isnan(result.yaw_deg) and query.truth.pose is not None:
             f = query.truth.pose.R[2]
             true_yaw = math.degrees(math.atan2(f[0], f[1]))
-            rec["yaw_error_deg"] = abs((result.yaw_deg - true_yaw + 180.0) % 360.0 - 180.0)
+            rec["yaw_error_deg"] = float(angle_diff_deg(result.yaw_deg, true_yaw))
     return rec
 
 

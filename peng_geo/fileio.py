@@ -1,4 +1,5 @@
-"""Files in and out. Atomic file writes: the one way peng-geo publishes a file, so that a crash, a power cut or two
+"""Files in and out. Atomic file writes (:func:`atomic_path`; :func:`atomic_write_bytes` and
+:func:`atomic_write_json` on it): the one way peng-geo publishes a file, so that a crash, a power cut or two
 concurrent writers never leave a half-written file under its final name (reruns trust what they find). Confined input
 paths: :func:`resolve_inside`, the one way a path read from an input file (graph.json, a manifest, a positions file,
 a training CSV) becomes a path to open -- inside the file's own folder, unless the user allows outside paths
@@ -6,6 +7,7 @@ a training CSV) becomes a path to open -- inside the file's own folder, unless t
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import json
 import os
@@ -18,31 +20,57 @@ from pathlib import Path
 from peng_geo.errors import PengGeoError
 
 
-def _default_file_mode() -> int:
-    """rw for everyone the umask allows (mkstemp would make the file owner-only, 0600)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
+def atomic_path(path: str | Path) -> contextlib.AbstractContextManager[Path]:
+    """The one atomic writer: ``with atomic_path(path) as tmp:`` write the file ``tmp`` (any way: ``open``, h5py, a
+    :class:`matchers.FeatureStore`...); when the block ends normally the file is fsynced and ``os.replace``-d over
+    ``path`` (and the folder fsynced), so ``path`` holds either its old content or the whole new file, never a part.
+    When the block raises, ``tmp`` is removed and ``path`` is left as it was.
+
+    ``tmp`` does not exist yet when the block starts: it is ``path``'s name inside a private folder
+    ``.<name>.<random>.tmp/`` made by :func:`tempfile.mkdtemp` next to ``path`` (same file system, so the rename is
+    atomic). Two concurrent writers of one path therefore never share a temporary file (the last rename wins, each
+    rename is whole), and writers that refuse an existing empty file (HDF5 stores) work unchanged. The file gets the
+    usual permissions (``0666`` less the umask), as ``open`` makes it."""
+    return _atomic_path(Path(path))
 
 
-_FILE_MODE = _default_file_mode()
+@contextmanager
+def _atomic_path(path: Path) -> Iterator[Path]:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    folder = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+    tmp = folder / path.name
+    try:
+        yield tmp
+        if not tmp.is_file():
+            raise FileNotFoundError(f"atomic_path({path}): the block wrote no file at {tmp}")
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+    _fsync_folder(path.parent)
+
+
+def _fsync_folder(folder: Path) -> None:
+    """Make a rename in ``folder`` durable (best effort: some file systems cannot open or fsync a folder)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a uniquely named temp file in the same folder, fsynced, then renamed."""
+    """Write ``data`` to ``path`` atomically (:func:`atomic_path`)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, _FILE_MODE)
-        with os.fdopen(fd, "wb") as fh:
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
             fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -20,6 +20,7 @@ import matchers
 from matchers.errors import MatcherError
 from peng_geo.errors import ImageError
 from peng_geo.fileio import atomic_write_bytes
+from peng_geo.geo import wrap_deg
 from solvers import Camera, Pose
 
 
@@ -96,7 +97,7 @@ def pano_pixel_from_direction(directions_world: np.ndarray, pano_yaw_deg: float,
     d = np.asarray(directions_world, dtype=float).reshape(-1, 3)
     bearing = np.degrees(np.arctan2(d[:, 0], d[:, 1]))
     elevation = np.degrees(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])))
-    rel = (bearing - pano_yaw_deg + 180.0) % 360.0 - 180.0        # [-180, 180) about the centre column
+    rel = wrap_deg(bearing - pano_yaw_deg)        # [-180, 180) about the centre column
     u = (rel / 360.0 + 0.5) * width - 0.5
     v = (90.0 - elevation) / 180.0 * height - 0.5
     return np.stack([u, v], axis=1)
@@ -144,7 +145,7 @@ def pano_crop_maps(camera: Camera, R: np.ndarray, pano_yaw_deg: float, pano_widt
     east, north, up = (R[0, j] * x + R[1, j] * y + R[2, j] for j in range(3))
     bearing = np.degrees(np.arctan2(east, north))
     elevation = np.degrees(np.arctan2(up, np.hypot(east, north)))
-    rel = (bearing - pano_yaw_deg + 180.0) % 360.0 - 180.0
+    rel = wrap_deg(bearing - pano_yaw_deg)
     map_x = (rel / 360.0 + 0.5) * pano_width - 0.5
     map_y = (90.0 - elevation) / 180.0 * pano_height - 0.5
     return map_x, map_y
@@ -185,7 +186,7 @@ def perspective_crop(pano: np.ndarray, pano_yaw_deg: float, hfov_deg: float | No
     # Turning the camera about the vertical adds the same angle to every ray's bearing and keeps its elevation, so
     # the rays of a yaw-0 crop (cached per camera and pitch) serve every heading: one addition per pixel.
     rel_bearing, elevation = _crop_rays(float(hfov_deg), int(width), int(height), float(pitch_deg))
-    rel = (rel_bearing + (yaw_deg - pano_yaw_deg) + 180.0) % 360.0 - 180.0
+    rel = wrap_deg(rel_bearing + (yaw_deg - pano_yaw_deg))
     map_x = ((rel / 360.0 + 0.5) * pano_w - 0.5).astype(np.float32)
     map_y = ((90.0 - elevation) / 180.0 * pano_h - 0.5).astype(np.float32)
     image = cv2.remap(pano, map_x, map_y, interpolation, borderMode=cv2.BORDER_WRAP)

@@ -1,4 +1,6 @@
 """Correspondences -> geometry. Knows nothing of images or cities; imports no other project package."""
+from solvers._pycolmap import make_camera as make_colmap_camera
+from solvers._pycolmap import to_colmap_pixels
 from solvers.absolute import ABSOLUTE_METHODS, estimate_absolute_pose
 from solvers.bundle import (Observations, PosePriors, bundle_adjust_images, bundle_adjust_with_priors, refine_structure,
                             triangulate_ml, triangulate_tracks)
@@ -16,4 +18,5 @@ __all__ = ["Camera", "Pose", "SolverInputError", "PENG_ROTATION_WEIGHTS", "rotat
            "estimate_absolute_pose", "ABSOLUTE_METHODS", "AbsolutePoseResult",
            "triangulate", "reprojection_errors_px", "triangulation_angles_deg",
            "Observations", "PosePriors", "bundle_adjust_images", "bundle_adjust_with_priors", "refine_structure",
-           "triangulate_ml", "triangulate_tracks"]
+           "triangulate_ml", "triangulate_tracks",
+           "make_colmap_camera", "to_colmap_pixels"]  # COLMAP export: a pycolmap camera, pixels in its convention

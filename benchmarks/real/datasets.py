@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.rpe.datasets import DatasetUnavailable, View, read_kitti, read_strecha, resolve_folder
-from peng_geo.geo import LocalFrame
+from peng_geo.fileio import atomic_path
+from peng_geo.geo import LocalFrame, angle_diff_deg
 from peng_geo.imagery import camera_rotation, yaw_pitch_roll_deg
 from solvers import Pose
 
@@ -185,12 +186,10 @@ def _place(src: Path, dst: Path) -> None:
 
 
 def _write_csv(path: Path, header: list[str], rows: list[list]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="", encoding="utf-8") as fh:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(header)
         w.writerows([[_fmt(v) for v in r] for r in rows])
-    os.replace(tmp, path)
 
 
 def _fmt(v) -> str:
@@ -255,7 +254,7 @@ def reference_metadata_error(ds: PhotoSet, variant: str, seed: int = 0) -> dict[
     """Median / max horizontal position error (m) and median yaw error (deg) of the references' metadata."""
     refs = ds.reference_views(variant, seed)
     pos = [float(np.linalg.norm((v.pose.center - v.true_pose.center)[:2])) for v in refs.values()]
-    yaw = [abs((yaw_pitch_roll_deg(v.pose.R)[0] - yaw_pitch_roll_deg(v.true_pose.R)[0] + 180.0) % 360.0 - 180.0)
+    yaw = [float(angle_diff_deg(yaw_pitch_roll_deg(v.pose.R)[0], yaw_pitch_roll_deg(v.true_pose.R)[0]))
            for v in refs.values()]
     return {"position_median_m": float(np.median(pos)), "position_max_m": float(np.max(pos)),
             "yaw_median_deg": float(np.median(yaw))}

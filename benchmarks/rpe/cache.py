@@ -4,18 +4,19 @@ Layout: one group per pair, named by a hash of the two image names (which may ho
 (M, 2) and ``keypoints1`` (M, 2) float64 in original pixels, ``scores`` (M,), optionally ``indices`` (M, 2) int64
 into the two images' stored features, and attributes ``name0``, ``name1``, ``match_s`` (seconds the match took).
 A root attribute ``extract_s`` (JSON) holds the seconds each image's feature extraction took. Writes are atomic:
-the whole file is written to a temporary file and ``os.replace``-d (a crash leaves the old cache).
+the whole file is written through :func:`peng_geo.fileio.atomic_path` (a crash leaves the old cache).
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from peng_geo.fileio import atomic_path
 
 
 @dataclass(frozen=True)
@@ -74,10 +75,7 @@ class MatchCache:
         if not self._dirty:
             return
         import h5py
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
-        os.close(fd)
-        try:
+        with atomic_path(self.path) as tmp:
             with h5py.File(tmp, "w") as f:
                 f.attrs["extract_s"] = json.dumps(self.extract_s)
                 for (n0, n1), m in self.pairs.items():
@@ -88,8 +86,4 @@ class MatchCache:
                     g.create_dataset("scores", data=np.asarray(m.scores, np.float64))
                     if m.indices is not None:
                         g.create_dataset("indices", data=np.asarray(m.indices, np.int64))
-            os.replace(tmp, self.path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
         self._dirty = False

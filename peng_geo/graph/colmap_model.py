@@ -7,7 +7,7 @@ What COLMAP writes:
   (fx, fy, cx, cy, k1, k2, p1, p2); their radial terms are OpenCV's k1, k2. ``OPENCV``'s tangential p1, p2 have no
   place in :class:`~peng_geo.graph.camera.NodeCamera` and are reported (``ColmapImage.tangential``), not kept.
   COLMAP puts the centre of the top-left pixel at (0.5, 0.5), the project (OpenCV) at (0, 0): cx, cy lose 0.5 here,
-  on the way in (the way out, +0.5, is ``solvers._pycolmap``'s).
+  on the way in (the way out, +0.5, is ``solvers.to_colmap_pixels``').
 * ``images.txt``: two lines per image, ``IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME`` then its 2D points (ignored,
   possibly empty). The quaternion (Hamilton, scalar first) and translation are the world-to-camera pose
   ``x_cam = R X + t``, the project's convention; the camera centre is ``-R^T t``.

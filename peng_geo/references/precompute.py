@@ -14,26 +14,26 @@ not stop the others.
 """
 from __future__ import annotations
 
-import os
 import time
 import traceback
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import ExitStack
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable
 
 import numpy as np
 
 from matchers import FeatureStore
 from peng_geo.errors import UsageError
-from peng_geo.fileio import atomic_write_json
+from peng_geo.fileio import atomic_path, atomic_write_json
 from peng_geo.imagery import load_image, perspective_crop, save_image
 from peng_geo.references.store import ReferenceStore, StoreConfig, view_key
 from peng_geo.references.views import ReferenceError, ViewOptions, views_of_node
 # The dask scheduler checks live in a light module (the CLI runs them before importing this one); re-exported here.
 from peng_geo.scheduler import (SchedulerError, check_scheduler, connect_scheduler, parse_scheduler,  # noqa: F401
                                 scheduler_session)
+# The task runner, shared with refine; re-exported here under its old name.
+from peng_geo.tasks import run_tasks  # noqa: F401
 
 
 # ---------------------------------------------------------------------------------------------------- tasks
@@ -57,7 +57,8 @@ def node_task(city: str, root: str, node: int) -> tuple[str, int, float, str]:
 
 def edge_task(city: str, root: str, edge: int) -> tuple[str, int, float, str]:
     """Pose priors of one edge. Returns ("edge", edge, seconds, error message or '')."""
-    from peng_geo.references.priors import compute_edge_prior, write_edge_prior
+    from peng_geo.references.edge_prior import write_edge_prior
+    from peng_geo.references.priors import compute_edge_prior
 
     start = time.perf_counter()
     try:
@@ -90,12 +91,11 @@ def compute_node(store: ReferenceStore, matcher: Any, node: int) -> None:
                                  "camera": view.camera.to_dict(), "pose": view.pose.to_dict(),
                                  "distortion": list(view.distortion)}
     # One file per node, written in one atomic replace: present means complete.
-    tmp = store.node_file(node).with_name(f".{store.node_file(node).name}.partial")
-    tmp.unlink(missing_ok=True)
-    fs = FeatureStore(tmp)
-    for key, feats in entries.items():
-        fs.put(key, feats, meta={"matcher": matcher.name, "config": {"matcher": matcher.config, "view": metas[key]}})
-    os.replace(tmp, store.node_file(node))
+    with atomic_path(store.node_file(node)) as tmp:
+        fs = FeatureStore(tmp)
+        for key, feats in entries.items():
+            fs.put(key, feats, meta={"matcher": matcher.name, "config": {"matcher": matcher.config,
+                                                                         "view": metas[key]}})
 
 
 def undistorted(image: np.ndarray, view: Any) -> np.ndarray:
@@ -107,51 +107,6 @@ def undistorted(image: np.ndarray, view: Any) -> np.ndarray:
     import cv2
     K = view.camera.K
     return cv2.undistort(image, K, np.array([k1, k2, 0.0, 0.0]), None, K)
-
-
-# ---------------------------------------------------------------------------------------------------- running
-def run_tasks(fn: Callable[..., tuple], args: list[tuple], workers: int = 1, scheduler: Any = None,
-              progress: bool = True, desc: str = "") -> Iterator[tuple]:
-    """Run ``fn(*a)`` for every ``a`` in ``args``, yielding results as they finish (order not kept).
-
-    ``scheduler``: None (``workers`` local processes), "local" or a dask scheduler address (a client is made for
-    this call, see :func:`connect_scheduler`), or a ``distributed.Client`` already connected (reused, not closed)."""
-    bar = _bar(len(args), desc, progress)
-    try:
-        if not args:
-            return
-        if scheduler is not None:
-            yield from _with_bar(_run_dask(fn, args, scheduler, workers), bar)
-        elif workers <= 1:
-            yield from _with_bar((fn(*a) for a in args), bar)
-        else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                futures = [pool.submit(fn, *a) for a in args]
-                yield from _with_bar((f.result() for f in as_completed(futures)), bar)
-    finally:
-        bar.close()
-
-
-def _run_dask(fn: Callable[..., tuple], args: list[tuple], scheduler: Any, workers: int) -> Iterator[tuple]:
-    if isinstance(scheduler, str):
-        with scheduler_session(scheduler, workers) as client:
-            yield from _run_dask(fn, args, client, workers)
-        return
-    from distributed import as_completed as dask_completed
-    futures = [scheduler.submit(fn, *a, pure=False) for a in args]
-    for future in dask_completed(futures, loop=scheduler.loop):
-        yield future.result()
-
-
-def _bar(total: int, desc: str, progress: bool):
-    from tqdm import tqdm
-    return tqdm(total=total, desc=desc, disable=not progress, unit="task", leave=False)
-
-
-def _with_bar(results: Iterable[tuple], bar) -> Iterator[tuple]:
-    for r in results:
-        bar.update(1)
-        yield r
 
 
 # ---------------------------------------------------------------------------------------------------- the job

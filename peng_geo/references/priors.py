@@ -38,19 +38,20 @@ edge's ``adjustment`` report).
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from peng_geo.geo import horizontal_similarity
+from peng_geo.geo import horizontal_similarity, wrap_deg
 from peng_geo.imagery import camera_rotation
 from peng_geo.references.covisibility import frustum_overlap
-from peng_geo.references.store import DIRECTIONS, EdgeCloud, EdgePrior, PairPrior, ReferenceStore
-from peng_geo.references.views import ReferenceError, View, closest_view
+# The edge file's value types and its reading and writing (read_edge_prior / write_edge_prior re-exported here).
+from peng_geo.references.edge_prior import (DIRECTIONS, EdgeCloud, EdgePrior, PairPrior,  # noqa: F401
+                                            read_edge_prior, write_edge_prior)
+from peng_geo.references.store import ReferenceStore
+from peng_geo.references.views import View, closest_view
 from solvers import Pose, estimate_relative_pose, triangulate
 from solvers.tracks import PairLinks, build_tracks
 
@@ -246,10 +247,10 @@ def adjust_edge(store: ReferenceStore, views: list[View], measured: list[_Measur
 
     def residuals(x: np.ndarray) -> np.ndarray:
         d = x.reshape(-1, 3)
-        r_rot = _wrap((h_b + d[b, 2]) - (h_a + d[a, 2]) - yaw_meas) / s_rot
+        r_rot = wrap_deg((h_b + d[b, 2]) - (h_a + d[a, 2]) - yaw_meas) / s_rot
         delta = (C_b + d[b, :2]) - (C_a + d[a, :2])
         bearing = np.degrees(np.arctan2(delta[:, 0], delta[:, 1]))
-        r_dir = _wrap(bearing - (h_a + d[a, 2] + alpha_meas)) / s_dir
+        r_dir = wrap_deg(bearing - (h_a + d[a, 2] + alpha_meas)) / s_dir
         return np.concatenate([d[:, 0] / sigma_xy, d[:, 1] / sigma_xy, d[:, 2] / sigma_yaw, r_rot, r_dir])
 
     x0 = np.zeros(3 * len(nodes))
@@ -263,10 +264,6 @@ def adjust_edge(store: ReferenceStore, views: list[View], measured: list[_Measur
     if sol.status <= 0:
         return zero, info
     return {n: d[col[n]] for n in nodes}, info
-
-
-def _wrap(angle_deg: np.ndarray) -> np.ndarray:
-    return (angle_deg + 180.0) % 360.0 - 180.0
 
 
 def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePrior:
@@ -571,100 +568,4 @@ def _cloud_problem(store: ReferenceStore, views_by_dir: dict[str, list[View]], p
 
 def angle_diff_signed(a: np.ndarray, b: float) -> np.ndarray:
     """a - b wrapped to [-180, 180) degrees."""
-    return (np.asarray(a) - b + 180.0) % 360.0 - 180.0
-
-
-# ---------------------------------------------------------------------------------------------------- file I/O
-def write_edge_prior(path: Path, prior: EdgePrior) -> None:
-    """Write atomically: built under a temp name in the same folder, then renamed into place."""
-    import os
-    import tempfile
-
-    import h5py
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w") as h:
-            h.attrs["edge"] = prior.edge
-            h.attrs["adjustment"] = json.dumps(prior.adjustment)
-            names = sorted(prior.poses)
-            g = h.create_group("poses")
-            g.create_dataset("names", data=np.array(names, dtype=object), dtype=h5py.string_dtype())
-            g.create_dataset("R", data=np.array([prior.poses[n].R for n in names]).reshape(-1, 3, 3))
-            g.create_dataset("t", data=np.array([prior.poses[n].t for n in names]).reshape(-1, 3))
-            for d in DIRECTIONS:
-                gd = h.create_group(d)
-                gd.attrs["views"] = json.dumps(prior.chain_views[d])
-                if prior.median_rotation[d] is not None:
-                    gd.create_dataset("median_R", data=prior.median_rotation[d])
-                for k, p in enumerate(prior.pairs[d]):
-                    gp = gd.create_group(f"pair{k:03d}")
-                    gp.attrs["view_a"], gp.attrs["view_b"], gp.attrs["num_inliers"] = p.view_a, p.view_b, p.num_inliers
-                    if p.relative is not None:
-                        gp.create_dataset("R", data=p.relative.R)
-                        gp.create_dataset("t", data=p.relative.t)
-                    gp.create_dataset("points3D", data=p.points3D)
-                    gp.create_dataset("index_a", data=p.index_a.astype(np.int64))
-                    gp.create_dataset("index_b", data=p.index_b.astype(np.int64))
-                cloud = prior.clouds.get(d)
-                if cloud is not None:
-                    _write_cloud(gd.create_group("cloud"), cloud)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def read_edge_prior(path: Path, edge: int) -> EdgePrior | None:
-    """Read an edge file; None when absent. A corrupt file raises ReferenceError naming it."""
-    import h5py
-
-    if not path.is_file():
-        return None
-    try:
-        with h5py.File(path, "r") as h:
-            g = h["poses"]
-            names = [n.decode() if isinstance(n, bytes) else str(n) for n in g["names"][()]]
-            poses = {n: Pose(R, t) for n, R, t in zip(names, g["R"][()], g["t"][()])}
-            chain, pairs, median, clouds = {}, {}, {}, {}
-            for d in DIRECTIONS:
-                gd = h[d]
-                chain[d] = json.loads(gd.attrs["views"])
-                median[d] = np.asarray(gd["median_R"][()]) if "median_R" in gd else None
-                pairs[d] = []
-                for key in sorted(k for k in gd.keys() if k.startswith("pair")):
-                    gp = gd[key]
-                    rel = Pose(gp["R"][()], gp["t"][()]) if "R" in gp else None
-                    pairs[d].append(PairPrior(str(gp.attrs["view_a"]), str(gp.attrs["view_b"]), rel,
-                                              int(gp.attrs["num_inliers"]), np.asarray(gp["points3D"][()]),
-                                              np.asarray(gp["index_a"][()]), np.asarray(gp["index_b"][()])))
-                clouds[d] = _read_cloud(gd["cloud"]) if "cloud" in gd else None
-            adjustment = json.loads(h.attrs["adjustment"])
-    except (OSError, KeyError, ValueError) as exc:
-        raise ReferenceError(f"edge prior file {path} is unreadable ({type(exc).__name__}: {exc}); delete it and "
-                             "rerun the precompute to rebuild it") from None
-    return EdgePrior(edge, chain, poses, pairs, median, adjustment, clouds)
-
-
-def _write_cloud(g: Any, cloud: EdgeCloud) -> None:
-    names = sorted(cloud.keypoints)
-    g.attrs["views"] = json.dumps(names)
-    g.attrs["pairs"] = json.dumps([list(p) for p in cloud.pairs])
-    g.create_dataset("points3D", data=np.asarray(cloud.points3D, float).reshape(-1, 3))
-    for k, n in enumerate(names):
-        g.create_dataset(f"keypoints{k:03d}", data=cloud.keypoints[n].astype(np.int64))
-        g.create_dataset(f"tracks{k:03d}", data=cloud.tracks[n].astype(np.int64))
-
-
-def _read_cloud(g: Any) -> EdgeCloud:
-    names = json.loads(g.attrs["views"])
-    points = np.asarray(g["points3D"][()], float).reshape(-1, 3)
-    keypoints = {n: np.asarray(g[f"keypoints{k:03d}"][()]) for k, n in enumerate(names)}
-    tracks = {n: np.asarray(g[f"tracks{k:03d}"][()]) for k, n in enumerate(names)}
-    if any(len(t) and (t.min() < 0 or t.max() >= len(points)) for t in tracks.values()):
-        raise ValueError("a cloud track index is out of range")
-    return EdgeCloud(points, keypoints, tracks, tuple(tuple(p) for p in json.loads(g.attrs["pairs"])))
+    return wrap_deg(np.asarray(a) - b)

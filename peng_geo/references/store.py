@@ -36,12 +36,15 @@ from peng_geo.fileio import atomic_write_json
 from peng_geo.graph.io import load_graph
 from peng_geo.graph.model import CityGraph
 from peng_geo.geo import angle_diff_deg
+# The edge files' value types and their reading and writing live in edge_prior (priors.py, which computes them, and
+# this module, which reads them, both import it); re-exported here, where they were first defined.
+from peng_geo.references.edge_prior import (DIRECTIONS, EdgeCloud, EdgePrior, PairPrior,  # noqa: F401
+                                            read_edge_prior)
 from peng_geo.references.views import ReferenceError, View, ViewOptions, parse_view_name
 from solvers import Camera, Observations, Pose
 
 FORMAT = "peng-geo/refstore"
 VERSION = 2   # 2: edge files hold one consistent point cloud per direction (EdgeCloud)
-DIRECTIONS = ("forward", "backward")   # facing u -> v along an edge, and v -> u
 
 
 @dataclass(frozen=True)
@@ -119,54 +122,6 @@ def safe_name(name: str) -> str:
 
 def file_sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-@dataclass(frozen=True)
-class PairPrior:
-    """Geometry between two consecutive references of an edge, facing one way.
-
-    ``relative``: cam_b-from-cam_a (unit translation) from RANSAC, None when it failed; ``num_inliers`` its support.
-    ``points3D`` (M, 3): metric points (local frame) triangulated with the adjusted poses; ``index_a``/``index_b``
-    (M,): the keypoint index of each point in view a's and view b's features.
-    """
-
-    view_a: str
-    view_b: str
-    relative: Pose | None
-    num_inliers: int
-    points3D: np.ndarray
-    index_a: np.ndarray
-    index_b: np.ndarray
-
-
-@dataclass(frozen=True)
-class EdgeCloud:
-    """One consistent structure of an edge's references (facing one way): maximum-likelihood points of multi-view
-    tracks over every covisible pair of views, triangulated with the adjusted poses (``solvers.tracks``).
-
-    ``points3D`` (T, 3) metric points (local frame); ``keypoints[view]`` (K,) the keypoint indices of that view that
-    observe a point and ``tracks[view]`` (K,) which point each observes; ``pairs`` the (view a, view b) pairs whose
-    matches built the tracks."""
-
-    points3D: np.ndarray
-    keypoints: dict[str, np.ndarray]
-    tracks: dict[str, np.ndarray]
-    pairs: tuple[tuple[str, str], ...] = ()
-
-
-@dataclass(frozen=True)
-class EdgePrior:
-    """The pose priors of one edge: per direction, the views along it in chain order (u to v), their adjusted poses,
-    the pairs of consecutive views (relative poses, for refinement), the edge's consistent point cloud (what stage 2
-    localises against) and the median rotation (the paper's zeta_r^E)."""
-
-    edge: int
-    chain_views: dict[str, list[str]]
-    poses: dict[str, Pose]
-    pairs: dict[str, list[PairPrior]]
-    median_rotation: dict[str, np.ndarray | None]
-    adjustment: dict[str, Any]
-    clouds: dict[str, EdgeCloud | None] = field(default_factory=dict)
 
 
 class ReferenceStore:
@@ -391,7 +346,6 @@ class ReferenceStore:
         if edge in self._edges:
             self._edges.move_to_end(edge)
             return self._edges[edge]
-        from peng_geo.references.priors import read_edge_prior
         prior = read_edge_prior(self.edge_file(edge), edge)
         self._edges[edge] = prior
         if len(self._edges) > cache_size:

@@ -79,17 +79,14 @@ class VladIndex:
         return out
 
     def save(self, path: Path) -> None:
-        """Write atomically (a temp file renamed into place)."""
+        """Write atomically (:func:`peng_geo.fileio.atomic_path`)."""
         import h5py
 
-        from peng_geo.fileio import atomic_write_bytes
-        tmp = Path(path).with_name(f".{Path(path).name}.building")
-        with h5py.File(tmp, "w") as h:
+        from peng_geo.fileio import atomic_path
+        with atomic_path(path) as tmp, h5py.File(tmp, "w") as h:
             h.create_dataset("vocabulary", data=self.vocabulary)
             h.create_dataset("vectors", data=self.vectors.astype(np.float16), compression="gzip", compression_opts=1)
             h.create_dataset("names", data=np.array(self.names, dtype=object), dtype=h5py.string_dtype())
-        atomic_write_bytes(path, tmp.read_bytes())
-        tmp.unlink()
 
     @classmethod
     def load(cls, path: Path) -> "VladIndex":

@@ -8,7 +8,8 @@
   refined poses (``solvers.triangulate``, the store's reprojection threshold and minimum angle), so each point
   reprojects into both crops within that threshold; a keypoint observes at most one point (first pair wins).
 
-Pixel coordinates move to COLMAP's convention (+0.5) in ``solvers._pycolmap`` only.
+Pixel coordinates move to COLMAP's convention (+0.5) in ``solvers`` only (``to_colmap_pixels``,
+``make_colmap_camera``).
 """
 from __future__ import annotations
 
@@ -19,8 +20,7 @@ import numpy as np
 from peng_geo.imagery import camera_rotation
 from peng_geo.references.store import DIRECTIONS, ReferenceStore
 from peng_geo.references.views import View
-from solvers import Pose, triangulate
-from solvers._pycolmap import make_camera, to_colmap_pixels
+from solvers import Pose, make_colmap_camera, to_colmap_pixels, triangulate
 
 
 def refined_view_pose(view: View, xy: np.ndarray, yaw_correction_deg: float, camera_height_m: float) -> Pose:
@@ -46,7 +46,7 @@ def export_colmap(store: ReferenceStore, xy: np.ndarray, dyaw: np.ndarray, camer
     for v in views:
         key = (v.camera.fx, v.camera.fy, v.camera.cx, v.camera.cy, v.camera.width, v.camera.height)
         if key not in cam_ids:
-            cam = make_camera(v.camera)
+            cam = make_colmap_camera(v.camera)
             cam.camera_id = len(cam_ids) + 1
             rec.add_camera_with_trivial_rig(cam)
             cam_ids[key] = cam.camera_id

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from peng_geo.fileio import atomic_write_json, link_source_images, resolve_inside
+from peng_geo.geo import wrap_deg
 from peng_geo.graph.camera import NodeCamera
 from peng_geo.graph.headings import ImageEvidence, graph_evidence, graph_heading_check
 from peng_geo.graph.io import load_graph
@@ -189,7 +190,7 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
     export unless ``options.adjust.use_relative`` and ``options.colmap`` are False. ``workers`` local processes or a
     dask ``scheduler`` ("local" or an address) run phases 1-2. Returns the summary written to refine_report.json.
     """
-    from peng_geo.references.precompute import run_tasks
+    from peng_geo.tasks import run_tasks
 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise RefineError(f"workers must be a positive integer, got {workers!r}")
@@ -351,7 +352,7 @@ def _edge_evidence(store, opts: RefineOptions) -> tuple[list[RelativeObservation
 def _junction_evidence(store, out: Path, opts: RefineOptions, workers: int, scheduler: str | None, progress: bool,
                        failures: dict) -> list[RelativeObservation]:
     """The crossing relative poses of every junction (matched here; one cache file per junction)."""
-    from peng_geo.references.precompute import run_tasks
+    from peng_geo.tasks import run_tasks
 
     if store is None or not opts.adjust.use_relative or not opts.junctions:
         return []
@@ -434,7 +435,7 @@ def _write_manifest(city: Path, out: Path, refined: CityGraph) -> None:
         xy_true = refined.frame.to_xy(n["lat"], n["lon"])
         n["error"] = {**n.get("error", {}), "east_m": float(refined.xy[i, 0] - xy_true[0]),
                       "north_m": float(refined.xy[i, 1] - xy_true[1]),
-                      "yaw_deg": float((refined.yaw_deg[i] - n["yaw_deg"] + 180.0) % 360.0 - 180.0)}
+                      "yaw_deg": float(wrap_deg(refined.yaw_deg[i] - n["yaw_deg"]))}
     for q in man.get("queries", []):
         q["image"] = rel(q["image"])
     man["refined_from"] = str(city.resolve())

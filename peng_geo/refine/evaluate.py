@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 
+from peng_geo.geo import angle_diff_deg
 from peng_geo.graph.model import CityGraph
 
 
@@ -20,7 +21,7 @@ def node_errors(truth_city: str | Path, graph: CityGraph) -> tuple[np.ndarray, n
     true_yaw = np.array([by_id[i].yaw_deg for i in graph.node_ids])
     pos = np.hypot(*(graph.frame.to_xy(graph.lat, graph.lon) - graph.frame.to_xy(
         *city.graph.frame.to_latlon(true_xy))).T)
-    yaw = np.abs((graph.yaw_deg - true_yaw + 180.0) % 360.0 - 180.0)
+    yaw = angle_diff_deg(graph.yaw_deg, true_yaw)
     return pos, yaw
 
 

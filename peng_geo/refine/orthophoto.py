@@ -401,7 +401,7 @@ def cut_orthophoto_tiles(orthophoto: str | Path | OrthophotoSource, graph: CityG
     frame, into ``cache_root/orthophoto-<digest>/``. ``orthophoto`` a path or an opened source (closed here);
     ``RefineError`` when it cannot be used at all. The tasks run like refine's others (``workers`` processes or a
     dask ``scheduler``), each process opening the orthophoto once."""
-    from peng_geo.references.precompute import run_tasks
+    from peng_geo.tasks import run_tasks
     from peng_geo.references.store import safe_name
 
     start = time.perf_counter()

@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from peng_geo.errors import PengGeoError
+from peng_geo.geo import wrap_deg
 from peng_geo.graph.camera import NodeCamera, photo_camera
 from solvers import Camera
 
@@ -159,7 +160,7 @@ def ground_projection(street_gray: np.ndarray, yaw_deg: float, camera_height_m: 
         r = np.maximum(np.hypot(dx, dy), 1e-3)
         bearing = np.degrees(np.arctan2(dx, dy))
         elevation = -np.degrees(np.arctan2(camera_height_m, r))
-        rel = (bearing - yaw_deg + 180.0) % 360.0 - 180.0
+        rel = wrap_deg(bearing - yaw_deg)
         u = ((rel / 360.0 + 0.5) * w - 0.5).astype(np.float32)
         v = ((90.0 - elevation) / 180.0 * h - 0.5).astype(np.float32)
         image = cv2.remap(street_gray, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
