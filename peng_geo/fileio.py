@@ -51,6 +51,18 @@ def _atomic_path(path: Path) -> Iterator[Path]:
     _fsync_folder(path.parent)
 
 
+def remove_stale_temporaries(folder: str | Path) -> int:
+    """Remove the private folders :func:`atomic_path` left in ``folder`` when its writer was killed mid-write
+    (``.<name>.<random>.tmp/``); returns how many. Only for a caller that holds the folder's writer lock
+    (``peng_geo.locks``): a live writer's temporary would be removed too."""
+    removed = 0
+    for tmp in Path(folder).glob(".*.tmp"):
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+            removed += 1
+    return removed
+
+
 def _fsync_folder(folder: Path) -> None:
     """Make a rename in ``folder`` durable (best effort: some file systems cannot open or fsync a folder)."""
     try:

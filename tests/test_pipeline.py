@@ -231,7 +231,8 @@ def test_a_fixs_lat_lon_is_its_position_on_the_ellipsoid(easy_store):
 
     city_dir, store = easy_store
     city = load_synth_city(city_dir)
-    truth_latlon = {q["id"]: (q["lat"], q["lon"]) for q in json.loads((city_dir / "manifest.json").read_text())["queries"]}
+    manifest = json.loads((city_dir / "manifest.json").read_text())
+    truth_latlon = {q["id"]: (q["lat"], q["lon"]) for q in manifest["queries"]}
     peng = PEnG(city_dir, PipelineConfig(retrieval="oracle"), store_dir=store)
     checked = 0
     for q in synth_queries(city, limit=4):

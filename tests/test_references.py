@@ -94,6 +94,9 @@ def test_precompute_resumes_after_sigkill_without_recomputing(tiny_dir, tmp_path
         assert FeatureStore(p).names()
     with pytest.raises(ReferenceError, match="incomplete"):
         ReferenceStore.open(tiny_dir, store)
+    # what a kill inside a write leaves (fileio.atomic_path's private folder), whether or not this kill did
+    (store / "views" / ".E9S9.h5.x1y2z3.tmp").mkdir(exist_ok=True)
+    (store / "views" / ".E9S9.h5.x1y2z3.tmp" / "E9S9.h5").write_bytes(b"half")
     report = precompute(tiny_dir, store, workers=1, progress=False)
     assert report["computed"]["nodes"] == 69 - len(done)
     assert all(p.stat().st_mtime_ns == t for p, t in done.items())   # nothing done was redone

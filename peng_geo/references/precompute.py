@@ -25,7 +25,7 @@ import numpy as np
 
 from matchers import FeatureStore
 from peng_geo.errors import UsageError
-from peng_geo.fileio import atomic_path, atomic_write_json
+from peng_geo.fileio import atomic_path, atomic_write_json, remove_stale_temporaries
 from peng_geo.imagery import load_image, perspective_crop, save_image
 from peng_geo.references.store import ReferenceStore, StoreConfig, view_key
 from peng_geo.references.views import ReferenceError, ViewOptions, views_of_node
@@ -154,6 +154,9 @@ def precompute(city: str | Path, store_dir: str | Path | None = None, config: St
 def _precompute_locked(store: ReferenceStore, city: str | Path, workers: int, scheduler: Any, progress: bool,
                        t0: float) -> dict[str, Any]:
     store.report_file.unlink(missing_ok=True)
+    # A run killed inside a write leaves its temporary behind (the lock says no live writer owns one now).
+    for folder in (store.root, store.root / "views", store.root / "edges", store.root / "crops"):
+        remove_stale_temporaries(folder)
     city_s, root_s = str(store.city), str(store.root)
     g = store.graph
     report: dict[str, Any] = {"nodes": g.num_nodes, "edges": len(g.edges), "failures": {}, "timings": {}}
