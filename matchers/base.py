@@ -686,6 +686,7 @@ def load_image(image: ImageLike, *, max_pixels: int | None = None, min_side: int
                            max_pixels=max_pixels, min_side=min_side)
     return to_rgb_uint8(image)
 
+
 def rgb_to_grey(image: np.ndarray) -> np.ndarray:
     """``(H, W, 3)`` uint8 RGB -> ``(H, W)`` uint8 grey (ITU-R 601 weights, as OpenCV)."""
     import cv2

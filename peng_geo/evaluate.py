@@ -284,28 +284,24 @@ def exact_metadata_city(city_dir: str | Path, out_dir: str | Path | None = None)
     from peng_geo.fileio import atomic_write_json, link_source_images
     from peng_geo.graph.io import save_graph
     from peng_geo.synth import load_synth_city
+    from peng_geo.synth.dataset import manifest_image_paths, rename_manifest_images
 
     src = Path(city_dir)
     out = Path(out_dir) if out_dir is not None else src.with_name(src.name + "-exact")
     city = load_synth_city(src)
     graph = city.true_graph()
     man = json.loads((src / "manifest.json").read_text(encoding="utf-8"))
-    refs = [*graph.street_images, *graph.satellite_images, *(q["image"] for q in man["queries"])]
-    refs += [n.get(k) for n in man["nodes"] for k in ("panorama", "satellite", "image")]
+    refs = [*graph.street_images, *graph.satellite_images, *manifest_image_paths(man)]
     out.mkdir(parents=True, exist_ok=True)
     linked = link_source_images(out, src, refs, what=f"{src / 'manifest.json'}: an image path")
     graph = graph.replace_nodes(street_images=[None if p is None else linked[p] for p in graph.street_images],
                                 satellite_images=[None if p is None else linked[p] for p in graph.satellite_images])
     graph.metadata["exact_metadata_of"] = str(src)
     graph.metadata["gnss_sigma_m"] = graph.metadata["yaw_sigma_deg"] = 0.0    # declared exact: no adjustment
+    rename_manifest_images(man, linked)
     for n in man["nodes"]:
-        for key in ("panorama", "satellite", "image"):    # a photo city's nodes name their photo too
-            if n.get(key):
-                n[key] = linked[n[key]]
         exact_tilt = {k: n[k] for k in ("pitch_deg", "roll_deg") if k in n}   # a photo's stored tilt: exact too
         n["stored"] = {**n.get("stored", {}), "lat": n["lat"], "lon": n["lon"], "yaw_deg": n["yaw_deg"], **exact_tilt}
-    for q in man["queries"]:
-        q["image"] = linked[q["image"]]
     save_graph(graph, out / "graph.json")
     atomic_write_json(out / "manifest.json", man)
     return out

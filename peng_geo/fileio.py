@@ -175,6 +175,13 @@ def resolve_inside(base_folder: str | Path, ref: str | os.PathLike, *, what: str
     return Path(joined)
 
 
+def relative_inside(folder: str | Path, path: str | Path) -> str | None:
+    """``path`` relative to ``folder`` in POSIX form (``a/b.jpg``), or None when it lies outside (an outside path
+    the user allowed: :func:`resolve_inside` returns it as it is)."""
+    rel = os.path.relpath(os.path.abspath(path), os.path.abspath(folder))
+    return None if Path(rel).parts[:1] == ("..",) else Path(rel).as_posix()
+
+
 def add_allow_outside_paths_flag(parser: argparse.ArgumentParser) -> None:
     """Give a sub-command ``--allow-outside-paths``. Call it after ``parser.set_defaults(func=...)``: the command's
     function is wrapped so that the flag sets :data:`ALLOW_OUTSIDE_PATHS_ENV` while it runs (and only then)."""
@@ -223,12 +230,12 @@ def link_source_images(out_folder: str | Path, source_folder: str | Path, refs: 
         if ref is None or ref in mapping:
             continue
         path = os.path.abspath(resolve_inside(src, ref, what=what))
-        rel = os.path.relpath(path, src)
-        if Path(rel).parts[:1] == ("..",):
+        rel = relative_inside(src, path)
+        if rel is None:
             mapping[ref] = path                       # an allowed outside path: it stays outside, by its full name
         else:
-            inside.add(Path(rel).as_posix())
-            mapping[ref] = f"{name}/{Path(rel).as_posix()}"
+            inside.add(rel)
+            mapping[ref] = f"{name}/{rel}"
     if inside:
         _link_entries(out / name, src, sorted(inside))
     return mapping

@@ -13,6 +13,11 @@ def is_real_number(value: Any) -> bool:
     return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
 
 
+def is_integer(value: Any) -> bool:
+    """A Python or numpy integer (not a bool, not a float that happens to be whole: 2.0 for a count is a mistake)."""
+    return is_real_number(value) and isinstance(value, (int, np.integer))
+
+
 def is_finite_number(value: Any) -> bool:
     """:func:`is_real_number` and finite."""
     return is_real_number(value) and math.isfinite(float(value))

@@ -25,7 +25,6 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 import matchers
-from matchers.base import default_max_pixels
 from peng_geo.errors import ImageError, PengGeoError
 from peng_geo.geo import angle_diff_deg
 from peng_geo.localisation import (Candidate, EdgeEstimate, GnssFix, Localisation, Query, Truth, failed)
@@ -154,9 +153,10 @@ class PEnG:
         if cached is None:
             t = time.perf_counter()
             try:
-                # an array or a path, checked either way against the size limits before any matching (a file from
-                # its header, before it is decoded): a failed result then names the real problem
-                rgb = matchers.load_image(query.image, max_pixels=default_max_pixels(), min_side=MIN_QUERY_SIDE)
+                # an array or a path, checked either way against the size limits (the pixel limit in force, at least
+                # MIN_QUERY_SIDE) before any matching (a file from its header, before it is decoded): a failed result
+                # then names the real problem
+                rgb = matchers.load_image(query.image, min_side=MIN_QUERY_SIDE)
             except matchers.MatcherError as exc:
                 raise ImageError(str(exc)) from None
             feats = (self.large_query_matcher if self._downscaled(*rgb.shape[1::-1]) else self.matcher).extract(rgb)
@@ -316,7 +316,6 @@ def _brute_force_variant(matcher: Any) -> Any:
 def _capped_variant(matcher: Any, max_side: int | None) -> Any:
     """The same matcher extracting at most ``max_side`` px on the long side (keypoints still in the original pixels);
     the matcher itself without a cap, or where its own ``resize_max`` is already at most that."""
-    import matchers
     own = matcher.config.get("resize_max", "absent")
     if max_side is None or own == "absent" or (own is not None and own <= max_side):
         return matcher

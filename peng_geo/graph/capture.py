@@ -78,7 +78,6 @@ import csv
 import io
 import json
 import math
-import os
 import re
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timedelta, timezone
@@ -88,7 +87,7 @@ from xml.etree import ElementTree as ET
 from PIL import Image
 
 from peng_geo.errors import GraphFormatError
-from peng_geo.fileio import resolve_inside
+from peng_geo.fileio import relative_inside, resolve_inside
 from peng_geo.graph.camera import NodeCamera
 
 SOURCES = ("positions", "colmap", "mapillary", "exif", "xmp")
@@ -606,9 +605,8 @@ def read_positions(path: str | Path, folder: str | Path | None = None) -> dict[s
 def _confined_name(folder: Path, name: str, what: str) -> str:
     """``name`` checked to lie inside ``folder`` and made relative to it (kept as written where an allowed outside
     path cannot be: it then matches no image of the folder, and is counted as unmatched)."""
-    resolved = resolve_inside(folder, name, what=what)
-    rel = os.path.relpath(os.path.abspath(resolved), os.path.abspath(folder))
-    return name if Path(rel).parts[:1] == ("..",) else Path(rel).as_posix()
+    rel = relative_inside(folder, resolve_inside(folder, name, what=what))
+    return name if rel is None else rel
 
 
 def _csv_rows(text: str, path: Path) -> list[tuple[str, dict[str, str]]]:

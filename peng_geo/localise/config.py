@@ -4,10 +4,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
-import numpy as np
-
 from peng_geo.errors import PengGeoError
-from peng_geo.numbers import is_finite_number, is_real_number
+from peng_geo.numbers import is_finite_number, is_integer
 
 
 class ConfigError(PengGeoError, ValueError):
@@ -88,17 +86,17 @@ class PipelineConfig:
         for name in ("top_k", "max_edges", "coarse_verify", "verify_iterations", "min_verified_inliers",
                      "min_inliers", "accept_inliers", "hloc_top_k"):
             value = getattr(self, name)
-            if not _is_integer(value) or value < 1:
+            if not is_integer(value) or value < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {value!r}")
             object.__setattr__(self, name, int(value))
         if self.query_max_side_px is not None:
-            if not _is_integer(self.query_max_side_px) or self.query_max_side_px < MIN_QUERY_MAX_SIDE_PX:
+            if not is_integer(self.query_max_side_px) or self.query_max_side_px < MIN_QUERY_MAX_SIDE_PX:
                 raise ConfigError(f"query_max_side_px must be None or an integer >= {MIN_QUERY_MAX_SIDE_PX}, got "
                                   f"{self.query_max_side_px!r}")
             object.__setattr__(self, "query_max_side_px", int(self.query_max_side_px))
         for name in ("pnp_window", "refine_nearest"):
             value = getattr(self, name)
-            if not _is_integer(value) or value < 0:
+            if not is_integer(value) or value < 0:
                 raise ConfigError(f"{name} must be a non-negative integer, got {value!r}")
             object.__setattr__(self, name, int(value))
         for name in ("heading_tolerance_deg", "verify_max_error_px", "pnp_max_error_px", "max_rotation_error_deg",
@@ -120,8 +118,3 @@ class PipelineConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-
-def _is_integer(value: Any) -> bool:
-    """A Python or numpy integer (not a bool, not a float that happens to be whole: 2.0 for a count is a mistake)."""
-    return is_real_number(value) and isinstance(value, (int, np.integer))

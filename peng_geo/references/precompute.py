@@ -27,6 +27,7 @@ from matchers import FeatureStore
 from peng_geo.errors import UsageError
 from peng_geo.fileio import atomic_path, atomic_write_json, remove_stale_temporaries
 from peng_geo.imagery import load_image, perspective_crop, save_image
+from peng_geo.numbers import is_integer
 from peng_geo.references.store import ReferenceStore, StoreConfig, view_key
 from peng_geo.references.views import ReferenceError, ViewOptions, views_of_node
 # The dask scheduler checks live in a light module (the CLI runs them before importing this one); re-exported here.
@@ -119,8 +120,7 @@ def check_view_size(size: Any) -> tuple[int, int]:
     """``size`` (W, H) of the crops as two integers in [32, :data:`MAX_CROP_SIDE`], else UsageError naming --size."""
     try:
         w, h = size
-        ok = all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 32 <= v <= MAX_CROP_SIDE
-                 for v in (w, h))
+        ok = all(is_integer(v) and 32 <= v <= MAX_CROP_SIDE for v in (w, h))
     except (TypeError, ValueError):
         ok = False
     if not ok:

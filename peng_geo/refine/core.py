@@ -384,10 +384,6 @@ def refined_graph(graph: CityGraph, sol: Solution, tiles: np.ndarray, city: Path
     # localises under the same confinement as any city; a relpath back into the source (../city/...) would not.
     linked = link_source_images(out, city, [*graph.street_images, *graph.satellite_images],
                                 what=f"{city / 'graph.json'}: an image path")
-
-    def rel(ref: str | None) -> str | None:
-        return None if ref is None else linked[ref]
-
     meta = dict(graph.metadata)
     s_xy = float(np.median(sol.sigma_xy))
     s_yaw = float(np.median(sol.sigma_yaw))
@@ -402,8 +398,8 @@ def refined_graph(graph: CityGraph, sol: Solution, tiles: np.ndarray, city: Path
               else e.shape_xy for e, c in zip(graph.edges, chains)]
     return CityGraph.from_chains(node_ids=graph.node_ids, lat=np.asarray(lat), lon=np.asarray(lon), chains=chains,
                                  yaw_deg=(graph.yaw_deg + sol.dyaw) % 360.0,
-                                 street_images=[rel(r) for r in graph.street_images],
-                                 satellite_images=[rel(r) for r in graph.satellite_images],
+                                 street_images=[None if r is None else linked[r] for r in graph.street_images],
+                                 satellite_images=[None if r is None else linked[r] for r in graph.satellite_images],
                                  shapes_xy=shapes if any(s is not None for s in shapes) else None,
                                  frame=graph.frame, metadata=meta, cameras=graph.cameras)   # intrinsics, pitch,
                                                                                          # roll, height: unrefined
@@ -412,23 +408,15 @@ def refined_graph(graph: CityGraph, sol: Solution, tiles: np.ndarray, city: Path
 def _write_manifest(city: Path, out: Path, refined: CityGraph) -> None:
     """The synthetic city's manifest for ``out``: its image paths through ``out/source/`` as the graph's, the
     refined values as "stored"."""
+    from peng_geo.synth.dataset import manifest_image_paths, rename_manifest_images
+
     man = json.loads((city / "manifest.json").read_text(encoding="utf-8"))
-    ortho = man.get("orthophoto") if isinstance(man.get("orthophoto"), dict) else None
-    refs = [n.get(key) for n in man.get("nodes", []) for key in ("panorama", "satellite", "image")]
-    refs += [q["image"] for q in man.get("queries", [])] + ([ortho["file"]] if ortho and ortho.get("file") else [])
-    linked = link_source_images(out, city, refs, what=f"{city / 'manifest.json'}: an image path")
-
-    def rel(ref: str) -> str:
-        return linked[ref]
-
-    if ortho and ortho.get("file"):       # the city's orthophoto too, so load_synth_city(OUT).orthophoto exists
-        ortho["file"] = rel(ortho["file"])
+    # the orthophoto too, so that load_synth_city(OUT).orthophoto exists
+    rename_manifest_images(man, link_source_images(out, city, manifest_image_paths(man),
+                                                   what=f"{city / 'manifest.json'}: an image path"))
     xy_true = None
     for n in man.get("nodes", []):
         i = n["index"]
-        for key in ("panorama", "satellite", "image"):      # a photo city's nodes name their photo and may keep
-            if n.get(key):                                   # no panorama
-                n[key] = rel(n[key])
         # refinement moves positions and yaws; a photo's stored pitch and roll stay as they were
         n["stored"] = {**n["stored"], "lat": float(refined.lat[i]), "lon": float(refined.lon[i]),
                        "yaw_deg": float(refined.yaw_deg[i])}
@@ -436,8 +424,6 @@ def _write_manifest(city: Path, out: Path, refined: CityGraph) -> None:
         n["error"] = {**n.get("error", {}), "east_m": float(refined.xy[i, 0] - xy_true[0]),
                       "north_m": float(refined.xy[i, 1] - xy_true[1]),
                       "yaw_deg": float(wrap_deg(refined.yaw_deg[i] - n["yaw_deg"]))}
-    for q in man.get("queries", []):
-        q["image"] = rel(q["image"])
     man["refined_from"] = str(city.resolve())
     atomic_write_json(out / "manifest.json", man)
 

@@ -19,6 +19,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from peng_geo.localisation import Query
+from peng_geo.numbers import is_finite_number
 from peng_geo.retrieval.base import NodeScores, QueryFeatures, RetrievalBackend, RetrievalError, nodes_from_edges
 from peng_geo.retrieval.registry import register_backend
 
@@ -37,8 +38,7 @@ class GnssRetrieval(RetrievalBackend):
             value = self.config[key]
             if value is None and key == "road_half_width_m":
                 continue
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
-                    or not np.isfinite(value) or value < minimum or (key == "max_sigmas" and value == 0):
+            if not is_finite_number(value) or value < minimum or (key == "max_sigmas" and value == 0):
                 raise RetrievalError(f"gnss back end: {key} must be a finite number "
                                      f"{'> 0' if key == 'max_sigmas' else '>= 0'} (metres for the width), "
                                      f"got {value!r}")

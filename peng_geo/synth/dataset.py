@@ -660,6 +660,33 @@ def load_synth_city(root: str | Path) -> SynthCity:
                      nodes=nodes, queries=queries)
 
 
+_NODE_IMAGE_KEYS = ("panorama", "satellite", "image")   # a photo city's nodes name their photo and may have no panorama
+
+
+def manifest_image_paths(man: dict) -> list[str]:
+    """Every image path a city's manifest names: each node's panorama, satellite tile and photo, each query's image,
+    the orthophoto (for a derived city that must reach them all, :func:`peng_geo.fileio.link_source_images`)."""
+    refs = [n[k] for n in man.get("nodes", []) for k in _NODE_IMAGE_KEYS if n.get(k)]
+    refs += [q["image"] for q in man.get("queries", [])]
+    ortho = man.get("orthophoto")
+    if isinstance(ortho, dict) and ortho.get("file"):
+        refs.append(ortho["file"])
+    return refs
+
+
+def rename_manifest_images(man: dict, renamed: dict[str, str]) -> None:
+    """Replace, in place, every path :func:`manifest_image_paths` lists by ``renamed[path]``."""
+    for n in man.get("nodes", []):
+        for key in _NODE_IMAGE_KEYS:
+            if n.get(key):
+                n[key] = renamed[n[key]]
+    for q in man.get("queries", []):
+        q["image"] = renamed[q["image"]]
+    ortho = man.get("orthophoto")
+    if isinstance(ortho, dict) and ortho.get("file"):
+        ortho["file"] = renamed[ortho["file"]]
+
+
 def _in_city(root: Path, ref: str, what: str) -> Path:
     """A manifest path as the path to open: inside the city folder (``resolve_inside``)."""
     return resolve_inside(root, ref, what=f"{root / 'manifest.json'}: {what}")
