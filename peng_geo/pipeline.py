@@ -290,7 +290,8 @@ class PEnG:
         cfg = self.config
         near = [(n, views[k]) for n, k in sorted(verified, reverse=True)
                 if views[k].node != best.node and np.linalg.norm(views[k].pose.center - best.pose.center)
-                <= cfg.hloc_neighbour_m and float(angle_diff_deg(views[k].heading_deg, best.heading_deg)) <= 30.0]
+                <= cfg.hloc_neighbour_m
+                and float(angle_diff_deg(views[k].heading_deg, best.heading_deg)) <= cfg.hloc_partner_heading_deg]
         if near and near[0][0] >= cfg.min_verified_inliers:
             return near[0][1]
         g = self.store.graph
@@ -299,7 +300,7 @@ class PEnG:
             if d[j] > cfg.hloc_neighbour_m:
                 break
             for v in self.store.views_of(int(j)):
-                if float(angle_diff_deg(v.heading_deg, best.heading_deg)) <= 30.0:
+                if float(angle_diff_deg(v.heading_deg, best.heading_deg)) <= cfg.hloc_partner_heading_deg:
                     return v
         return None
 

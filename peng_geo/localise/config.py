@@ -57,6 +57,13 @@ class PipelineConfig:
     absolute_method: str = "pycolmap"
     relative_method: str = "opencv-magsac"
     pnp_max_error_px: float = 4.0
+    # Online triangulation between two reference views ("2 Pose" and the hloc-style mode): a point is kept when both
+    # reprojections are within this many pixels, its rays meet at this angle at least, and it lies this far in front.
+    triangulation_max_error_px: float = 4.0
+    triangulation_min_angle_deg: float = 1.0
+    triangulation_min_depth_m: float = 0.5
+    # The relative pose of the query to a reference (refine="relative"): RANSAC threshold in pixels.
+    relative_max_error_px: float = 1.0
     pnp_window: int = 1
     refine_nearest: int = 2
     joint_refinement: str = "photos"   # the ML query refinement: "photos" (photo references only), "always", "never"
@@ -77,6 +84,9 @@ class PipelineConfig:
     hloc_top_k: int = 5
     hloc_use_heading: bool = False
     hloc_neighbour_m: float = 25.0
+    # hloc mode: the partner view of the best retrieved one must face within this of its heading (a pair to
+    # triangulate from needs overlapping views).
+    hloc_partner_heading_deg: float = 30.0
 
     def __post_init__(self) -> None:
         for name, allowed in (("mode", MODES), ("stage2", STAGE2), ("refine", REFINE),
@@ -101,7 +111,9 @@ class PipelineConfig:
             object.__setattr__(self, name, int(value))
         for name in ("heading_tolerance_deg", "verify_max_error_px", "pnp_max_error_px", "max_rotation_error_deg",
                      "max_height_diff_m", "max_edge_distance_m", "default_hfov_deg", "hloc_neighbour_m",
-                     "joint_scale_px", "joint_max_shift_m"):
+                     "joint_scale_px", "joint_max_shift_m", "triangulation_max_error_px",
+                     "triangulation_min_angle_deg", "triangulation_min_depth_m", "relative_max_error_px",
+                     "hloc_partner_heading_deg"):
             value = getattr(self, name)
             if not is_finite_number(value) or not value > 0:
                 raise ConfigError(f"{name} must be a positive number, got {value!r}")
