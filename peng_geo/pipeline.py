@@ -76,9 +76,7 @@ class PEnG:
         if self.config.mode == "graph":
             self.backend = get_backend(self.config.retrieval, **self.config.retrieval_config)
             self.backend.prepare(self.store)
-        self._stage2_key = tuple(sorted((k, str(v)) for k, v in self.config.to_dict().items()
-                                        if k not in ("retrieval", "retrieval_config", "top_k", "min_confidence",
-                                                     "max_edges", "mode")))
+        self._stage2_key = self.config.stage2_key()
 
     # ------------------------------------------------------------------ public API
     def localise(self, image: Any, *, heading: float | None = None, heading_sigma_deg: float = 5.0,

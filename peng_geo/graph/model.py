@@ -366,9 +366,11 @@ class CityGraph:
             raise GraphError(f"node {self.node_ids[node]!r} is primary; it lies at the end of edges, not on one")
         return self.edges[k]
 
-    def edges_compatible_with_heading(self, node: int, heading_deg: float, tolerance_deg: float = 30.0,
+    def edges_compatible_with_heading(self, node: int, heading_deg: float, tolerance_deg: float,
                                       bidirectional: bool = True) -> list[Edge]:
         """Edges at primary ``node`` whose bearing leaving it is within ``tolerance_deg`` of ``heading_deg``.
+
+        The tolerance has no default here: the pipeline's is ``PipelineConfig.heading_tolerance_deg`` (one default).
 
         With ``bidirectional`` (default) the reverse bearing also counts: a camera on the edge may face towards the
         junction as well as away from it, and the compass filter must not drop it. Sorted by angular difference.

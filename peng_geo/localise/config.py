@@ -20,6 +20,17 @@ REFINE = ("pnp", "relative")
 JOINT_REFINEMENT = ("photos", "always", "never")
 
 
+#: Field metadata marking an option that only stage 1 reads (which junctions and edges are tried). Everything else
+#: can change a stage-2 estimate, so the pipeline's estimate cache is keyed by every unmarked field
+#: (:meth:`PipelineConfig.stage2_key`): a new option is in the key unless it is marked here, never forgotten.
+STAGE1_ONLY = {"stage": 1}
+
+
+def _stage1(**default: Any) -> Any:
+    """A dataclass field (``default=`` or ``default_factory=``) marked :data:`STAGE1_ONLY`."""
+    return field(metadata=STAGE1_ONLY, **default)
+
+
 #: The smallest extraction cap accepted (a query downscaled below it keeps too few keypoints to localise).
 MIN_QUERY_MAX_SIDE_PX = 256
 
@@ -40,13 +51,13 @@ class PipelineConfig:
     ``mode`` = "hloc" skips the graph: retrieval over every view, top ``hloc_top_k`` verified, PnP.
     """
 
-    mode: str = "graph"
-    retrieval: str = "sameview"
-    retrieval_config: dict = field(default_factory=dict)
-    top_k: int = 5
-    min_confidence: float = 0.5
+    mode: str = _stage1(default="graph")
+    retrieval: str = _stage1(default="sameview")
+    retrieval_config: dict = _stage1(default_factory=dict)
+    top_k: int = _stage1(default=5)
+    min_confidence: float = _stage1(default=0.5)
     heading_tolerance_deg: float = 45.0
-    max_edges: int = 6
+    max_edges: int = _stage1(default=6)
     stage2: str = "refine"
     refine: str = "pnp"
     use_priors: bool = True
@@ -130,3 +141,8 @@ class PipelineConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    def stage2_key(self) -> tuple[tuple[str, str], ...]:
+        """The options an edge's stage-2 estimate depends on, as a hashable key: every field not marked
+        :data:`STAGE1_ONLY` (two pipelines that differ only in retrieval share their estimates)."""
+        return tuple((f.name, repr(getattr(self, f.name))) for f in fields(self) if f.metadata != STAGE1_ONLY)

@@ -1,0 +1,68 @@
+"""The pipeline's configuration: one default per knob, and the stage-2 cache key derived from the fields."""
+from __future__ import annotations
+
+import dataclasses
+import re
+from pathlib import Path
+
+import pytest
+
+from peng_geo.localise.config import STAGE1_ONLY, PipelineConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _changed(value):
+    """A different valid value of the same kind as ``value``."""
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, int):
+        return value + 1
+    if isinstance(value, float):
+        return value * 1.5 if value < 0.6 else value * 0.5
+    if isinstance(value, dict):
+        return {"changed": 1}
+    return None
+
+
+def _alternative(config: PipelineConfig, f: dataclasses.Field):
+    choices = {"mode": "hloc", "retrieval": "gnss", "stage2": "coarse", "refine": "relative",
+               "joint_refinement": "never", "absolute_method": "opencv", "relative_method": "opencv-ransac",
+               "query_max_side_px": 1024}
+    return choices.get(f.name, _changed(getattr(config, f.name)))
+
+
+def test_every_stage2_option_is_in_the_cache_key_and_no_retrieval_option_is():
+    base = PipelineConfig()
+    stage1 = [f for f in dataclasses.fields(base) if f.metadata == STAGE1_ONLY]
+    assert {f.name for f in stage1} == {"mode", "retrieval", "retrieval_config", "top_k", "min_confidence",
+                                       "max_edges"}
+    for f in dataclasses.fields(base):
+        other = base.replace(**{f.name: _alternative(base, f)})
+        assert getattr(other, f.name) != getattr(base, f.name), f.name
+        same_key = other.stage2_key() == base.stage2_key()
+        assert same_key == (f in stage1), f"{f.name}: the stage-2 key {'ignores' if same_key else 'depends on'} it"
+
+
+def test_stage1_only_options_are_not_read_by_stage2():
+    """The mark is a promise: the stage-2 code never reads a field marked stage-1 only (else two pipelines that
+    differ in it would share a wrong cached estimate)."""
+    stage2_source = (ROOT / "peng_geo" / "localise" / "edge.py").read_text()
+    for f in dataclasses.fields(PipelineConfig):
+        if f.metadata == STAGE1_ONLY:
+            assert not re.search(rf"\b(config|cfg)\.{f.name}\b", stage2_source), f.name
+
+
+def test_the_compass_tolerance_has_one_default():
+    from peng_geo.graph.model import CityGraph
+    import inspect
+    parameter = inspect.signature(CityGraph.edges_compatible_with_heading).parameters["tolerance_deg"]
+    assert parameter.default is inspect.Parameter.empty
+
+
+@pytest.mark.parametrize("name", ["triangulation_max_error_px", "triangulation_min_angle_deg",
+                                  "triangulation_min_depth_m", "relative_max_error_px", "hloc_partner_heading_deg"])
+def test_geometry_thresholds_are_validated(name):
+    from peng_geo.errors import PengGeoError
+    with pytest.raises(PengGeoError, match=name):
+        PipelineConfig().replace(**{name: -1.0})
