@@ -11,6 +11,7 @@ import numpy as np
 from geographiclib.geodesic import Geodesic
 
 from peng_geo.errors import GeoError
+from solvers.geometry import angle_diff_deg, wrap_deg  # noqa: F401  (the kernel's; re-exported here)
 
 _WGS84 = Geodesic.WGS84
 _A = _WGS84.a                  # semi-major axis, m
@@ -65,16 +66,6 @@ def horizontal_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.n
     R = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
     scale = math.hypot(cross, dot) / max(float(np.sum(a * a)), 1e-12)
     return scale, R, md - scale * ms @ R.T
-
-
-def wrap_deg(angle: np.ndarray | float) -> np.ndarray | float:
-    """Wrap angles to [-180, 180)."""
-    return (np.asarray(angle) + 180.0) % 360.0 - 180.0
-
-
-def angle_diff_deg(a: np.ndarray | float, b: np.ndarray | float) -> np.ndarray | float:
-    """Absolute smallest difference between two bearings, degrees in [0, 180]."""
-    return np.abs(wrap_deg(np.asarray(a) - np.asarray(b)))
 
 
 def _ecef(lat: np.ndarray, lon: np.ndarray, h: np.ndarray | float = 0.0) -> np.ndarray:

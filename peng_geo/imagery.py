@@ -22,6 +22,7 @@ from peng_geo.errors import ImageError
 from peng_geo.fileio import atomic_write_bytes
 from peng_geo.geo import wrap_deg
 from solvers import Camera, Pose
+from solvers.geometry import camera_rotation, yaw_pitch_roll_deg  # noqa: F401  (the kernel's; re-exported here)
 
 
 def load_image(path: str | Path, *, max_pixels: int | None = None, min_side: int | None = None) -> np.ndarray:
@@ -49,36 +50,6 @@ def save_image(path: str | Path, rgb: np.ndarray, jpeg_quality: int = 92) -> Non
     if not ok:
         raise ImageError(f"{path}: could not encode image as {ext}")
     atomic_write_bytes(path, buf.tobytes())
-
-
-def camera_rotation(yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> np.ndarray:
-    """World (east-north-up) -> camera (x right, y down, z forward) rotation for a camera looking along bearing
-    ``yaw_deg`` (clockwise from north), tilted up by ``pitch_deg`` and rolled clockwise by ``roll_deg``. (3, 3)."""
-    y, p, r = np.radians([yaw_deg, pitch_deg, roll_deg])
-    forward = np.array([np.sin(y) * np.cos(p), np.cos(y) * np.cos(p), np.sin(p)])
-    right = np.array([np.cos(y), -np.sin(y), 0.0])
-    up = np.cross(right, forward)
-    # Roll turns right/up about the viewing axis.
-    right_r = np.cos(r) * right - np.sin(r) * up
-    up_r = np.sin(r) * right + np.cos(r) * up
-    return np.stack([right_r, -up_r, forward])
-
-
-def yaw_pitch_roll_deg(R: np.ndarray) -> tuple[float, float, float]:
-    """The inverse of :func:`camera_rotation`: (yaw, pitch, roll) in degrees of a world (east-north-up) -> camera
-    rotation (3, 3). Yaw in [0, 360); at pitch +-90 deg yaw is ill-defined and taken from the camera's up axis."""
-    R = np.asarray(R, dtype=float)
-    right, down, forward = R[0], R[1], R[2]
-    pitch = float(np.degrees(np.arcsin(np.clip(forward[2], -1.0, 1.0))))
-    if np.hypot(forward[0], forward[1]) > 1e-9:
-        yaw = float(np.degrees(np.arctan2(forward[0], forward[1])) % 360.0)
-    else:  # looking straight up or down: the bearing of the image's top edge stands in for the yaw
-        up = -down * np.sign(forward[2])
-        yaw = float(np.degrees(np.arctan2(up[0], up[1])) % 360.0)
-    level = camera_rotation(yaw, pitch, 0.0)
-    # roll: camera_rotation turns the level right axis r0 to cos(roll) r0 + sin(roll) (-up0), and level[1] = -up0
-    roll = float(np.degrees(np.arctan2(np.dot(right, level[1]), np.dot(right, level[0]))))
-    return yaw, pitch, roll
 
 
 def pano_column_bearings_rad(pano_yaw_deg: float, width: int) -> np.ndarray:

@@ -27,15 +27,14 @@ from typing import Any
 
 import numpy as np
 
-from peng_geo.geo import angle_diff_deg
-from peng_geo.imagery import camera_rotation, yaw_pitch_roll_deg
 from peng_geo.localisation import EdgeEstimate, Query
 from peng_geo.localise.config import PipelineConfig
 from peng_geo.references.store import EdgeCloud, EdgePrior, ReferenceStore
 from peng_geo.references.views import View
 from peng_geo.retrieval.base import QueryFeatures
-from solvers import Camera, Pose, estimate_absolute_pose, estimate_relative_pose, triangulate
-from solvers import weighted_rotation_error_deg
+from solvers import (Camera, LiftSource, Pose, angle_diff_deg, camera_rotation, estimate_absolute_pose,
+                     estimate_relative_pose, intersect_rays, lift_matches, rotation_mean, triangulate_pair,
+                     weighted_rotation_error_deg, yaw_pitch_roll_deg)
 
 
 @dataclass
@@ -82,7 +81,7 @@ def verified_inliers(matches: Any, cam0: Camera, cam1: Camera, config: PipelineC
     """Inliers of a fast essential-matrix RANSAC on the matches (0 when it fails)."""
     if len(matches) < config.min_verified_inliers:
         return 0
-    rel = estimate_relative_pose(matches.keypoints0, matches.keypoints1, cam0, cam1, method="opencv-magsac",
+    rel = estimate_relative_pose(matches.keypoints0, matches.keypoints1, cam0, cam1, method=config.relative_method,
                                  max_error_px=config.verify_max_error_px, max_iterations=config.verify_iterations,
                                  min_inliers=config.min_verified_inliers, seed=0, refine=False)
     return rel.num_inliers if rel.success else 0
@@ -298,20 +297,14 @@ def _index_settings(matcher: Any) -> tuple[float | None, int]:
 
 def lift_to_3d(sources: list[tuple[np.ndarray, np.ndarray, np.ndarray]], query_keypoints: np.ndarray) -> \
         tuple[np.ndarray, np.ndarray]:
-    """2D-3D correspondences of the query through reference views.
+    """2D-3D correspondences of the query through reference views (the kernel's :func:`solvers.lift_matches`).
 
     ``sources``: per view, (matches (M, 2) = (query keypoint, view keypoint), the view keypoints (P,) that carry a
-    point, those points (P, 3)). A query keypoint is used once (its first lifted match). Returns (N, 2), (N, 3)."""
-    p2d, p3d, seen = [], [], set()
-    for matches, view_kps, points in sources:
-        row = {int(k): r for r, k in enumerate(view_kps)}
-        for iq, iv in matches:
-            r = row.get(int(iv))
-            if r is not None and int(iq) not in seen:
-                seen.add(int(iq))
-                p2d.append(query_keypoints[iq])
-                p3d.append(points[r])
-    return np.array(p2d, float).reshape(-1, 2), np.array(p3d, float).reshape(-1, 3)
+    point, those points (P, 3)). A query keypoint is used once (its first lifted match). Returns pixels (N, 2) and
+    points (N, 3)."""
+    lifted = lift_matches([LiftSource(m[:, 0], m[:, 1], kps, X) for m, kps, X in sources])
+    pixels = lifted.select([query_keypoints[m[:, 0]] for m, _, _ in sources])
+    return pixels.reshape(-1, 2).astype(float), lifted.points
 
 
 def solve_pnp(p2d: np.ndarray, p3d: np.ndarray, camera: Camera, cfg: PipelineConfig) -> tuple[Pose | None, int, str]:
@@ -370,10 +363,13 @@ def triangulate_views(ctx: QueryContext, va: View, pose_a: Pose, vb: View, pose_
         tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Metric points (M, 3) triangulated now between two reference views placed at the given poses, and the keypoint
     index (M,) of each in a's and in b's features (the online geometry of "2 Pose" and of the hloc-style mode)."""
+    cfg = ctx.config
     m = ctx.matcher.match_features(ctx.store.features(va), ctx.store.features(vb))
-    X, valid = triangulate(m.keypoints0, m.keypoints1, va.camera, pose_a, vb.camera, pose_b,
-                           max_reprojection_error_px=4.0, min_triangulation_angle_deg=1.0, min_depth=0.5)
-    return X[valid], m.indices[valid, 0], m.indices[valid, 1]
+    X, rows = triangulate_pair(m.keypoints0, m.keypoints1, va.camera, pose_a, vb.camera, pose_b,
+                               max_reprojection_error_px=cfg.triangulation_max_error_px,
+                               min_triangulation_angle_deg=cfg.triangulation_min_angle_deg,
+                               min_depth=cfg.triangulation_min_depth_m)
+    return X, m.indices[rows, 0], m.indices[rows, 1]
 
 
 def _refine_pnp(ctx: QueryContext, views: list[View], poses: dict[str, Pose], a: int, b: int) -> \
@@ -387,33 +383,34 @@ def _refine_pnp(ctx: QueryContext, views: list[View], poses: dict[str, Pose], a:
     return pose, n, (f"{reason} (references {views[a].name}, {views[b].name})" if pose is None else "")
 
 
+#: The relative path's pull of the rays' meeting point towards the coarse position (the best reference's centre),
+#: in the horizontal plane: on a straight road both rays run along it and only the pull fixes the position there
+#: (weight per m^2 of squared distance, against 1 per ray). The benchmark's ``rel`` path states its own (3-D, 1e-9).
+RELATIVE_PRIOR_WEIGHT = 1e-2
+
+
 def _refine_relative(ctx: QueryContext, edge: int, views: list[View], poses: dict[str, Pose], a: int, b: int,
                      coarse_c: np.ndarray) -> tuple[Pose | None, int, str]:
-    rays, rotations, total = [], [], 0
+    """The paper's "relative" refinement: the relative pose to each of references a and b gives the query's
+    rotation and a ray from the reference towards it; the position is where the rays meet
+    (:func:`solvers.intersect_rays`, horizontal, pulled towards ``coarse_c`` by :data:`RELATIVE_PRIOR_WEIGHT`),
+    projected onto the edge within its limits as the paper does, at the coarse height; the rotation is the chordal
+    mean of the two. (pose or None, summed inliers, reason)."""
+    centres, directions, rotations, total = [], [], [], 0
     for k in (a, b):
         m, _ = ctx.match(views[k])
         rel = estimate_relative_pose(m.keypoints1, m.keypoints0, views[k].camera, ctx.camera,
-                                     method=ctx.config.relative_method, max_error_px=1.0, seed=0)
+                                     method=ctx.config.relative_method, max_error_px=ctx.config.relative_max_error_px,
+                                     seed=0)
         if not rel.success:
             continue
         ref = poses[views[k].name]
-        R_q = rel.pose.R @ ref.R                       # world -> query camera
-        d_world = ref.R.T @ (-(rel.pose.R.T @ rel.pose.t))   # direction from the reference to the query
-        rays.append((ref.center, d_world))
-        rotations.append(R_q)
+        rotations.append(rel.pose.R @ ref.R)                          # world -> query camera
+        centres.append(ref.center)
+        directions.append(ref.R.T @ (-(rel.pose.R.T @ rel.pose.t)))   # direction from the reference to the query
         total += rel.num_inliers
-    if not rays:
+    if not rotations:
         return None, 0, f"relative pose to {views[a].name} and {views[b].name} failed"
-    # Least-squares meeting point of the rays (horizontal), regularised towards the coarse position.
-    A, rhs = [np.eye(2) * 1e-2], [1e-2 * coarse_c[:2]]
-    for C, d in rays:
-        d2 = d[:2] / max(np.linalg.norm(d[:2]), 1e-9)
-        P = np.eye(2) - np.outer(d2, d2)
-        A.append(P)
-        rhs.append(P @ C[:2])
-    xy = np.linalg.solve(np.sum(A, axis=0), np.sum(rhs, axis=0))
-    xy, _ = ctx.store.graph.project_on_edge(edge, xy)       # onto the edge, within its limits, as the paper
-    C = np.array([xy[0], xy[1], coarse_c[2]])
-    from scipy.spatial.transform import Rotation
-    R = Rotation.from_matrix(np.array(rotations)).mean().as_matrix()
-    return Pose.from_center(R, C), total, ""
+    C = intersect_rays(np.array(centres), np.array(directions), coarse_c, RELATIVE_PRIOR_WEIGHT, horizontal=True)
+    xy, _ = ctx.store.graph.project_on_edge(edge, C[:2])
+    return Pose.from_center(rotation_mean(rotations), np.array([xy[0], xy[1], coarse_c[2]])), total, ""
