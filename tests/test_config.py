@@ -5,6 +5,7 @@ import dataclasses
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from peng_geo.localise.config import STAGE1_ONLY, PipelineConfig
@@ -66,3 +67,32 @@ def test_geometry_thresholds_are_validated(name):
     from peng_geo.errors import PengGeoError
     with pytest.raises(PengGeoError, match=name):
         PipelineConfig().replace(**{name: -1.0})
+
+
+# ---------------------------------------------------------------- retrieval back ends' typed options
+def test_backend_options_become_a_typed_config():
+    from peng_geo.retrieval import get_backend
+    from peng_geo.retrieval.gnss import GnssConfig
+    backend = get_backend("gnss", road_half_width_m=2, max_sigmas=np.int64(4))
+    assert backend.config == GnssConfig(max_sigmas=4.0, road_half_width_m=2.0)
+    assert type(backend.config.max_sigmas) is float and backend.road_half_width_m == 2.0
+    assert get_backend("sameview").config.heading_window_deg == 60.0
+    assert get_backend("oracle", recall=0.5).config.to_dict() == {"recall": 0.5, "seed": 0}
+
+
+@pytest.mark.parametrize("name, options, message", [
+    ("gnss", {"sigma": 3}, r"unknown config key\(s\) \['sigma'\].*valid keys: \['max_sigmas', 'road_half_width_m'\]"),
+    ("gnss", {"max_sigmas": 0}, "max_sigmas must be a finite number > 0"),
+    ("gnss", {"road_half_width_m": float("nan")}, "road_half_width_m must be a finite number >= 0"),
+    ("sameview", {"heading_window_deg": 0}, r"heading_window_deg must be a number in \(0, 180\]"),
+    ("sameview", {"heading_window_deg": True}, r"heading_window_deg must be a number in \(0, 180\]"),
+    ("oracle", {"recall": 1.5}, r"recall must be a number in \[0, 1\]"),
+    ("oracle", {"seed": 0.5}, "seed must be an integer"),
+    ("crossview", {}, "needs a checkpoint"),
+    ("crossview", {"weights": "w.safetensors", "nodes": "some"}, "nodes must be 'primary' or 'all'"),
+    ("crossview", {"weights": "w.safetensors", "batch_size": 0}, "batch_size must be a positive integer"),
+])
+def test_backend_options_are_checked_before_anything_runs(name, options, message):
+    from peng_geo.retrieval import RetrievalError, get_backend
+    with pytest.raises(RetrievalError, match=message):
+        get_backend(name, **options)

@@ -8,17 +8,13 @@ then applies the paper's scheme: scores min-max scaled to confidences in [0, 1] 
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any, ClassVar
 
 import numpy as np
 
-from peng_geo.errors import PengGeoError
+from peng_geo.errors import RetrievalError
 from peng_geo.localisation import Candidate, Query
-
-
-class RetrievalError(PengGeoError, ValueError):
-    """A stage-1 back end is unknown, misconfigured, or cannot score this query (e.g. ``gnss`` without a fix)."""
 
 
 @dataclass(frozen=True)
@@ -64,21 +60,36 @@ def select_candidates(scores: NodeScores, top_k: int, min_confidence: float) -> 
             if conf[i] > min_confidence or (span == 0 and conf[i] >= min_confidence)]
 
 
+@dataclass(frozen=True)
+class BackendConfig:
+    """The options of a retrieval back end: a back end declares its own frozen dataclass subclass as ``Config``, every
+    option a field with its default, values checked in ``__post_init__`` (raise :class:`RetrievalError`). The empty
+    base is the ``Config`` of a back end without options."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def make_backend_config(config_type: type[BackendConfig], options: dict[str, Any], backend: str) -> BackendConfig:
+    """``config_type(**options)``, refusing an unknown option by name and listing the valid ones."""
+    valid = sorted(f.name for f in fields(config_type))
+    unknown = sorted(set(options) - set(valid))
+    if unknown:
+        raise RetrievalError(f"unknown config key(s) {unknown} for retrieval back end {backend!r}; valid keys: {valid}")
+    return config_type(**options)
+
+
 class RetrievalBackend(abc.ABC):
-    """A stage-1 back end. Configuration is plain data (``default_config``; unknown keys refused).
+    """A stage-1 back end, configured by keyword options that become its typed ``Config`` (``self.config``).
 
     ``prepare(store)`` is called once with the reference store before the first query; ``score(query, features)``
     must not modify shared state (a pipeline may score queries from several threads)."""
 
     name: ClassVar[str] = ""
-    default_config: ClassVar[dict[str, Any]] = {}
+    Config: ClassVar[type[BackendConfig]] = BackendConfig
 
-    def __init__(self, **config: Any) -> None:
-        unknown = sorted(set(config) - set(self.default_config))
-        if unknown:
-            raise RetrievalError(f"unknown config key(s) {unknown} for retrieval back end {self.name!r}; valid keys: "
-                                 f"{sorted(self.default_config)}")
-        self.config = {**self.default_config, **config}
+    def __init__(self, **options: Any) -> None:
+        self.config = make_backend_config(self.Config, options, self.name)
         self.store = None
 
     def prepare(self, store: Any) -> None:

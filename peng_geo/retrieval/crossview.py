@@ -19,53 +19,72 @@ from __future__ import annotations
 import hashlib
 import warnings
 from pathlib import Path
-from typing import Any, ClassVar
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from peng_geo.errors import CrossViewError, RetrievalError
 from peng_geo.fileio import resolve_inside
 from peng_geo.geo import angle_diff_deg
 from peng_geo.localisation import Query
-from peng_geo.retrieval.base import NodeScores, QueryFeatures, RetrievalBackend, RetrievalError, nodes_from_edges
+from peng_geo.numbers import is_integer
+from peng_geo.retrieval.base import BackendConfig, NodeScores, QueryFeatures, RetrievalBackend, nodes_from_edges
 from peng_geo.retrieval.registry import register_backend
 
 INDEX_FORMAT = "peng-geo/crossview-index/1"
 
 
-@register_backend("crossview")
-class CrossViewRetrieval(RetrievalBackend):
-    default_config: ClassVar[dict[str, Any]] = {"weights": None, "device": "auto", "batch_size": 32,
-                                                "nodes": "primary", "rotations": None, "index_path": None}
+@dataclass(frozen=True)
+class CrossViewConfig(BackendConfig):
+    """``weights``: the checkpoint (required); ``device``: "auto", "cpu", "cuda"...; ``batch_size``: tiles per forward
+    pass; ``nodes``: "primary" (junctions) or "all" (secondary nodes too); ``rotations``: headings tried per tile for
+    a heading-aligned model (None: 8, or 1 for a model without heading); ``index_path``: where the tile index is
+    cached (None: in the store)."""
 
-    def __init__(self, **config: Any) -> None:
-        super().__init__(**config)
-        c = self.config
-        if not c["weights"]:
+    weights: str | None = None
+    device: str = "auto"
+    batch_size: int = 32
+    nodes: str = "primary"
+    rotations: int | None = None
+    index_path: str | None = None
+
+    def __post_init__(self) -> None:
+        if not self.weights:
             raise RetrievalError("the crossview back end needs a checkpoint: retrieval_config={'weights': "
                                  "'model.safetensors'} (train one with `peng-geo train-crossview`)")
-        if c["nodes"] not in ("primary", "all"):
-            raise RetrievalError(f"crossview: nodes must be 'primary' or 'all', got {c['nodes']!r}")
-        if c["rotations"] is not None and (not isinstance(c["rotations"], int) or c["rotations"] < 1):
-            raise RetrievalError(f"crossview: rotations must be a positive integer or None, got {c['rotations']!r}")
-        if not isinstance(c["batch_size"], int) or c["batch_size"] < 1:
-            raise RetrievalError(f"crossview: batch_size must be a positive integer, got {c['batch_size']!r}")
+        if self.nodes not in ("primary", "all"):
+            raise RetrievalError(f"crossview: nodes must be 'primary' or 'all', got {self.nodes!r}")
+        if self.rotations is not None and (not is_integer(self.rotations) or self.rotations < 1):
+            raise RetrievalError(f"crossview: rotations must be a positive integer or None, got {self.rotations!r}")
+        if not is_integer(self.batch_size) or self.batch_size < 1:
+            raise RetrievalError(f"crossview: batch_size must be a positive integer, got {self.batch_size!r}")
+
+
+@register_backend("crossview")
+class CrossViewRetrieval(RetrievalBackend):
+    Config = CrossViewConfig
+
+    def __init__(self, **options: Any) -> None:
+        super().__init__(**options)
+        c = self.config
         from peng_geo.crossview.checkpoint import file_sha256, load_model
-        from peng_geo.crossview.model import CrossViewError, choose_device
+        from peng_geo.crossview.model import choose_device
         try:
-            self.device = choose_device(c["device"])
-            self.model, self.load_report = load_model(c["weights"], device=self.device)
+            self.device = choose_device(c.device)
+            self.model, self.load_report = load_model(c.weights, device=self.device)
         except CrossViewError as exc:
             raise RetrievalError(str(exc)) from None
         self.spec = self.model.spec
-        self.weights_sha256 = file_sha256(c["weights"])
-        r = c["rotations"] if c["rotations"] is not None else (8 if self.spec.heading_aligned else 1)
+        self.weights_sha256 = file_sha256(c.weights)
+        r = c.rotations if c.rotations is not None else (8 if self.spec.heading_aligned else 1)
         self.rotations = np.arange(r) * (360.0 / r) if self.spec.heading_aligned else np.zeros(1)
 
     # ------------------------------------------------------------------ the index
     def prepare(self, store: Any) -> None:
         super().prepare(store)
         g = store.graph
-        self.index_nodes = (g.primary_indices() if self.config["nodes"] == "primary"
+        self.index_nodes = (g.primary_indices() if self.config.nodes == "primary"
                             else np.arange(g.num_nodes))
         self.graph_sha256 = _graph_sha256(store)
         path = self._index_path()
@@ -78,21 +97,21 @@ class CrossViewRetrieval(RetrievalBackend):
         else:
             emb, valid = emb
         self.embeddings, self.valid = emb, valid          # (N, R, D) float32, (N,) bool
-        if self.config["nodes"] == "all":
+        if self.config.nodes == "all":
             self._edge_nodes = [np.array([e.u, *e.secondary, e.v]) for e in g.edges]
 
     def _index_path(self) -> Path | None:
-        if self.config["index_path"]:
-            return Path(self.config["index_path"])
+        if self.config.index_path:
+            return Path(self.config.index_path)
         root = getattr(self.store, "root", None)
         if root is None:
             return None
-        return Path(root) / "crossview" / (f"{self.weights_sha256[:16]}-{self.config['nodes']}-"
+        return Path(root) / "crossview" / (f"{self.weights_sha256[:16]}-{self.config.nodes}-"
                                            f"r{len(self.rotations)}.h5")
 
     def _key(self) -> dict[str, Any]:
         return {"format": INDEX_FORMAT, "graph_sha256": self.graph_sha256, "weights_sha256": self.weights_sha256,
-                "nodes": self.config["nodes"], "rotations": len(self.rotations),
+                "nodes": self.config.nodes, "rotations": len(self.rotations),
                 "heading_aligned": bool(self.spec.heading_aligned)}
 
     def _read_index(self, path: Path):
@@ -169,7 +188,7 @@ class CrossViewRetrieval(RetrievalBackend):
             for r, rot in enumerate(self.rotations):
                 pending.append((row, r, satellite_view(tile, self.spec.satellite_size,
                                                        float(rot) if self.spec.heading_aligned else None)))
-                if len(pending) >= self.config["batch_size"]:
+                if len(pending) >= self.config.batch_size:
                     flush()
         flush()
         return emb, valid
@@ -182,8 +201,8 @@ class CrossViewRetrieval(RetrievalBackend):
         from peng_geo.imagery import load_image
         arrays = [np.asarray(im) if isinstance(im, np.ndarray) else load_image(im) for im in images]
         out = []
-        for s in range(0, len(arrays), self.config["batch_size"]):
-            x = to_tensor(arrays[s:s + self.config["batch_size"]], self.spec.street_size).to(self.device)
+        for s in range(0, len(arrays), self.config.batch_size):
+            x = to_tensor(arrays[s:s + self.config.batch_size], self.spec.street_size).to(self.device)
             with torch.no_grad():
                 out.append(self.model.embed_street(x).float().cpu().numpy())
         return np.concatenate(out) if out else np.zeros((0, self.spec.embed_dim), np.float32)
@@ -201,7 +220,7 @@ class CrossViewRetrieval(RetrievalBackend):
 
     def _scores(self, query: Query, embedding: np.ndarray) -> NodeScores:
         s = self.node_similarities(query, embedding)
-        if self.config["nodes"] == "primary":
+        if self.config.nodes == "primary":
             return NodeScores(self._primaries(), s.astype(float), ~np.isfinite(s))
         edge = np.array([s[nodes].max() for nodes in self._edge_nodes]) if self._edge_nodes else np.zeros(0)
         node_scores = nodes_from_edges(self.store.graph, edge)

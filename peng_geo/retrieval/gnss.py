@@ -14,13 +14,14 @@ A junction scores the best of its edges; roads whose corridor is further than ``
 """
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from dataclasses import dataclass
 
 import numpy as np
 
+from peng_geo.errors import RetrievalError
 from peng_geo.localisation import Query
 from peng_geo.numbers import is_finite_number
-from peng_geo.retrieval.base import NodeScores, QueryFeatures, RetrievalBackend, RetrievalError, nodes_from_edges
+from peng_geo.retrieval.base import BackendConfig, NodeScores, QueryFeatures, RetrievalBackend, nodes_from_edges
 from peng_geo.retrieval.registry import register_backend
 
 #: The default half-width of the corridor a camera may be in about a road's centre line (metres): a lane or a
@@ -28,28 +29,36 @@ from peng_geo.retrieval.registry import register_backend
 DEFAULT_ROAD_HALF_WIDTH_M = 6.0
 
 
+@dataclass(frozen=True)
+class GnssConfig(BackendConfig):
+    """``max_sigmas``: roads whose corridor is further than this many sigma from the fix are invalid;
+    ``road_half_width_m``: the corridor's half-width (None: :data:`DEFAULT_ROAD_HALF_WIDTH_M`, announced)."""
+
+    max_sigmas: float = 5.0
+    road_half_width_m: float | None = None
+
+    def __post_init__(self) -> None:
+        if not is_finite_number(self.max_sigmas) or not self.max_sigmas > 0:
+            raise RetrievalError(f"gnss back end: max_sigmas must be a finite number > 0, got {self.max_sigmas!r}")
+        object.__setattr__(self, "max_sigmas", float(self.max_sigmas))
+        if self.road_half_width_m is not None:
+            if not is_finite_number(self.road_half_width_m) or self.road_half_width_m < 0:
+                raise RetrievalError(f"gnss back end: road_half_width_m must be a finite number >= 0 (metres), got "
+                                     f"{self.road_half_width_m!r}")
+            object.__setattr__(self, "road_half_width_m", float(self.road_half_width_m))
+
+
 @register_backend("gnss")
 class GnssRetrieval(RetrievalBackend):
-    default_config: ClassVar[dict[str, Any]] = {"max_sigmas": 5.0, "road_half_width_m": None}
-
-    def __init__(self, **config: Any) -> None:
-        super().__init__(**config)
-        for key, minimum in (("max_sigmas", 0.0), ("road_half_width_m", 0.0)):
-            value = self.config[key]
-            if value is None and key == "road_half_width_m":
-                continue
-            if not is_finite_number(value) or value < minimum or (key == "max_sigmas" and value == 0):
-                raise RetrievalError(f"gnss back end: {key} must be a finite number "
-                                     f"{'> 0' if key == 'max_sigmas' else '>= 0'} (metres for the width), "
-                                     f"got {value!r}")
+    Config = GnssConfig
 
     @property
     def road_half_width_m(self) -> float:
-        width = self.config["road_half_width_m"]
-        return DEFAULT_ROAD_HALF_WIDTH_M if width is None else float(width)
+        width = self.config.road_half_width_m
+        return DEFAULT_ROAD_HALF_WIDTH_M if width is None else width
 
     def assumptions(self, query: Query) -> tuple[str, ...]:
-        if self.config["road_half_width_m"] is not None:
+        if self.config.road_half_width_m is not None:
             return ()
         return (f"gnss: the camera is within {DEFAULT_ROAD_HALF_WIDTH_M:g} m of a road's centre line "
                 "(retrieval_config road_half_width_m)",)
@@ -63,7 +72,7 @@ class GnssRetrieval(RetrievalBackend):
         off_road = np.maximum(g.distances_to_edges(xy) - self.road_half_width_m, 0.0)
         sigmas = off_road / query.gnss.sigma_m
         log_likelihood = -0.5 * sigmas ** 2
-        log_likelihood[sigmas > self.config["max_sigmas"]] = -np.inf
+        log_likelihood[sigmas > self.config.max_sigmas] = -np.inf
         finite = np.isfinite(log_likelihood)
         edge_scores = np.full(len(log_likelihood), -np.inf)
         if finite.any():

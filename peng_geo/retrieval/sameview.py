@@ -5,18 +5,35 @@ compass heading (more than ``heading_window_deg``) are ignored when a heading is
 similarity of the views along it, a junction the best of its edges."""
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from peng_geo.errors import RetrievalError
 from peng_geo.localisation import Query
-from peng_geo.retrieval.base import NodeScores, QueryFeatures, RetrievalBackend, nodes_from_edges
+from peng_geo.numbers import is_finite_number
+from peng_geo.retrieval.base import BackendConfig, NodeScores, QueryFeatures, RetrievalBackend, nodes_from_edges
 from peng_geo.retrieval.registry import register_backend
+
+
+@dataclass(frozen=True)
+class SameViewConfig(BackendConfig):
+    """``heading_window_deg``: views whose heading differs from the query's compass heading by more are ignored
+    (the compass is trusted this far; 180 keeps every view)."""
+
+    heading_window_deg: float = 60.0
+
+    def __post_init__(self) -> None:
+        if not is_finite_number(self.heading_window_deg) or not 0 < self.heading_window_deg <= 180:
+            raise RetrievalError(f"sameview: heading_window_deg must be a number in (0, 180], got "
+                                 f"{self.heading_window_deg!r}")
+        object.__setattr__(self, "heading_window_deg", float(self.heading_window_deg))
 
 
 @register_backend("sameview")
 class SameViewRetrieval(RetrievalBackend):
-    default_config: ClassVar[dict[str, Any]] = {"heading_window_deg": 60.0}
+    Config = SameViewConfig
 
     def prepare(self, store: Any) -> None:
         super().prepare(store)
@@ -35,7 +52,7 @@ class SameViewRetrieval(RetrievalBackend):
 
     def view_similarities(self, query: Query, features: QueryFeatures) -> np.ndarray:
         """(V,) cosine similarity of the query with every view, -inf for views facing away from its heading."""
-        return self.store.similarities(features.vlad, query.heading_deg, self.config["heading_window_deg"])
+        return self.store.similarities(features.vlad, query.heading_deg, self.config.heading_window_deg)
 
     def score(self, query: Query, features: QueryFeatures) -> NodeScores:
         sims = self.view_similarities(query, features)
