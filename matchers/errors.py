@@ -7,8 +7,9 @@ Two kinds, because a caller reacts to them differently:
 * :class:`MatcherUnavailable` -- the call is fine but this installation lacks something (a Python package, a weights
   file, a MASt3R checkout). The message says which file to put where, or which env var / config key to set.
 
-Both derive from :class:`ValueError`/:class:`RuntimeError` so generic handlers still catch them, and both share the
-base :class:`MatchersBaseError` so ``peng_geo.errors`` can re-export one family.
+Both derive from the base :class:`MatchersBaseError` only (not from :class:`ValueError` or :class:`RuntimeError`):
+a handler for them catches exactly this package's errors, never a numpy or OpenCV error passing through, and
+``peng_geo.errors`` re-exports the family.
 """
 from __future__ import annotations
 
@@ -17,11 +18,11 @@ class MatchersBaseError(Exception):
     """Base class of every exception raised by :mod:`matchers`."""
 
 
-class MatcherError(MatchersBaseError, ValueError):
+class MatcherError(MatchersBaseError):
     """Bad input: a missing or corrupt image file, an empty / 4-D / float array, an unknown name or config key."""
 
 
-class MatcherUnavailable(MatchersBaseError, RuntimeError):
+class MatcherUnavailable(MatchersBaseError):
     """A matcher cannot run here: a dependency, a weights file or a checkout is missing (the message says how to fix)."""
 
 

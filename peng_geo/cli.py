@@ -6,7 +6,9 @@ Failure contract (every command gets it without doing anything; :func:`run` impl
 * **Expected failures print one line on stderr and exit with code 2**: ``peng-geo: error: <message>``. They are
   argparse usage errors (bad or missing options, values failing a ``type=``), any ``peng_geo.errors.PengGeoError``
   (printed with :meth:`~peng_geo.errors.PengGeoError.cli_message`, so a CLI hint replaces an API hint), the
-  ``solvers`` / ``matchers`` input errors, and ``OSError``\\s that name a file (permission denied, disk full...).
+  ``solvers`` / ``matchers`` input errors (together :data:`peng_geo.errors.EXPECTED_ERRORS`), and ``OSError``\\s that
+  name a file (permission denied, disk full...). None of them is a ``ValueError``, so a ``ValueError`` (numpy's,
+  scipy's) is what it is, a bug: exit 1.
 * **Unexpected exceptions** (bugs) print one line, ``peng-geo: internal error: <Type>: <message>``, plus the path of
   a file holding the full traceback, and exit with code 1. ``--debug`` (accepted after any sub-command too) or
   ``PENG_GEO_DEBUG=1`` prints the traceback of any failure instead. Ctrl-C exits 130 with one line.
@@ -48,13 +50,12 @@ import traceback
 from collections.abc import Callable
 
 from peng_geo import __version__
-from peng_geo.errors import MatcherError, MatcherUnavailable, PengGeoError, SolverInputError
+from peng_geo.errors import EXPECTED_ERRORS, PengGeoError
 
 # Sub-command modules, in the order ``peng-geo --help`` lists them.
 COMMANDS = ("demo", "precompute", "localise", "evaluate", "refine", "graph", "synth", "train_crossview")
 
 EXIT_USAGE, EXIT_INTERNAL, EXIT_PARTIAL, EXIT_INTERRUPTED, EXIT_BROKEN_PIPE = 2, 1, 3, 130, 141
-_EXPECTED = (PengGeoError, SolverInputError, MatcherError, MatcherUnavailable)
 
 
 class CliParser(argparse.ArgumentParser):
@@ -106,7 +107,7 @@ def run(func: Callable[[argparse.Namespace], int | None], args: argparse.Namespa
     except KeyboardInterrupt:
         print("peng-geo: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except _EXPECTED as exc:
+    except EXPECTED_ERRORS as exc:
         return _expected_failure(exc, exc.cli_message() if isinstance(exc, PengGeoError) else str(exc), debug)
     except OSError as exc:
         if exc.filename is None:

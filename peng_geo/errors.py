@@ -1,9 +1,17 @@
-"""The exception family of :mod:`peng_geo`. Every message says what is wrong and, where it can, how to fix it.
+"""The exception family of :mod:`peng_geo`, every class in one place. Every message says what is wrong and, where it
+can, how to fix it.
 
 ``solvers`` and ``matchers`` sit below ``peng_geo`` and cannot import it; their own errors
 (``solvers.SolverInputError``, ``matchers.MatcherError``, ``matchers.MatcherUnavailable``) are re-exported here so that
 a user has one place to look.
+
+None of these classes derives from :class:`ValueError` (or any other built-in error but :class:`Exception`): a handler
+for our errors catches exactly our errors, and a ``ValueError`` from numpy, scipy or OpenCV stays what it is, a bug
+to see, not a failed query. :data:`EXPECTED_ERRORS` is the one tuple of "expected failure" classes: the CLI turns them
+into one line and exit 2, the pipeline into a failed result with a reason; anything else is unexpected (a bug).
 """
+from pathlib import Path
+
 from matchers.errors import MatcherError, MatcherUnavailable
 from solvers.errors import SolverInputError
 
@@ -29,7 +37,7 @@ def _join(message: str, hint: str | None) -> str:
     return f"{message}; {hint}" if hint else message
 
 
-class UsageError(PengGeoError, ValueError):
+class UsageError(PengGeoError):
     """A bad argument value or path, named as the caller knows it: the parameter (``argument``) in API use, the
     command-line flag (``flag``) in CLI use. ``message`` may use ``{name}`` where that name belongs::
 
@@ -47,11 +55,11 @@ class UsageError(PengGeoError, ValueError):
         return _join(text, self.cli_hint or self.hint)
 
 
-class GeoError(PengGeoError, ValueError):
+class GeoError(PengGeoError):
     """Invalid geographic input: NaN or out-of-range latitude/longitude, points far outside a local frame."""
 
 
-class GraphError(PengGeoError, ValueError):
+class GraphError(PengGeoError):
     """A city graph cannot be built or queried: empty graph, unknown node, no edge where one is needed."""
 
 
@@ -59,13 +67,62 @@ class GraphFormatError(GraphError):
     """An input file (nodes.txt, links.txt, OSM XML, graph JSON) is malformed. The message names file and line."""
 
 
-class ImageError(PengGeoError, ValueError):
+class ImageError(PengGeoError):
     """An image is missing, corrupt, or has an unsupported layout. The message names the file."""
 
 
-class SynthError(PengGeoError, ValueError):
-    """The synthetic city cannot be generated or loaded: bad preset or options, an output folder holding another city."""
+class SynthError(PengGeoError):
+    """The synthetic city cannot be generated or loaded: bad preset or options, an output folder holding another
+    city."""
 
 
-__all__ = ["SynthError", "UsageError", "PengGeoError", "GeoError", "GraphError", "GraphFormatError", "ImageError",
-           "SolverInputError", "MatcherError", "MatcherUnavailable"]
+class OutsidePathError(PengGeoError):
+    """An input file (graph.json, a manifest, a positions file, a training CSV) names a path outside its own folder
+    (an absolute path elsewhere, or ``..`` climbing out) and outside paths are not allowed."""
+
+
+class LockedError(PengGeoError):
+    """The folder is being written by another live peng-geo process (``folder``; ``pid`` of the holder, or None)."""
+
+    def __init__(self, message: str, *, folder: Path, pid: int | None, **kwargs) -> None:
+        self.folder, self.pid = folder, pid
+        super().__init__(message, **kwargs)
+
+
+class SchedulerError(PengGeoError):
+    """A dask scheduler address is malformed, unreachable, silent, or not a dask scheduler at all."""
+
+
+class ConfigError(PengGeoError):
+    """A pipeline option has a bad value; the message names it."""
+
+
+class QueryError(PengGeoError):
+    """A query is malformed (NaN heading, negative sigma, an image that is not an image)."""
+
+
+class ReferenceStoreError(PengGeoError):
+    """The reference store cannot be built or read: a bad option, a store made for another graph, a corrupt entry."""
+
+
+class RetrievalError(PengGeoError):
+    """A stage-1 back end is unknown, misconfigured, or cannot score this query (e.g. ``gnss`` without a fix)."""
+
+
+class CrossViewError(PengGeoError):
+    """A cross-view model, checkpoint or data set is missing, malformed or does not match what was asked for."""
+
+
+class RefineError(PengGeoError):
+    """The refinement cannot run: a bad option, a city without what it needs, a corrupt cache file."""
+
+
+#: The expected failures: bad input, a bad option, a missing dependency, a folder another process writes. The CLI
+#: prints them as one line (exit 2) and the pipeline returns them as a failed result; any other exception is a bug.
+EXPECTED_ERRORS: tuple[type[Exception], ...] = (PengGeoError, SolverInputError, MatcherError, MatcherUnavailable)
+
+
+__all__ = ["PengGeoError", "UsageError", "GeoError", "GraphError", "GraphFormatError", "ImageError", "SynthError",
+           "OutsidePathError", "LockedError", "SchedulerError", "ConfigError", "QueryError", "ReferenceStoreError",
+           "RetrievalError", "CrossViewError", "RefineError", "SolverInputError", "MatcherError",
+           "MatcherUnavailable", "EXPECTED_ERRORS"]

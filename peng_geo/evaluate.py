@@ -73,6 +73,8 @@ def record(result: Localisation, query: Query) -> dict[str, Any]:
                            "lon": None if math.isnan(result.lon) else result.lon,
                            "yaw_deg": None if math.isnan(result.yaw_deg) else result.yaw_deg,
                            "timings": dict(result.timings)}
+    if result.error_traceback:       # a bug, not a hard query: keep what is needed to find it
+        rec["error_traceback"] = result.error_traceback
     if result.success and query.truth is not None:
         rec["error_m"] = float(np.linalg.norm(result.position[:2] - query.truth.position[:2]))
         if result.pose is not None and query.truth.pose is not None:
@@ -116,7 +118,7 @@ def evaluate_queries(pipeline: Any, queries: list[Query], results_file: Path, pr
     todo = [q for q in queries if q.id not in done]
     with open(results_file, "a", encoding="utf-8") as fh:
         for q in tqdm(todo, desc=desc, disable=not progress, unit="query", leave=False):
-            rec = record(pipeline.localise_query_safely(q), q)
+            rec = record(pipeline.localise_query(q), q)
             fh.write(json.dumps(rec) + "\n")
             fh.flush()
             os.fsync(fh.fileno())

@@ -17,7 +17,7 @@ from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from peng_geo.errors import PengGeoError
+from peng_geo.errors import OutsidePathError
 
 
 def atomic_path(path: str | Path) -> contextlib.AbstractContextManager[Path]:
@@ -100,11 +100,6 @@ def atomic_write_json(path: str | Path, obj: object, indent: int | None = None) 
 #: by dask workers in other processes, by refine's phases) without each API in between growing a flag.
 ALLOW_OUTSIDE_PATHS_ENV = "PENG_GEO_ALLOW_OUTSIDE_PATHS"
 OUTSIDE_PATHS_FLAG = "--allow-outside-paths"
-
-
-class OutsidePathError(PengGeoError, ValueError):
-    """An input file (graph.json, a manifest, a positions file, a training CSV) names a path outside its own folder
-    (an absolute path elsewhere, or ``..`` climbing out) and outside paths are not allowed."""
 
 
 def outside_paths_allowed() -> bool:

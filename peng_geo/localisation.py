@@ -13,15 +13,11 @@ from typing import Any, Union
 
 import numpy as np
 
-from peng_geo.errors import PengGeoError
+from peng_geo.errors import QueryError
 from peng_geo.numbers import is_finite_number
 from solvers import Camera, Pose
 
 ImageInput = Union[np.ndarray, str, os.PathLike]
-
-
-class QueryError(PengGeoError, ValueError):
-    """A query is malformed (NaN heading, negative sigma, an image that is not an image)."""
 
 
 @dataclass(frozen=True)
@@ -145,6 +141,8 @@ class Localisation:
         estimates: the stage-2 estimate of every edge tried, in the order tried.
         timings: seconds per stage: ``extract_s``, ``stage1_s``, ``stage2_s``, ``total_s``.
         assumed: what the pipeline assumed about the query because its input did not say (e.g. its intrinsics).
+        error_traceback: for a failure caused by an unexpected exception (a bug, not a hard query: ``reason`` then
+            starts ``internal error: <Type>``), its formatted traceback; "" otherwise.
     """
 
     query_id: str
@@ -161,6 +159,7 @@ class Localisation:
     estimates: tuple[EdgeEstimate, ...] = ()
     timings: dict[str, float] = field(default_factory=dict)
     assumed: tuple[str, ...] = ()
+    error_traceback: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready summary (no arrays larger than a pose)."""
@@ -178,7 +177,8 @@ class Localisation:
                                else e.rotation_error_deg, "confidence": e.confidence,
                                "fused_confidence": e.fused_confidence, "references": list(e.references)}
                               for e in self.estimates],
-                "timings": dict(self.timings), "assumed": list(self.assumed)}
+                "timings": dict(self.timings), "assumed": list(self.assumed),
+                "error_traceback": self.error_traceback or None}
 
 
 def failed(query_id: str, reason: str, **extra: Any) -> Localisation:

@@ -22,17 +22,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from peng_geo.errors import PengGeoError
+from peng_geo.errors import LockedError, PengGeoError
 
 LOCK_NAME = ".peng-geo.lock"
-
-
-class LockedError(PengGeoError):
-    """The folder is being written by another live peng-geo process."""
-
-    def __init__(self, message: str, *, folder: Path, pid: int | None, **kwargs) -> None:
-        self.folder, self.pid = folder, pid
-        super().__init__(message, **kwargs)
 
 
 def _holder_pid(fd: int) -> int | None:

@@ -12,12 +12,21 @@ the top few verified by matching, PnP against the best and its neighbour, no gra
 
 Every query gets a :class:`~peng_geo.localisation.Localisation`; anything that goes wrong with one query (an unreadable
 image, no matches, no candidate, a heading that matches no edge) is a failed result with its reason, never an
-exception that loses the rest of a batch.
+exception that loses the rest of a batch. Failures come in two kinds, told apart by type:
+
+* **expected** (:data:`peng_geo.errors.EXPECTED_ERRORS`: a ``PengGeoError``, a solver's or matcher's input error): the
+  query is hard or malformed; the result's ``reason`` says why.
+* **unexpected** (any other exception: a bug, e.g. a numpy ``ValueError`` or a ``ZeroDivisionError``): the result's
+  ``reason`` is ``internal error: <Type>: <message>`` and its ``error_traceback`` holds the traceback, so that one bug
+  neither loses the batch nor passes for a hard query. With ``strict=True`` (what the test suite uses, through
+  ``$PENG_GEO_STRICT``) it is raised instead.
 """
 from __future__ import annotations
 
 import math
+import os
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -25,7 +34,7 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 import matchers
-from peng_geo.errors import ImageError, PengGeoError
+from peng_geo.errors import EXPECTED_ERRORS, ImageError, PengGeoError, QueryError, RetrievalError
 from peng_geo.geo import angle_diff_deg
 from peng_geo.localisation import (Candidate, EdgeEstimate, GnssFix, Localisation, Query, Truth, failed)
 from peng_geo.localise.compass import CandidateEdge, candidate_edges
@@ -33,7 +42,7 @@ from peng_geo.localise.config import PipelineConfig
 from peng_geo.localise.edge import (QueryContext, direction_for, lift_to_3d, localise_on_edge, solve_pnp,
                                     stop_threshold_deg, triangulate_views)
 from peng_geo.references.store import ReferenceStore
-from peng_geo.retrieval import QueryFeatures, RetrievalError, get_backend, select_candidates
+from peng_geo.retrieval import QueryFeatures, get_backend, select_candidates
 from solvers import Camera, Pose
 
 MIN_QUERY_SIDE = 32
@@ -43,6 +52,15 @@ PnP of stage 2, which needs a dozen spread over the image. Such a query fails wi
 
 Oversized queries are refused, not downscaled: above ``matchers.MAX_IMAGE_PIXELS`` (64 MP, or
 ``$PENG_GEO_MAX_IMAGE_PIXELS``) the failed result names the size and the limit; the image is never decoded."""
+
+STRICT_ENV = "PENG_GEO_STRICT"
+"""The environment variable that makes every :class:`PEnG` built without ``strict=`` strict (``1``; ``0`` or unset:
+not): how the test suite, the ``evaluate`` runs and the CLI are made to raise a bug instead of recording it."""
+
+
+def strict_from_env() -> bool:
+    """Whether :data:`STRICT_ENV` asks for strict pipelines."""
+    return os.environ.get(STRICT_ENV, "").strip().lower() not in ("", "0", "false", "no", "off")
 
 
 @dataclass
@@ -62,10 +80,15 @@ class PEnG:
     >>> peng = PEnG("runs/demo")                                  # opens runs/demo/refstore (peng-geo precompute)
     >>> fix = peng.localise("q.jpg", heading=87.0, camera=Camera.from_fov(90, 640, 480))
     >>> fix.success, fix.lat, fix.lon, fix.yaw_deg, fix.confidence, fix.reason
+
+    ``strict``: raise an unexpected exception (a bug) instead of returning it as a failed result with its traceback
+    (None: :func:`strict_from_env`). Expected failures are failed results either way.
     """
 
     def __init__(self, city: str | Path | ReferenceStore, config: PipelineConfig | None = None,
-                 store_dir: str | Path | None = None, cache: SharedCache | None = None) -> None:
+                 store_dir: str | Path | None = None, cache: SharedCache | None = None,
+                 strict: bool | None = None) -> None:
+        self.strict = strict_from_env() if strict is None else bool(strict)
         self.store = city if isinstance(city, ReferenceStore) else ReferenceStore.open(city, store_dir)
         self.config = config or PipelineConfig()
         self.matcher = self.store.config.make_matcher()
@@ -91,19 +114,12 @@ class PEnG:
         return self.localise_query(query)
 
     def localise_batch(self, queries: Iterable[Query], progress: bool = False) -> Iterator[Localisation]:
-        """Localise many queries, yielding each result as it is ready; a bad query yields a failed result."""
+        """Localise many queries, yielding each result as it is ready; a bad query yields a failed result (and a bug
+        one with its traceback, unless ``strict``: :meth:`localise_query`)."""
         from tqdm import tqdm
         items = list(queries) if progress else queries
         for q in tqdm(items, desc="localise", disable=not progress, unit="query"):
-            yield self.localise_query_safely(q)
-
-    def localise_query_safely(self, query: Query) -> Localisation:
-        """:meth:`localise_query`, with even an unexpected exception (a bug) turned into a failed result naming it,
-        so that a batch never loses its other queries."""
-        try:
-            return self.localise_query(query)
-        except Exception as exc:  # noqa: BLE001 -- reported in the result, never swallowed silently
-            return failed(getattr(query, "id", "query"), f"internal error: {type(exc).__name__}: {exc}")
+            yield self.localise_query(q)
 
     def stage1(self, query: Query) -> tuple[Any, list[Candidate]]:
         """Stage 1 alone: the back end's NodeScores and the selected candidates (for recall@k evaluations)."""
@@ -114,18 +130,29 @@ class PEnG:
         return scores, select_candidates(scores, self.config.top_k, self.config.min_confidence)
 
     def localise_query(self, query: Query) -> Localisation:
+        """Localise one query; always a result. An expected failure (:data:`~peng_geo.errors.EXPECTED_ERRORS`) is a
+        failed result with its reason; an unexpected exception is raised when ``strict``, else a failed result whose
+        reason names its type and whose ``error_traceback`` holds its traceback."""
         start = time.perf_counter()
+        try:
+            return self._localise(query, start)
+        except EXPECTED_ERRORS as exc:   # a malformed query or a graph corner case, not a crash
+            return failed(query.id, f"{type(exc).__name__}: {exc}", timings={"total_s": time.perf_counter() - start})
+        except Exception as exc:         # a bug: kept with its traceback, so one query cannot lose the batch
+            if self.strict:
+                raise
+            return failed(query.id, f"internal error: {type(exc).__name__}: {exc}",
+                          timings={"total_s": time.perf_counter() - start}, error_traceback=traceback.format_exc())
+
+    def _localise(self, query: Query, start: float) -> Localisation:
         try:
             ctx, extract_s = self._context(query)
         except PengGeoError as exc:
             return failed(query.id, f"query image: {exc}", timings={"total_s": time.perf_counter() - start})
-        try:
-            if self.config.mode == "hloc":
-                result = self._hloc(ctx)
-            else:
-                result = self._graph(ctx)
-        except (PengGeoError, ValueError) as exc:   # a malformed query or graph corner case, not a crash
-            return failed(query.id, f"{type(exc).__name__}: {exc}", timings={"total_s": time.perf_counter() - start})
+        if self.config.mode == "hloc":
+            result = self._hloc(ctx)
+        else:
+            result = self._graph(ctx)
         timings = {"extract_s": extract_s, **result.timings}
         timings["total_s"] = extract_s + timings.get("stage1_s", 0.0) + timings.get("stage2_s", 0.0)
         assumed = () if query.camera is not None else (
@@ -165,7 +192,7 @@ class PEnG:
         qf, extract_s, w, h = cached
         camera = query.camera if query.camera is not None else Camera.from_fov(self.config.default_hfov_deg, w, h)
         if camera.size != (w, h):
-            raise PengGeoError(f"query {query.id}: camera is {camera.size[0]}x{camera.size[1]} but the image is "
+            raise QueryError(f"query {query.id}: camera is {camera.size[0]}x{camera.size[1]} but the image is "
                                f"{w}x{h}")
         ctx = QueryContext(query, camera, qf, self.store, self.matcher, self.config, self.subset_matcher)
         if self.cache is not None:   # query-to-view matches are the same for every pipeline with these settings

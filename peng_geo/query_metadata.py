@@ -45,7 +45,8 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from peng_geo.localisation import GnssFix, Query, QueryError, Truth
+from peng_geo.errors import QueryError
+from peng_geo.localisation import GnssFix, Query, Truth
 
 QUERY_COLUMNS = ("image", "lat", "lon", "gnss_sigma_m", "heading", "heading_sigma_deg", "fx", "fy", "cx", "cy",
                  "fov")

@@ -28,7 +28,7 @@ from contextlib import contextmanager
 from typing import Any
 from urllib.parse import urlsplit
 
-from peng_geo.errors import PengGeoError, UsageError
+from peng_geo.errors import SchedulerError, UsageError
 
 
 #: Seconds allowed for each step of reaching a scheduler (TCP connect, dask handshake, client start); the environment
@@ -40,10 +40,6 @@ SCHEDULER_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx", "inproc")
 _MAX_HANDSHAKE_BYTES = 1 << 20
 _HINT = "start one with `dask scheduler` or pass scheduler='local'"
 _CLI_HINT = "start one with `dask scheduler` or use --scheduler local"
-
-
-class SchedulerError(PengGeoError):
-    """A dask scheduler address is malformed, unreachable, silent, or not a dask scheduler at all."""
 
 
 def scheduler_timeout(timeout_s: float | None = None) -> float:

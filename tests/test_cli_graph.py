@@ -155,12 +155,12 @@ def test_debug_flag_after_the_sub_command_shows_the_traceback(tmp_path):
 
 
 def test_api_and_cli_messages_name_the_argument_and_the_flag():
-    from peng_geo.errors import UsageError
+    from peng_geo.errors import PengGeoError, UsageError
 
     exc = UsageError("{name} must be >= 0, got -1", argument="seed", flag="--seed", hint="pass 0")
     assert str(exc) == "seed must be >= 0, got -1; pass 0"
     assert exc.cli_message() == "--seed must be >= 0, got -1; pass 0"
-    assert isinstance(exc, ValueError)
+    assert isinstance(exc, PengGeoError) and not isinstance(exc, ValueError)
 
 
 def test_graph_plot_draws_primary_and_secondary_nodes(tmp_path):

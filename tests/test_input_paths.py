@@ -81,7 +81,7 @@ def test_paths_outside_the_folder_are_refused_naming_file_path_and_opt_in(tmp_pa
         assert text.startswith("city/graph.json: node 'n7' street_image: ") and repr(ref) in text
         assert why in text and str(base) in text
     assert ALLOW_OUTSIDE_PATHS_ENV in api and "--allow-outside-paths" in cli
-    assert isinstance(info.value, ValueError)
+    assert not isinstance(info.value, ValueError)      # ours, not a bug's ValueError
 
 
 def test_the_opt_in_by_argument_environment_and_context(tmp_path, monkeypatch):

@@ -12,11 +12,12 @@ import numpy as np
 import pytest
 
 from matchers import FeatureStore
+from peng_geo.errors import ReferenceStoreError
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import camera_rotation
 from peng_geo.references.precompute import precompute
 from peng_geo.references.store import ReferenceStore, StoreConfig
-from peng_geo.references.views import ReferenceError, canonical_headings
+from peng_geo.references.views import canonical_headings
 from peng_geo.synth import load_synth_city
 from solvers import Pose, rotation_error_deg, translation_direction_error_deg
 
@@ -92,7 +93,7 @@ def test_precompute_resumes_after_sigkill_without_recomputing(tiny_dir, tmp_path
     assert 8 <= len(done) < 69 and not (store / "report.json").exists()
     for p in done:                                    # whatever is there is whole
         assert FeatureStore(p).names()
-    with pytest.raises(ReferenceError, match="incomplete"):
+    with pytest.raises(ReferenceStoreError, match="incomplete"):
         ReferenceStore.open(tiny_dir, store)
     # what a kill inside a write leaves (fileio.atomic_path's private folder), whether or not this kill did
     (store / "views" / ".E9S9.h5.x1y2z3.tmp").mkdir(exist_ok=True)
@@ -125,11 +126,11 @@ def test_dask_gives_the_same_store_as_local_processes(tiny_store, tmp_path):
 
 def test_store_refuses_another_graph_or_config(tiny_store, tmp_path):
     city_dir, root, _ = tiny_store
-    with pytest.raises(ReferenceError, match="another configuration"):
+    with pytest.raises(ReferenceStoreError, match="another configuration"):
         ReferenceStore.create(city_dir, root, StoreConfig(vocabulary_words=32))
-    with pytest.raises(ReferenceError, match="precompute"):
+    with pytest.raises(ReferenceStoreError, match="precompute"):
         ReferenceStore.open(city_dir, tmp_path / "nothing-here")
-    with pytest.raises(ReferenceError, match="graph.json"):
+    with pytest.raises(ReferenceStoreError, match="graph.json"):
         ReferenceStore.create(tmp_path, tmp_path / "s")
 
 
@@ -147,7 +148,7 @@ def test_a_store_with_files_deleted_is_refused_at_open_and_precompute_remakes_th
     for p in views[::2]:
         p.unlink()
     (store / "edges" / "e3.h5").unlink()
-    with pytest.raises(ReferenceError, match=r"incomplete: 36 of its files are missing \(views/.*rerun `peng-geo "
+    with pytest.raises(ReferenceStoreError, match=r"incomplete: 36 of its files are missing \(views/.*rerun `peng-geo "
                                              r"precompute"):
         ReferenceStore.open(city_dir, store)
     query = next((city_dir / "queries").glob("*.jpg"))

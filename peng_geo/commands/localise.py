@@ -57,7 +57,7 @@ def _run(args: argparse.Namespace) -> int:
     features, failures, warned = [], 0, set()
     for query in queries:
         image = query.image
-        fix = peng.localise_query_safely(query)
+        fix = peng.localise_query(query)
         failures += not fix.success
         for note in set(fix.assumed) - warned:     # each assumption once per run, not once per image
             print(f"peng-geo: warning: assumed {note}", file=sys.stderr)
@@ -76,7 +76,8 @@ def _run(args: argparse.Namespace) -> int:
 
 def _flag_queries(args: argparse.Namespace) -> list:
     """The queries of the positional IMAGEs, with the --heading, --fov and --gnss flags."""
-    from peng_geo.localisation import GnssFix, Query, QueryError
+    from peng_geo.errors import QueryError
+    from peng_geo.localisation import GnssFix, Query
     from solvers import Camera
 
     if not args.images:
@@ -94,7 +95,7 @@ def _flag_queries(args: argparse.Namespace) -> list:
     if args.gnss is not None:
         try:
             gnss = GnssFix(*args.gnss)
-        except ValueError as exc:
+        except QueryError as exc:
             raise UsageError(f"{{name}}: {exc}", flag="--gnss", argument="gnss") from None
     sigma = 5.0 if args.heading_sigma is None else args.heading_sigma
     out = []
@@ -154,6 +155,8 @@ def _feature(fix, image: Path, truth_xyz) -> dict:
              "yaw_deg": None if math.isnan(fix.yaw_deg) else fix.yaw_deg, "edge": fix.edge,
              "assumed": list(fix.assumed),
              "timings": fix.timings}
+    if fix.error_traceback:          # a bug, not a hard query: what is needed to find it
+        props["error_traceback"] = fix.error_traceback
     if fix.success and truth_xyz is not None:
         import numpy as np
         props["error_m"] = float(np.linalg.norm(fix.position[:2] - truth_xyz[:2]))

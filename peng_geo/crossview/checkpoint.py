@@ -21,7 +21,8 @@ from typing import Any
 
 import torch
 
-from peng_geo.crossview.model import ARCHS, CrossViewError, CrossViewModel, ModelSpec
+from peng_geo.crossview.model import ARCHS, CrossViewModel, ModelSpec
+from peng_geo.errors import CrossViewError
 from peng_geo.fileio import atomic_write_bytes
 
 META_KEY = "peng_geo_crossview"
@@ -172,7 +173,7 @@ def load_model(path: str | Path, spec: ModelSpec | None = None, *, device: str |
         try:
             info = json.loads(meta[META_KEY])
             file_spec = ModelSpec.from_dict(info["spec"])
-        except (ValueError, KeyError, TypeError) as exc:
+        except (ValueError, KeyError, TypeError, CrossViewError) as exc:   # ValueError: json's; ours: ModelSpec's
             raise CrossViewError(f"weights file {path}: unreadable {META_KEY!r} metadata ({exc})") from None
     if file_spec is not None and spec is not None and (file_spec.arch, file_spec.embed_dim) != (spec.arch,
                                                                                                  spec.embed_dim):

@@ -35,7 +35,8 @@ import cv2
 import numpy as np
 import torch
 
-from peng_geo.crossview.model import CrossViewError, ModelSpec
+from peng_geo.crossview.model import ModelSpec
+from peng_geo.errors import CrossViewError
 from peng_geo.fileio import resolve_inside
 from peng_geo.imagery import load_image, perspective_crop
 

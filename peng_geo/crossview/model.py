@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from peng_geo.errors import PengGeoError
+from peng_geo.errors import CrossViewError
 
 # depths, widths (timm's definitions); "cpu_small" is ours: a 4-stage ConvNeXt small enough to train on a CPU core.
 ARCHS: dict[str, tuple[tuple[int, ...], tuple[int, ...]]] = {
@@ -37,10 +37,6 @@ ARCHS: dict[str, tuple[tuple[int, ...], tuple[int, ...]]] = {
 }
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-class CrossViewError(PengGeoError, ValueError):
-    """A cross-view model, checkpoint or data set is missing, malformed or does not match what was asked for."""
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,8 @@ import torch
 
 from peng_geo.crossview.checkpoint import load_backbone, save_model
 from peng_geo.crossview.data import FOVS, PairSet, Sample, batch_tensors
-from peng_geo.crossview.model import CrossViewError, CrossViewModel, ModelSpec, choose_device, infonce_loss
+from peng_geo.crossview.model import CrossViewModel, ModelSpec, choose_device, infonce_loss
+from peng_geo.errors import CrossViewError
 from peng_geo.fileio import atomic_write_bytes, atomic_write_json
 
 STATE_FILE = "train_state.pt"

@@ -4,12 +4,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
-from peng_geo.errors import PengGeoError
+from peng_geo.errors import ConfigError
 from peng_geo.numbers import is_finite_number, is_integer
-
-
-class ConfigError(PengGeoError, ValueError):
-    """A pipeline option has a bad value; the message names it."""
 
 
 MODES = ("graph", "hloc")

@@ -1,8 +1,9 @@
 """The reference store: views of every node, their features, per-edge pose priors and a visual-word index."""
+from peng_geo.errors import ReferenceStoreError
 from peng_geo.references.store import (DIRECTIONS, EdgePrior, PairPrior, PriorOptions, ReferenceStore, StoreConfig)
-from peng_geo.references.views import ReferenceError, View, ViewOptions
+from peng_geo.references.views import View, ViewOptions
 
-__all__ = ["DIRECTIONS", "EdgePrior", "PairPrior", "PriorOptions", "ReferenceStore", "StoreConfig", "ReferenceError",
+__all__ = ["DIRECTIONS", "EdgePrior", "PairPrior", "PriorOptions", "ReferenceStore", "StoreConfig", "ReferenceStoreError",
            "View", "ViewOptions", "precompute"]
 
 

@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from peng_geo.errors import ReferenceStoreError
 from peng_geo.fileio import atomic_path
-from peng_geo.references.views import ReferenceError
 from solvers import Pose
 
 DIRECTIONS = ("forward", "backward")   # facing u -> v along an edge, and v -> u
@@ -99,7 +99,7 @@ def write_edge_prior(path: Path, prior: EdgePrior) -> None:
 
 
 def read_edge_prior(path: Path, edge: int) -> EdgePrior | None:
-    """Read an edge file; None when absent. A corrupt file raises ReferenceError naming it."""
+    """Read an edge file; None when absent. A corrupt file raises ReferenceStoreError naming it."""
     import h5py
 
     if not path.is_file():
@@ -124,8 +124,8 @@ def read_edge_prior(path: Path, edge: int) -> EdgePrior | None:
                 clouds[d] = _read_cloud(gd["cloud"]) if "cloud" in gd else None
             adjustment = json.loads(h.attrs["adjustment"])
     except (OSError, KeyError, ValueError) as exc:
-        raise ReferenceError(f"edge prior file {path} is unreadable ({type(exc).__name__}: {exc}); delete it and "
-                             "rerun the precompute to rebuild it") from None
+        raise ReferenceStoreError(f"edge prior file {path} is unreadable ({type(exc).__name__}: {exc}); delete it and "
+                                  "rerun the precompute to rebuild it") from None
     return EdgePrior(edge, chain, poses, pairs, median, adjustment, clouds)
 
 

@@ -24,15 +24,14 @@ from typing import Any, Callable
 import numpy as np
 
 from matchers import FeatureStore
-from peng_geo.errors import UsageError
+from peng_geo.errors import ReferenceStoreError, SchedulerError, UsageError
 from peng_geo.fileio import atomic_path, atomic_write_json, remove_stale_temporaries
 from peng_geo.imagery import load_image, perspective_crop, save_image
 from peng_geo.numbers import is_integer
 from peng_geo.references.store import ReferenceStore, StoreConfig, view_key
-from peng_geo.references.views import ReferenceError, ViewOptions, views_of_node
+from peng_geo.references.views import ViewOptions, views_of_node
 # The dask scheduler checks live in a light module (the CLI runs them before importing this one); re-exported here.
-from peng_geo.scheduler import (SchedulerError, check_scheduler, connect_scheduler, parse_scheduler,  # noqa: F401
-                                scheduler_session)
+from peng_geo.scheduler import check_scheduler, connect_scheduler, parse_scheduler, scheduler_session  # noqa: F401
 # The task runner, shared with refine; re-exported here under its old name.
 from peng_geo.tasks import run_tasks  # noqa: F401
 
@@ -75,7 +74,7 @@ def compute_node(store: ReferenceStore, matcher: Any, node: int) -> None:
     """Write ``views/<node>.h5`` (and the crops) for one node."""
     path = store.street_image_path(node)
     if path is None:
-        raise ReferenceError(f"node {store.graph.node_ids[node]!r} has no street image")
+        raise ReferenceStoreError(f"node {store.graph.node_ids[node]!r} has no street image")
     image = load_image(path)
     h, w = image.shape[:2]
     opts: ViewOptions = store.config.views
@@ -139,7 +138,7 @@ def precompute(city: str | Path, store_dir: str | Path | None = None, config: St
     from peng_geo.locks import exclusive_lock
 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ReferenceError(f"workers must be a positive integer, got {workers!r}")
+        raise ReferenceStoreError(f"workers must be a positive integer, got {workers!r}")
     if config is not None:
         check_view_size(config.views.size)
     scheduler = check_scheduler(scheduler)
@@ -180,7 +179,7 @@ def _precompute_locked(store: ReferenceStore, city: str | Path, workers: int, sc
     report["outlier_nodes"] = g.outlier_nodes()   # probable wrong positions: said now, not after every query fails
     report["timings"]["total_s"] = time.perf_counter() - t0
     if not views:
-        raise ReferenceError(f"no reference view could be made for {city}: {report['failures']}")
+        raise ReferenceStoreError(f"no reference view could be made for {city}: {report['failures']}")
     atomic_write_json(store.report_file, report, indent=1)
     return report
 
@@ -210,7 +209,7 @@ def unusable_edges(store: ReferenceStore) -> list[dict[str, Any]]:
     for k in range(len(store.graph.edges)):
         try:
             prior = store.edge_prior(k)
-        except ReferenceError as exc:
+        except ReferenceStoreError as exc:
             out.append({"edge": k, "direction": None, "reason": str(exc)})
             continue
         if prior is None:
@@ -253,7 +252,7 @@ def build_index(store: ReferenceStore, views: list) -> None:
         if len(d):
             sample.append(d[rng.choice(len(d), size=min(per_view, len(d)), replace=False)])
     if not sample:
-        raise ReferenceError("the reference views have no features: cannot train a vocabulary")
+        raise ReferenceStoreError("the reference views have no features: cannot train a vocabulary")
     vocabulary = train_vocabulary(np.concatenate(sample).astype(np.float32), cfg.vocabulary_words)
     vectors = np.stack([vlad(store.features(v).descriptors.astype(np.float32), vocabulary) for v in views])
     VladIndex(vocabulary, [v.name for v in views], vectors).save(store.index_file)

@@ -32,6 +32,7 @@ import numpy as np
 
 import matchers
 from matchers import FeatureStore, Features
+from peng_geo.errors import ReferenceStoreError
 from peng_geo.fileio import atomic_write_json
 from peng_geo.graph.io import load_graph
 from peng_geo.graph.model import CityGraph
@@ -40,7 +41,7 @@ from peng_geo.geo import angle_diff_deg
 # this module, which reads them, both import it); re-exported here, where they were first defined.
 from peng_geo.references.edge_prior import (DIRECTIONS, EdgeCloud, EdgePrior, PairPrior,  # noqa: F401
                                             read_edge_prior)
-from peng_geo.references.views import ReferenceError, View, ViewOptions, parse_view_name
+from peng_geo.references.views import View, ViewOptions, parse_view_name
 from solvers import Camera, Observations, Pose
 
 FORMAT = "peng-geo/refstore"
@@ -105,9 +106,9 @@ class StoreConfig:
     def make_matcher(self) -> matchers.FeatureMatcher:
         m = matchers.get_matcher(self.matcher, **self.matcher_config)
         if not isinstance(m, matchers.FeatureMatcher):
-            raise ReferenceError(f"matcher {self.matcher!r} does not separate extraction from matching; the "
-                                 "reference store caches features, so it needs a feature matcher (sift, rootsift, "
-                                 "orb, akaze, disk_lightglue)")
+            raise ReferenceStoreError(f"matcher {self.matcher!r} does not separate extraction from matching; the "
+                                      "reference store caches features, so it needs a feature matcher (sift, rootsift, "
+                                      "orb, akaze, disk_lightglue)")
         return m
 
 
@@ -158,17 +159,17 @@ class ReferenceStore:
                 "graph_sha256": file_sha256(graph_path), "config": config.to_dict()}
         path = root / "store.json"
         if root.exists() and not root.is_dir():
-            raise ReferenceError(f"store path {root} exists and is not a folder")
+            raise ReferenceStoreError(f"store path {root} exists and is not a folder")
         if path.is_file():
             old = _read_json(path)
             if old.get("graph_sha256") != meta["graph_sha256"]:
-                raise ReferenceError(f"{root} was precomputed for another graph.json (sha256 differs); use another "
-                                     "--store folder or delete this one")
+                raise ReferenceStoreError(f"{root} was precomputed for another graph.json (sha256 differs); use "
+                                          "another --store folder or delete this one")
             if old.get("config") != json.loads(json.dumps(meta["config"])):
-                raise ReferenceError(f"{root} was precomputed with another configuration ({old.get('config')}); "
-                                     "use another --store folder or delete this one")
+                raise ReferenceStoreError(f"{root} was precomputed with another configuration ({old.get('config')}); "
+                                          "use another --store folder or delete this one")
         elif root.is_dir() and any(root.iterdir()):
-            raise ReferenceError(f"{root} is not empty and holds no store.json: refusing to write a store there")
+            raise ReferenceStoreError(f"{root} is not empty and holds no store.json: refusing to write a store there")
         else:
             atomic_write_json(path, meta, indent=1)
         return cls(root, city, graph, config, meta)
@@ -176,22 +177,22 @@ class ReferenceStore:
     @classmethod
     def open(cls, city: str | Path, root: str | Path | None = None, require_complete: bool = True) -> \
             "ReferenceStore":
-        """Open a precomputed store. Raises ReferenceError when it is missing, stale or (by default) incomplete."""
+        """Open a precomputed store. Raises ReferenceStoreError when it is missing, stale or (by default) incomplete."""
         city = _check_city(city)
         root = Path(root) if root is not None else cls.default_root(city)
         path = root / "store.json"
         if not path.is_file():
-            raise ReferenceError(f"no reference store at {root}: run `peng-geo precompute {city}` first")
+            raise ReferenceStoreError(f"no reference store at {root}: run `peng-geo precompute {city}` first")
         meta = _read_json(path)
         if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-            raise ReferenceError(f"{path}: not a peng-geo reference store of version {VERSION}")
+            raise ReferenceStoreError(f"{path}: not a peng-geo reference store of version {VERSION}")
         graph_path = city / "graph.json"
         if file_sha256(graph_path) != meta.get("graph_sha256"):
-            raise ReferenceError(f"{root} was precomputed for another version of {graph_path}: rerun "
-                                 f"`peng-geo precompute {city}` with a new --store folder")
+            raise ReferenceStoreError(f"{root} was precomputed for another version of {graph_path}: rerun "
+                                      f"`peng-geo precompute {city}` with a new --store folder")
         if require_complete and not (root / "report.json").is_file():
-            raise ReferenceError(f"the reference store {root} is incomplete (a precompute was interrupted?): rerun "
-                                 f"`peng-geo precompute {city}` to finish it")
+            raise ReferenceStoreError(f"the reference store {root} is incomplete (a precompute was interrupted?): "
+                                      f"rerun `peng-geo precompute {city}` to finish it")
         store = cls(root, city, load_graph(graph_path), StoreConfig.from_dict(meta["config"]), meta)
         if require_complete:
             store._check_files(city)
@@ -213,9 +214,9 @@ class ReferenceStore:
         if missing:
             names = ", ".join(str(p.relative_to(self.root)) for p in missing[:3])
             more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
-            raise ReferenceError(f"the reference store {self.root} is incomplete: {len(missing)} of its files are "
-                                 f"missing ({names}{more}; deleted or moved?): rerun `peng-geo precompute {city}` "
-                                 "to remake them")
+            raise ReferenceStoreError(f"the reference store {self.root} is incomplete: {len(missing)} of its files are "
+                                      f"missing ({names}{more}; deleted or moved?): rerun `peng-geo precompute {city}` "
+                                      "to remake them")
 
     # ------------------------------------------------------------------ paths
     def node_file(self, node: int) -> Path:
@@ -271,7 +272,7 @@ class ReferenceStore:
         """Whether any reference is a perspective photo (from report.json; True when a store predates the count)."""
         try:
             return int(_read_json(self.report_file).get("photo_views", 1)) > 0
-        except ReferenceError:
+        except ReferenceStoreError:
             return True
 
     def cloud_observations(self, cloud: EdgeCloud, renumber: np.ndarray | None = None) -> \
@@ -309,7 +310,7 @@ class ReferenceStore:
         for v in self.views_of(node):
             if v.name == name:
                 return v
-        raise ReferenceError(f"no view {name!r} in the reference store {self.root}")
+        raise ReferenceStoreError(f"no view {name!r} in the reference store {self.root}")
 
     def features(self, view: View, cache_size: int = 256) -> Features:
         """Local features of ``view`` (cached in memory, least recently used dropped first)."""
@@ -383,8 +384,8 @@ def view_key(view: View) -> str:
 def _check_city(city: str | Path) -> Path:
     city = Path(city)
     if not (city / "graph.json").is_file():
-        raise ReferenceError(f"{city} is not a city folder: it holds no graph.json (a city is a folder with "
-                             "graph.json and the images it references, e.g. one made by `peng-geo synth`)")
+        raise ReferenceStoreError(f"{city} is not a city folder: it holds no graph.json (a city is a folder with "
+                                  "graph.json and the images it references, e.g. one made by `peng-geo synth`)")
     return city
 
 
@@ -392,7 +393,8 @@ def _read_json(path: Path) -> dict:
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ReferenceError(f"{path} is unreadable ({exc}); delete the store folder and precompute again") from None
+        raise ReferenceStoreError(f"{path} is unreadable ({exc}); delete the store folder and precompute "
+                                  "again") from None
     if not isinstance(doc, dict):
-        raise ReferenceError(f"{path} does not hold a JSON object; delete the store folder and precompute again")
+        raise ReferenceStoreError(f"{path} does not hold a JSON object; delete the store folder and precompute again")
     return doc

@@ -22,16 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from peng_geo.errors import PengGeoError
+from peng_geo.errors import ReferenceStoreError
 from peng_geo.geo import angle_diff_deg
 from peng_geo.graph.camera import NodeCamera, photo_camera
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import camera_rotation
 from solvers import Camera, Pose
-
-
-class ReferenceError(PengGeoError, ValueError):
-    """The reference store cannot be built or read: a bad option, a store made for another graph, a corrupt entry."""
 
 
 @dataclass(frozen=True)
@@ -46,15 +42,15 @@ class ViewOptions:
 
     def __post_init__(self) -> None:
         if not 10.0 <= float(self.fov_deg) <= 170.0:
-            raise ReferenceError(f"view fov_deg must be in [10, 170] degrees, got {self.fov_deg}")
+            raise ReferenceStoreError(f"view fov_deg must be in [10, 170] degrees, got {self.fov_deg}")
         w, h = self.size
         if int(w) < 32 or int(h) < 32:
-            raise ReferenceError(f"view size must be at least 32 x 32 pixels, got {self.size}")
+            raise ReferenceStoreError(f"view size must be at least 32 x 32 pixels, got {self.size}")
         object.__setattr__(self, "size", (int(w), int(h)))
         if not 0.0 <= self.merge_deg < 90.0:
-            raise ReferenceError(f"merge_deg must be in [0, 90), got {self.merge_deg}")
+            raise ReferenceStoreError(f"merge_deg must be in [0, 90), got {self.merge_deg}")
         if not math.isfinite(self.camera_height_m):
-            raise ReferenceError(f"camera_height_m must be finite, got {self.camera_height_m}")
+            raise ReferenceStoreError(f"camera_height_m must be finite, got {self.camera_height_m}")
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "size": list(self.size)}

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from peng_geo.references.views import ReferenceError
+from peng_geo.errors import ReferenceStoreError
 
 
 def train_vocabulary(descriptors: np.ndarray, words: int, seed: int = 0) -> np.ndarray:
@@ -26,7 +26,7 @@ def train_vocabulary(descriptors: np.ndarray, words: int, seed: int = 0) -> np.n
 
     d = np.asarray(descriptors, dtype=np.float32)
     if d.ndim != 2 or len(d) < words:
-        raise ReferenceError(f"a vocabulary of {words} words needs at least {words} descriptors, got {d.shape}")
+        raise ReferenceStoreError(f"a vocabulary of {words} words needs at least {words} descriptors, got {d.shape}")
     rng = np.random.default_rng(seed)
     # k-means++ seeding costs N x K distance passes: seed on a subset, then iterate on everything
     subset = d[rng.choice(len(d), size=min(len(d), 20 * words), replace=False)]
@@ -93,15 +93,15 @@ class VladIndex:
         import h5py
 
         if not Path(path).is_file():
-            raise ReferenceError(f"no visual-word index at {path}: the precompute did not finish; rerun it")
+            raise ReferenceStoreError(f"no visual-word index at {path}: the precompute did not finish; rerun it")
         try:
             with h5py.File(path, "r") as h:
                 vocabulary = np.asarray(h["vocabulary"][()], np.float32)
                 vectors = np.asarray(h["vectors"][()], np.float32)
                 names = [n.decode() if isinstance(n, bytes) else str(n) for n in h["names"][()]]
         except (OSError, KeyError) as exc:
-            raise ReferenceError(f"{path} is not a readable visual-word index ({exc}); delete it and rerun "
-                                 "the precompute") from None
+            raise ReferenceStoreError(f"{path} is not a readable visual-word index ({exc}); delete it and rerun "
+                                      "the precompute") from None
         # float16 storage: renormalise so that similarities stay cosines
         norms = np.linalg.norm(vectors, axis=1, keepdims=True)
         vectors = np.divide(vectors, norms, out=np.zeros_like(vectors), where=norms > 0)

@@ -30,14 +30,10 @@ from typing import Any
 import cv2
 import numpy as np
 
-from peng_geo.errors import PengGeoError
+from peng_geo.errors import RefineError
 from peng_geo.geo import wrap_deg
 from peng_geo.graph.camera import NodeCamera, photo_camera
 from solvers import Camera
-
-
-class RefineError(PengGeoError, ValueError):
-    """The refinement cannot run: a bad option, a city without what it needs, a corrupt cache file."""
 
 
 @dataclass(frozen=True)

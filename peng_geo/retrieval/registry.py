@@ -6,7 +6,8 @@ import importlib
 from importlib import metadata
 from typing import Any, Callable, TypeVar
 
-from peng_geo.retrieval.base import RetrievalBackend, RetrievalError
+from peng_geo.errors import RetrievalError
+from peng_geo.retrieval.base import RetrievalBackend
 
 ENTRY_POINT_GROUP = "peng_geo.retrieval"
 _BUILTIN_MODULES = {"sameview": "peng_geo.retrieval.sameview", "gnss": "peng_geo.retrieval.gnss",

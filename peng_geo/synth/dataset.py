@@ -49,8 +49,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from peng_geo.errors import SynthError
-from peng_geo.fileio import OutsidePathError, atomic_write_json, resolve_inside
+from peng_geo.errors import OutsidePathError, SolverInputError, SynthError
+from peng_geo.fileio import atomic_write_json, resolve_inside
 from peng_geo.geo import LocalFrame, wrap_deg
 from peng_geo.graph.camera import NodeCamera
 from peng_geo.graph.io import load_graph, save_graph
@@ -651,7 +651,7 @@ def load_synth_city(root: str | Path) -> SynthCity:
         nodes, queries = _truth_from_manifest(root, man)
     except OutsidePathError:
         raise                                   # its own message: the entry, the path, the opt-in
-    except (KeyError, TypeError, ValueError, IndexError) as exc:
+    except (KeyError, TypeError, ValueError, IndexError, SolverInputError) as exc:   # Pose, Camera: wrong shapes
         raise SynthError(f"{man_path}: malformed entry ({type(exc).__name__}: {exc}); rerun the same `peng-geo "
                          "synth` command to rewrite it") from None
     if len(nodes) != graph.num_nodes:
