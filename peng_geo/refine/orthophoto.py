@@ -36,11 +36,12 @@ from typing import Any
 import cv2
 import numpy as np
 
+from peng_geo.errors import RefineError
 from peng_geo.fileio import atomic_write_bytes, atomic_write_json
 from peng_geo.geo import LocalFrame
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import save_image
-from peng_geo.refine.satellite import RefineError, RegistrationResult
+from peng_geo.refine.satellite import RegistrationResult
 
 TILE_SPAN_M = 50.0            # a cut tile spans 50 m (250 px at 0.2 m/px, the synthetic city's tiles): the
                               # registration's 20 m annulus plus its 10 m shift search must fit inside it
