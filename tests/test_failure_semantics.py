@@ -56,6 +56,43 @@ def test_every_exception_class_of_peng_geo_is_defined_in_errors_py():
     assert not stray, f"exception classes outside peng_geo/errors.py: {stray}"
 
 
+# ------------------------------------------------------------------------------------- corrupt files, still named
+# These handlers catch a library's ValueError (json, h5py) and used to catch our errors through it too; now that ours
+# are not ValueErrors they name them, so a corrupt file is still reported with the file's name, not as a bare error.
+def test_an_edge_prior_file_with_a_pose_of_the_wrong_shape_names_the_file(tmp_path):
+    import h5py
+
+    from peng_geo.references.edge_prior import read_edge_prior
+    path = tmp_path / "edge-0.h5"
+    with h5py.File(path, "w") as h:                      # what a torn write or a foreign file may hold
+        g = h.create_group("poses")
+        g["names"], g["R"], g["t"] = [b"v0"], np.zeros((1, 2, 2)), np.zeros((1, 3))
+    with pytest.raises(errors.ReferenceStoreError, match=f"edge prior file {path} is unreadable.*SolverInputError"):
+        read_edge_prior(path, 0)
+
+
+def test_a_checkpoint_whose_metadata_names_an_unknown_architecture_names_the_file(tmp_path):
+    import torch
+    from safetensors.torch import save_file
+
+    from peng_geo.crossview.checkpoint import META_KEY, load_model
+    path = tmp_path / "model.safetensors"
+    save_file({"w": torch.zeros(1)}, str(path), metadata={META_KEY: json.dumps({"spec": {"arch": "no-such-arch"}})})
+    with pytest.raises(errors.CrossViewError, match=f"weights file {path}: unreadable .*no-such-arch"):
+        load_model(path)
+
+
+def test_a_synthetic_manifest_with_a_pose_of_the_wrong_shape_names_the_file(tiny_dir, tmp_path):
+    import shutil
+    for name in ("graph.json", "manifest.json"):
+        shutil.copy(tiny_dir / name, tmp_path / name)
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    manifest["queries"][0]["R"] = [[1.0, 0.0], [0.0, 1.0]]
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(errors.SynthError, match="manifest.json: malformed entry .SolverInputError"):
+        load_synth_city(tmp_path)
+
+
 # ---------------------------------------------------------------------------------------------------- the batch
 @pytest.fixture(scope="module")
 def three_queries(tiny_store):

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from peng_geo.errors import ReferenceStoreError
+from peng_geo.errors import ReferenceStoreError, SolverInputError
 from peng_geo.fileio import atomic_path
 from solvers import Pose
 
@@ -123,7 +123,7 @@ def read_edge_prior(path: Path, edge: int) -> EdgePrior | None:
                                               np.asarray(gp["index_a"][()]), np.asarray(gp["index_b"][()])))
                 clouds[d] = _read_cloud(gd["cloud"]) if "cloud" in gd else None
             adjustment = json.loads(h.attrs["adjustment"])
-    except (OSError, KeyError, ValueError) as exc:
+    except (OSError, KeyError, ValueError, SolverInputError) as exc:   # h5py's, json's; a pose of the wrong shape
         raise ReferenceStoreError(f"edge prior file {path} is unreadable ({type(exc).__name__}: {exc}); delete it and "
                                   "rerun the precompute to rebuild it") from None
     return EdgePrior(edge, chain, poses, pairs, median, adjustment, clouds)
