@@ -69,15 +69,6 @@ def test_relative_pose_errors_of_known_perturbations():
     assert metrics.relative_pose_errors(Pose(np.eye(3), np.array([0, 0, 7.0])), truth) == pytest.approx((0, 0))
 
 
-def test_ray_intersection_and_chordal_mean():
-    target = np.array([3.0, -1.0, 2.0])
-    centres = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
-    dirs = (target - centres) / np.linalg.norm(target - centres, axis=1, keepdims=True)
-    assert np.allclose(methods.intersect_rays(centres, dirs), target, atol=1e-6)
-    Ra, Rb = (Rotation.from_euler("z", a, degrees=True).as_matrix() for a in (10, 30))
-    assert np.allclose(methods.chordal_mean([Ra, Rb]), Rotation.from_euler("z", 20, degrees=True).as_matrix())
-
-
 # ---------------------------------------------------------------------------------------------------- loaders
 @pytest.fixture(scope="module")
 def kitti_root(data_root: Path) -> Path:

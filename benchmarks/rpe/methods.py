@@ -2,16 +2,19 @@
 
 Paths (every one runs on the same cached matches of its matcher):
 
-* ``tri2``: triangulate the matches of the two neighbouring references (``solvers.triangulate``, its default
-  reprojection / angle / cheirality filters) with their poses, chain the query's matches to BOTH references onto
-  those 3D points, then PnP with an absolute solver.
+* ``tri2``: triangulate the matches of the two neighbouring references with their poses (the kernel's
+  ``solvers.triangulate_pair`` under :data:`TRIANGULATION`, the product's online filters), lift the query's matches
+  to BOTH references onto those 3D points (``solvers.lift_matches``, as stage 2's ``lift_to_3d``), then PnP with
+  an absolute solver.
 * ``tri4``: as ``tri2`` plus the outer pairs (refs[2], refs[0]) and (refs[1], refs[3]); a query keypoint takes its
   point from the nearest pair that has one (farther pairs triangulate worse, so they only fill in: never pooled on an
   equal footing).
 * ``rel``: relative pose from each neighbouring reference to the query with a relative solver; each gives the
   query's rotation and the bearing of its centre from that reference; the centre is the least-squares intersection
-  of the two bearing rays (the relative poses scaled between the references' known positions), the rotation the
-  chordal mean. With one reference (Strecha pairs) only the relative pose is evaluated.
+  of the two bearing rays (``solvers.intersect_rays``, in 3-D, barely pulled towards the references' mean centre:
+  :data:`REL_PRIOR_WEIGHT`), the rotation their chordal mean (``solvers.rotation_mean``): the kernel stage 2's
+  ``relative`` refinement uses, without its road-specific parts (horizontal rays, the pull towards the coarse
+  position, the projection onto the edge). With one reference (Strecha pairs) only the relative pose is evaluated.
 * ``mle`` / ``map`` / ``mle-index``: maximum-likelihood tracks and joint refinement / 2D-3D matching / ``mle`` with
   the query matched to every reference by one search in an offline feature index (``benchmarks.rpe.mle``).
 * ``baseline`` (matcher ``baseline`` = OpenCV SIFT, brute force, 0.8 ratio, no mutual check):
@@ -40,8 +43,10 @@ import numpy as np
 from benchmarks.rpe.cache import MatchCache, PairMatches
 from benchmarks.rpe.datasets import Item, View
 from benchmarks.rpe.metrics import FAILED, PoseErrors, relative_pose_errors
-from solvers import (ABSOLUTE_METHODS, RELATIVE_METHODS, Camera, Pose, estimate_absolute_pose,
-                     estimate_relative_pose, rotation_error_deg, triangulate)
+from benchmarks.rpe.tracks import feature_keys
+from solvers import (ABSOLUTE_METHODS, RELATIVE_METHODS, Camera, LiftSource, Pose, estimate_absolute_pose,
+                     estimate_relative_pose, intersect_rays, lift_matches, rotation_error_deg, rotation_mean,
+                     triangulate_pair)
 
 PATHS = ("tri2", "tri4", "mle", "mle-index", "map", "map-ba", "rel")
 #: Paths built on the references' feature tracks (``benchmarks.rpe.mle``).
@@ -57,6 +62,12 @@ MLE_THRESHOLDS_PX = (0.5, 1.0, 2.0, 4.0)
 MLE_SOLVERS = ("poselib",)
 RELATIVE_THRESHOLDS_PX = (0.5, 1.0, 2.0, 4.0)
 SOLVER_PACKAGES = {"pycolmap": "pycolmap", "poselib": "poselib"}
+#: The tri paths' filters on a reference pair's points (``solvers.triangulate_pair``): a point within 4 px of both
+#: matches, rays at least 1 deg apart, in front of both cameras.
+TRIANGULATION = {"max_reprojection_error_px": 4.0, "min_triangulation_angle_deg": 1.0, "min_depth": 0.0}
+#: The ``rel`` path's pull of the rays' meeting point towards the references' mean centre: only enough to keep
+#: (near-)parallel rays solvable; the rays alone decide the position (stage 2's road-specific pull is 1e-2).
+REL_PRIOR_WEIGHT = 1e-9
 
 
 # ---------------------------------------------------------------------------------------------------- matchers
@@ -312,39 +323,29 @@ def triangulate_plain(kp0: np.ndarray, kp1: np.ndarray, cam0: Camera, pose0: Pos
         return (Xh[:3] / Xh[3]).T
 
 
-def _ref_lookup(m_ref_pair: PairMatches, X: np.ndarray, valid: np.ndarray, side: int) -> dict:
-    """{feature index (or rounded pixel) of one side of a reference pair: its 3D point} over valid points."""
-    keys = m_ref_pair.indices[:, side] if m_ref_pair.indices is not None else \
-        [tuple(np.round(k, 1)) for k in (m_ref_pair.keypoints0 if side == 0 else m_ref_pair.keypoints1)]
-    return {(int(k) if not isinstance(k, tuple) else k): X[i] for i, k in enumerate(keys) if valid[i]}
-
-
 def chain_points(item: Item, prov: MatchProvider, path: str, plain: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """2D query points (M, 2) and their 3D points (M, 3) from the path's reference pairs, nearest pair first; a
-    query keypoint gets at most one point (the first found)."""
+    """2D query points (M, 2) and their 3D points (M, 3) from the path's reference pairs, nearest pair first
+    (``solvers.lift_matches``: a query keypoint gets at most one point, the first found). ``plain``: the baseline's
+    unfiltered ``cv2.triangulatePoints`` instead of the kernel's filtered triangulation."""
     q = item.query.name
-    p2d, p3d, taken = [], [], set()
+    sources, query_pixels = [], []
     for a, b in tri_pairs(item, path):
         ra, rb = item.refs[a], item.refs[b]
         m = prov.get(ra.name, rb.name)
         if plain:
             X = triangulate_plain(m.keypoints0, m.keypoints1, ra.camera, ra.pose, rb.camera, rb.pose)
-            valid = np.all(np.isfinite(X), axis=1)
+            rows = np.flatnonzero(np.all(np.isfinite(X), axis=1))
+            X = X[rows]
         else:
-            X, valid = triangulate(m.keypoints0, m.keypoints1, ra.camera, ra.pose, rb.camera, rb.pose)
+            X, rows = triangulate_pair(m.keypoints0, m.keypoints1, ra.camera, ra.pose, rb.camera, rb.pose,
+                                       **TRIANGULATION)
         for ref, side in ((ra, 0), (rb, 1)):
-            lookup = _ref_lookup(m, X, valid, side)
+            pair_keys = feature_keys(m, side)
             mq = prov.get(q, ref.name)
-            ref_keys = mq.indices[:, 1] if mq.indices is not None else [tuple(np.round(k, 1)) for k in mq.keypoints1]
-            q_keys = mq.indices[:, 0] if mq.indices is not None else [tuple(np.round(k, 1)) for k in mq.keypoints0]
-            for j, (rk, qk) in enumerate(zip(ref_keys, q_keys)):
-                rk = int(rk) if not isinstance(rk, tuple) else rk
-                qk = int(qk) if not isinstance(qk, tuple) else qk
-                if rk in lookup and qk not in taken:
-                    taken.add(qk)
-                    p2d.append(mq.keypoints0[j])
-                    p3d.append(lookup[rk])
-    return np.array(p2d, float).reshape(-1, 2), np.array(p3d, float).reshape(-1, 3)
+            sources.append(LiftSource(feature_keys(mq, 0), feature_keys(mq, 1), [pair_keys[r] for r in rows], X))
+            query_pixels.append(mq.keypoints0)
+    lifted = lift_matches(sources)
+    return lifted.select(query_pixels).astype(float).reshape(-1, 2), lifted.points
 
 
 def match_seconds(item: Item, prov: MatchProvider, path: str) -> float:
@@ -426,27 +427,6 @@ def solve_baseline_rel(item: Item, prov: MatchProvider) -> Estimate:
     return Estimate(None, rel, "", time.perf_counter() - start, match_s)
 
 
-def intersect_rays(centres: np.ndarray, directions: np.ndarray, damping: float = 1e-9) -> np.ndarray:
-    """Least-squares point nearest to rays (centres (K, 3), unit directions (K, 3)); a tiny pull towards the
-    centres' mean keeps (near-)parallel rays solvable. Returns (3,)."""
-    A = damping * np.eye(3)
-    b = damping * centres.mean(axis=0)
-    for c, d in zip(centres, directions):
-        P = np.eye(3) - np.outer(d, d)
-        A += P
-        b += P @ c
-    return np.linalg.solve(A, b)
-
-
-def chordal_mean(rotations: list[np.ndarray]) -> np.ndarray:
-    """The rotation nearest (Frobenius) to the mean of rotations (3, 3) each."""
-    u, _, vt = np.linalg.svd(np.mean(rotations, axis=0))
-    R = u @ vt
-    if np.linalg.det(R) < 0:
-        R = u @ np.diag([1, 1, -1]) @ vt
-    return R
-
-
 def solve_rel(item: Item, prov: MatchProvider, solver: str, max_error_px: float | None) -> Estimate:
     """Relative pose to refs[0] (and refs[1]) -> query rotation and centre by bearing-ray intersection."""
     start = time.perf_counter()
@@ -470,8 +450,8 @@ def solve_rel(item: Item, prov: MatchProvider, solver: str, max_error_px: float 
         return Estimate(None, None, reason, time.perf_counter() - start, match_s)
     if len(rels) < 2:  # one reference: relative pose only
         return Estimate(None, rels[0], "", time.perf_counter() - start, match_s)
-    R = chordal_mean(Rs)
-    C = intersect_rays(np.array(centres), np.array(dirs))
+    R = rotation_mean(Rs)
+    C = intersect_rays(np.array(centres), np.array(dirs), np.mean(centres, axis=0), REL_PRIOR_WEIGHT)
     return Estimate(Pose.from_center(R, C), rels[0], "", time.perf_counter() - start, match_s)
 
 
