@@ -38,7 +38,7 @@ from peng_geo.geo import angle_diff_deg
 from peng_geo.references.precompute import precompute
 from peng_geo.references.store import DIRECTIONS, PriorOptions, ReferenceStore, StoreConfig
 from peng_geo.refine import refine_city
-from peng_geo.refine.adjust import AdjustOptions
+from peng_geo.references.adjustment import AdjustOptions
 from peng_geo.refine.core import RefineOptions
 from peng_geo.synth import generate_city, load_synth_city
 from peng_geo.synth.queries import difficulty as difficulty_spec

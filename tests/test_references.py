@@ -208,3 +208,122 @@ def test_the_stores_triangulated_points_lie_on_the_scenes_surfaces(easy_store):
     assert len(points) > 5000
     distance = _distance_to_scene(points, scene.walls)
     assert np.median(distance) < 0.5 and np.mean(distance < 1.0) > 0.7, (np.median(distance), np.mean(distance < 1.0))
+
+
+# ---------------------------------------------------------------------------------------------------- adjustment
+def test_both_adjustments_read_one_metadata_accuracy_and_one_relative_accuracy():
+    """The precompute's per-edge adjustment and refine's city-wide one resolve the metadata accuracy by the same rule
+    (configured, else the graph's declaration, else the one default) and weigh relative poses with the same
+    accuracy: changing either in one place changes both."""
+    from peng_geo.references.adjustment import AdjustOptions
+    from peng_geo.references.observations import MetadataAccuracy
+    from peng_geo.references.priors import edge_adjust_options
+    from peng_geo.references.store import PriorOptions
+
+    for metadata, configured in (({}, (None, None)), ({"gnss_sigma_m": 0.3, "yaw_sigma_deg": 0.7}, (None, None)),
+                                 ({"gnss_sigma_m": 0.3}, (4.0, 6.0))):
+        graph = _cross()
+        graph.metadata.update(metadata)
+        priors = PriorOptions(gnss_sigma_m=configured[0], yaw_sigma_deg=configured[1])
+        refine = AdjustOptions(gnss_sigma_m=configured[0], yaw_sigma_deg=configured[1])
+        expected = MetadataAccuracy(configured[0] if configured[0] is not None else
+                                    metadata.get("gnss_sigma_m", MetadataAccuracy().position_sigma_m),
+                                    configured[1] if configured[1] is not None else
+                                    metadata.get("yaw_sigma_deg", MetadataAccuracy().yaw_sigma_deg))
+        assert priors.accuracy(graph) == refine.accuracy(graph) == expected
+        edge = edge_adjust_options(priors.accuracy(graph))
+        assert edge.accuracy(graph) == expected          # the edge problem is told the store's accuracy
+    assert edge.relative == AdjustOptions().relative      # one relative-pose accuracy for both adjustments
+    assert not hasattr(PriorOptions(), "relative_rotation_sigma_deg")
+    assert MetadataAccuracy(0.0, 2.0).exact and not MetadataAccuracy(0.1, 0.1).exact
+
+
+def _hand_made_edge(yaw_error_deg: np.ndarray, xy_error_m: np.ndarray, wrong_pair: int | None = None):
+    """A bent road of 7 references 10 m apart (one edge: junction, 5 secondary nodes, junction) whose stored poses
+    are the truth plus the given errors; the relative poses between consecutive references, both ways along the
+    road, are the true ones (``wrong_pair``: that pair's forward rotation 15 deg off, a pose locked onto a repeated
+    facade). Returns (a stand-in store, views, measurements, true centres (7, 2), true yaws (7,))."""
+    from types import SimpleNamespace
+
+    from peng_geo.geo import LocalFrame
+    from peng_geo.references.observations import RelativeObservation
+    from peng_geo.references.priors import _Measured
+    from peng_geo.references.store import PriorOptions
+    from peng_geo.references.views import View
+    from solvers import Camera
+
+    bearing = np.radians([80.0, 85.0, 90.0, 95.0, 100.0, 105.0])          # the road turns 25 deg along the edge
+    true_xy = np.vstack([[0.0, 0.0], np.cumsum(10.0 * np.column_stack([np.sin(bearing), np.cos(bearing)]), 0)])
+    true_yaw = np.degrees(np.concatenate([bearing, bearing[-1:]]))
+    frame = LocalFrame(52.52, 13.40)
+    lat, lon = frame.to_latlon(true_xy + xy_error_m)
+    graph = CityGraph.from_chains(node_ids=[f"n{i}" for i in range(7)], lat=lat, lon=lon, chains=[list(range(7))],
+                                  yaw_deg=true_yaw + yaw_error_deg, frame=frame,
+                                  metadata={"gnss_sigma_m": 1.0, "yaw_sigma_deg": 2.0})
+    true_xy = graph.xy - xy_error_m                    # the truth in the graph's own frame (round trip through lat/lon)
+    cam = Camera(320.0, 320.0, 320.0, 240.0, 640, 480)
+
+    def pose(xy: np.ndarray, yaw: float) -> Pose:
+        return Pose.from_center(camera_rotation(float(yaw)), np.array([xy[0], xy[1], 2.5]))
+
+    views = [View(f"n{i}@h", i, float(graph.yaw_deg[i]), cam, pose(graph.xy[i], graph.yaw_deg[i])) for i in range(7)]
+    truth = [pose(true_xy[i], true_yaw[i]) for i in range(7)]
+    measured = []
+    for i in range(6):
+        for a, b, direction in ((i, i + 1, "forward"), (i + 1, i, "backward")):
+            rel = truth[b] @ truth[a].inverse()
+            if wrong_pair is not None and (a, b) == (wrong_pair, wrong_pair + 1):
+                rel = Pose(camera_rotation(15.0) @ camera_rotation(0.0).T @ rel.R, rel.t)   # 15 deg about the vertical
+            obs = RelativeObservation.from_pose(views[a], views[b], rel, 200, "edge")
+            measured.append(_Measured(direction, views[a], views[b], obs, np.zeros((0, 2)), np.zeros((0, 2)),
+                                      np.zeros((0, 2), int)))
+    store = SimpleNamespace(graph=graph, config=SimpleNamespace(priors=PriorOptions()))
+    return store, views, measured, true_xy, true_yaw
+
+
+def _pose_errors_deg(xy: np.ndarray, yaw: np.ndarray, true_xy: np.ndarray, true_yaw: np.ndarray) -> \
+        tuple[np.ndarray, np.ndarray]:
+    """(yaw errors (N,), bearing errors of the N - 1 consecutive segments (N - 1,)), degrees, each minus the mean yaw
+    error: what the relative poses of consecutive pairs correct (relative yaws and the directions between cameras),
+    not the turn and offset the whole edge shares nor the segments' lengths (directions carry no scale)."""
+    seg, true_seg = np.diff(xy, axis=0), np.diff(true_xy, axis=0)
+    bearing = np.degrees(np.arctan2(seg[:, 0], seg[:, 1]) - np.arctan2(true_seg[:, 0], true_seg[:, 1]))
+    yaw_error = yaw - true_yaw
+    return yaw_error - yaw_error.mean(), (bearing + 180.0) % 360.0 - 180.0 - yaw_error.mean()
+
+
+@pytest.mark.parametrize("wrong_pair", [None, 2])
+def test_the_edge_adjustment_recovers_a_hand_made_edges_relative_geometry(wrong_pair):
+    """Stored poses ~1 m and ~2 deg off the truth (independent per node; relative yaws up to 5 deg and segment
+    bearings 6 deg off), exact relative poses (and, parametrised, one of them 15 deg wrong, which the robust loss must
+    overrule): the adjusted edge has the true relative yaws and the true directions between consecutive cameras, up
+    to the one turn the whole edge shares (the truth: every node's yaw error equal, and every segment turned by it)."""
+    from peng_geo.references.priors import adjust_edge
+
+    rng = np.random.default_rng(3)
+    store, views, measured, true_xy, true_yaw = _hand_made_edge(rng.normal(0.0, 2.0, 7), rng.normal(0.0, 0.8, (7, 2)),
+                                                                wrong_pair)
+    corrections, info = adjust_edge(store, views, measured)
+    d = np.array([corrections[i] for i in range(7)])
+    assert info["adjusted"] and info["relative_poses"] == 12
+    yaw_before, bearing_before = _pose_errors_deg(store.graph.xy, store.graph.yaw_deg, true_xy, true_yaw)
+    yaw_after, bearing_after = _pose_errors_deg(store.graph.xy + d[:, :2], store.graph.yaw_deg + d[:, 2], true_xy,
+                                                true_yaw)
+    assert np.abs(yaw_before).max() > 4.0 and np.abs(bearing_before).max() > 5.0
+    # measured: 0.03 / 0.05 deg (the priors' pull), 0.03 / 0.12 deg with the wrong pair (a quadratic loss: degrees)
+    tolerance = 0.1 if wrong_pair is None else 0.3
+    assert np.abs(yaw_after).max() < tolerance and np.abs(bearing_after).max() < tolerance, (yaw_after, bearing_after)
+
+
+def test_exact_metadata_is_not_adjusted():
+    from dataclasses import replace
+
+    from peng_geo.references.priors import adjust_edge
+
+    store, views, measured, _, _ = _hand_made_edge(np.ones(7), np.ones((7, 2)))
+    store.graph.metadata["gnss_sigma_m"] = 0.0
+    corrections, info = adjust_edge(store, views, measured)
+    assert not info["adjusted"] and all(not c.any() for c in corrections.values())
+    store.graph.metadata["gnss_sigma_m"] = 1.0
+    store.config.priors = replace(store.config.priors, adjust=False)
+    assert not adjust_edge(store, views, measured)[1]["adjusted"]

@@ -224,8 +224,8 @@ def _straight_road_problem(use_scale: bool, spacings_m: np.ndarray | None = None
     (11, 2) and the solved ones."""
     from peng_geo.geo import LocalFrame
     from peng_geo.graph.model import CityGraph
-    from peng_geo.refine.adjust import AdjustOptions, Problem, _rotations
-    from peng_geo.refine.relative import RelativeObservation, ScaleObservation
+    from peng_geo.references.adjustment import AdjustOptions, Problem, _rotations
+    from peng_geo.references.observations import RelativeObservation, ScaleObservation
     from peng_geo.refine.satellite import RegistrationResult
 
     spacings_m = np.full(10, 10.0) if spacings_m is None else np.asarray(spacings_m, dtype=float)

@@ -3,16 +3,17 @@
 For each direction along an edge (facing u -> v, and v -> u) the views of consecutive chain nodes are matched and
 their relative pose estimated. The metadata poses of the edge's nodes are then adjusted, all at once, to agree with
 those relative poses (rotation and translation direction) and with their own metadata (GNSS position and compass yaw
-priors), by robust least squares (``scipy.optimize.least_squares`` on residuals in units of their sigma, with the
-Cauchy loss by default, whose pull vanishes for a gross outlier such as a relative pose locked onto a repeated
-facade; relative poses with fewer than ``adjust_min_inliers`` inliers are left out). Relative geometry cannot remove the offset a drive's
-positions share (GNSS errors are correlated along it); it removes the scatter between neighbours, the yaw jitter, and
-junction nodes disagreeing with the drive. Metric 3D points are then triangulated between consecutive views with the
-adjusted poses (per pair, for refinement's spacing ratios), and, what stage 2 localises against, **one consistent
-cloud per direction**: the matches of every pair of views up to ``cloud_max_span`` apart whose frusta overlap
-(``references.covisibility``) are joined into multi-view tracks and each track is triangulated once from all its
-observations by maximum likelihood (``solvers.tracks``), so neighbouring references' points agree. The edge's median
-rotation per direction is the rotation of the median adjusted heading (the paper's zeta_r^E).
+priors): the adjustment of ``peng-geo refine`` (:class:`peng_geo.references.adjustment.Problem`) on the edge's nodes,
+without satellite or spacing ratios (robust least squares on residuals in units of their sigma; the Cauchy loss makes
+the pull of a gross outlier such as a relative pose locked onto a repeated facade vanish; relative poses with fewer
+than ``adjust_min_inliers`` inliers are left out). Relative geometry cannot remove the offset a drive's positions
+share (GNSS errors are correlated along it, and the GNSS prior says so); it removes the scatter between neighbours,
+the yaw jitter, and junction nodes disagreeing with the drive. Metric 3D points are then triangulated between
+consecutive views with the adjusted poses (per pair, for refinement's spacing ratios), and, what stage 2 localises
+against, **one consistent cloud per direction**: the matches of every pair of views up to ``cloud_max_span`` apart
+whose frusta overlap (``references.covisibility``) are joined into multi-view tracks and each track is triangulated
+once from all its observations by maximum likelihood (``solvers.tracks``), so neighbouring references' points agree.
+The edge's median rotation per direction is the rotation of the median adjusted heading (the paper's zeta_r^E).
 
 Panorama crops face along the road, so an edge has a chain per direction (views facing u -> v, and v -> u). A
 perspective photo is a fully posed camera that may face anywhere (a facade across the path): it joins both
@@ -46,10 +47,12 @@ import numpy as np
 
 from peng_geo.geo import horizontal_similarity, wrap_deg
 from peng_geo.imagery import camera_rotation
+from peng_geo.references.adjustment import AdjustOptions, Problem
 from peng_geo.references.covisibility import frustum_overlap
 # The edge file's value types and its reading and writing (read_edge_prior / write_edge_prior re-exported here).
 from peng_geo.references.edge_prior import (DIRECTIONS, EdgeCloud, EdgePrior, PairPrior,  # noqa: F401
                                             read_edge_prior, write_edge_prior)
+from peng_geo.references.observations import MetadataAccuracy, RelativeObservation
 from peng_geo.references.store import ReferenceStore
 from peng_geo.references.views import View, closest_view
 from solvers import Pose, estimate_relative_pose, triangulate
@@ -58,16 +61,26 @@ from solvers.tracks import PairLinks, build_tracks
 
 @dataclass(frozen=True)
 class _Measured:
-    """A relative pose between two consecutive views (photos: covisible successors) and the matches behind it."""
+    """The matches of two consecutive views (photos: covisible successors) facing ``direction``, and their relative
+    pose where RANSAC found one (``observation``, the one relative-observation type, None where it failed): what the
+    edge's triangulation and chaining need besides the observation, the views themselves and their matches."""
 
     direction: str
     view_a: View
     view_b: View
-    relative: Pose | None
-    inliers: int
-    kpts_a: np.ndarray
-    kpts_b: np.ndarray
+    observation: RelativeObservation | None
+    kpts_a: np.ndarray      # (M, 2) pixels in a, one row per match
+    kpts_b: np.ndarray      # (M, 2) pixels in b
     index: np.ndarray       # (M, 2) keypoint indices of the matches
+
+    @property
+    def relative(self) -> Pose | None:
+        """The relative pose cam_b-from-cam_a (|t| = 1), None where RANSAC failed."""
+        return None if self.observation is None else self.observation.pose
+
+    @property
+    def inliers(self) -> int:
+        return 0 if self.observation is None else self.observation.inliers
 
 
 def chain_headings(store: ReferenceStore, edge: int) -> list[tuple[int, float]]:
@@ -83,11 +96,12 @@ def chain_headings(store: ReferenceStore, edge: int) -> list[tuple[int, float]]:
 
 def chain_views(store: ReferenceStore, edge: int, direction: str, trust_frusta: bool = True) -> list[View]:
     """The views along ``edge`` usable by a query facing ``direction``, in chain order u -> v: per node its crop
-    facing that way (within 45 deg of the road), and its photos whatever they face (see the module docstring);
-    a photo whose metadata frustum overlaps no other view of the chain is left out (it cannot be triangulated),
-    unless ``trust_frusta`` is False (photos chained from their images: their metadata frusta are not to be
-    trusted)."""
+    facing that way (within ``PriorOptions.view_heading_tolerance_deg`` of the road), and its photos whatever they
+    face (see the module docstring); a photo whose metadata frustum overlaps no other view of the chain is left out
+    (it cannot be triangulated), unless ``trust_frusta`` is False (photos chained from their images: their metadata
+    frusta are not to be trusted)."""
     flip = 0.0 if direction == "forward" else 180.0
+    tolerance = store.config.priors.view_heading_tolerance_deg
     views: list[View] = []
     for node, heading in chain_headings(store, edge):
         node_views = store.views_of(node)
@@ -95,7 +109,7 @@ def chain_views(store: ReferenceStore, edge: int, direction: str, trust_frusta: 
         crops = [v for v in node_views if v.is_crop]
         picked = list(photos)
         if crops and math.isfinite(heading):
-            v = closest_view(crops, (heading + flip) % 360.0, max_diff_deg=45.0)
+            v = closest_view(crops, (heading + flip) % 360.0, max_diff_deg=tolerance)
             if v is not None:
                 picked.append(v)
         for v in picked:
@@ -169,8 +183,8 @@ def _measure(store: ReferenceStore, matcher: Any, edge: int, by_images: bool) ->
             rel = relatives[(va.name, vb.name)]
             # Every match is kept for triangulation: its reprojection error under the (adjusted) known poses is
             # the check, and it keeps points that the 1-pixel epipolar RANSAC threshold would drop.
-            measured.append(_Measured(direction, va, vb, rel.pose if rel.success else None,
-                                      rel.num_inliers if rel.success else 0, m.keypoints0, m.keypoints1, m.indices))
+            obs = RelativeObservation.from_pose(va, vb, rel.pose, rel.num_inliers, "edge") if rel.success else None
+            measured.append(_Measured(direction, va, vb, obs, m.keypoints0, m.keypoints1, m.indices))
     return views_by_dir, measured, matches
 
 
@@ -209,61 +223,40 @@ def _adjusted_pose(view: View, correction: np.ndarray) -> Pose:
     return Pose.from_center(camera_rotation(view.heading_deg + correction[2]), C)
 
 
-def relative_yaw_deg(R: np.ndarray) -> float:
-    """The yaw of a level camera b relative to a level camera a (degrees, clockwise) from R = cam_b-from-cam_a."""
-    return math.degrees(math.atan2(-R[0, 2], R[2, 2]))
+def edge_adjust_options(accuracy: MetadataAccuracy) -> AdjustOptions:
+    """The options of the per-edge adjustment: refine's (the same relative-pose accuracy, robust loss and GNSS
+    correlation along a drive) with the edge's metadata accuracy, and without what an edge does not have: satellite
+    registrations, and spacing ratios (measured from the points this adjustment's poses triangulate); one pass (the
+    graduated floors are the satellite's)."""
+    return AdjustOptions(gnss_sigma_m=accuracy.position_sigma_m, yaw_sigma_deg=accuracy.yaw_sigma_deg,
+                         use_satellite=False, use_scale=False, graduated_floors=(0.0,))
 
 
 def adjust_edge(store: ReferenceStore, views: list[View], measured: list[_Measured]) -> tuple[dict[int, np.ndarray],
                                                                                              dict[str, Any]]:
-    """Per node of the edge, the correction (dx, dy metres, dyaw degrees) that best explains the relative poses and
-    the priors. Every view is a level crop, so a relative pose gives two numbers: the relative yaw of the two views,
-    and the bearing from a to b (seen from a, turned by a's yaw); their residuals and the priors' are in sigmas."""
-    from scipy.optimize import least_squares
-
+    """Per node of the edge, the correction (3,) = (dx, dy metres, dyaw degrees) that best explains the relative
+    poses with at least ``adjust_min_inliers`` inliers and the metadata priors: refine's adjustment
+    (:class:`~peng_geo.references.adjustment.Problem`) on the edge's nodes, with :func:`edge_adjust_options`. Every
+    view is level (the problem's cameras are). Exact metadata (a zero sigma) is not adjusted."""
     opts = store.config.priors
-    meta = store.graph.metadata
-    # The metadata's accuracy: as configured, else as the graph declares it, else typical GNSS / compass figures.
-    # Zero means exact metadata: nothing to adjust.
-    sigma_xy = float(opts.gnss_sigma_m if opts.gnss_sigma_m is not None else meta.get("gnss_sigma_m", 1.5))
-    sigma_yaw = float(opts.yaw_sigma_deg if opts.yaw_sigma_deg is not None else meta.get("yaw_sigma_deg", 2.0))
+    accuracy = opts.accuracy(store.graph)
     nodes = sorted({v.node for v in views})
-    col = {n: k for k, n in enumerate(nodes)}
-    usable = [m for m in measured if m.relative is not None and m.inliers >= opts.adjust_min_inliers]
+    usable = [m.observation for m in measured if m.observation is not None and m.inliers >= opts.adjust_min_inliers]
     info: dict[str, Any] = {"nodes": len(nodes), "relative_poses": len(usable), "adjusted": False}
     zero = {n: np.zeros(3) for n in nodes}
-    if not opts.adjust or not usable or sigma_xy <= 0 or sigma_yaw <= 0:
+    if not opts.adjust or not usable or accuracy.exact:
         return zero, info
-    a = np.array([col[m.view_a.node] for m in usable])
-    b = np.array([col[m.view_b.node] for m in usable])
-    h_a = np.array([m.view_a.heading_deg for m in usable])
-    h_b = np.array([m.view_b.heading_deg for m in usable])
-    C_a = np.array([m.view_a.pose.center[:2] for m in usable])
-    C_b = np.array([m.view_b.pose.center[:2] for m in usable])
-    yaw_meas = np.array([relative_yaw_deg(m.relative.R) for m in usable])
-    c = np.array([-(m.relative.R.T @ m.relative.t) for m in usable])       # centre of b in a's camera frame
-    alpha_meas = np.degrees(np.arctan2(c[:, 0], c[:, 2]))                   # its bearing relative to a's axis
-    s_rot, s_dir = opts.relative_rotation_sigma_deg, opts.relative_direction_sigma_deg
-
-    def residuals(x: np.ndarray) -> np.ndarray:
-        d = x.reshape(-1, 3)
-        r_rot = wrap_deg((h_b + d[b, 2]) - (h_a + d[a, 2]) - yaw_meas) / s_rot
-        delta = (C_b + d[b, :2]) - (C_a + d[a, :2])
-        bearing = np.degrees(np.arctan2(delta[:, 0], delta[:, 1]))
-        r_dir = wrap_deg(bearing - (h_a + d[a, 2] + alpha_meas)) / s_dir
-        return np.concatenate([d[:, 0] / sigma_xy, d[:, 1] / sigma_xy, d[:, 2] / sigma_yaw, r_rot, r_dir])
-
-    x0 = np.zeros(3 * len(nodes))
-    sol = least_squares(residuals, x0, loss=opts.adjust_loss, f_scale=1.0, 
-                        x_scale=np.tile([sigma_xy, sigma_xy, sigma_yaw], len(nodes)), max_nfev=200)
-    d = sol.x.reshape(-1, 3)
-    info.update(adjusted=bool(sol.status > 0), evaluations=int(sol.nfev),
-                cost_before=float(0.5 * np.sum(residuals(x0) ** 2)),
-                cost_after=float(0.5 * np.sum(residuals(sol.x) ** 2)),
-                max_shift_m=float(np.max(np.hypot(d[:, 0], d[:, 1]))), max_yaw_deg=float(np.max(np.abs(d[:, 2]))))
-    if sol.status <= 0:
+    height = {v.node: float(v.pose.center[2]) for v in views}     # a node's views share its camera centre
+    problem = Problem(store.graph, None, {}, usable, np.array([height[n] for n in nodes]),
+                      edge_adjust_options(accuracy), nodes=nodes)
+    sol = problem.solve()
+    shift = np.hypot(sol.dxy[:, 0], sol.dxy[:, 1])
+    info.update(adjusted=sol.info["success"], evaluations=sol.info["nfev"], cost_before=sol.info["cost_before"],
+                cost_after=sol.info["cost_after"], max_shift_m=float(shift.max()),
+                max_yaw_deg=float(np.abs(sol.dyaw).max()))
+    if not sol.info["success"]:
         return zero, info
-    return {n: d[col[n]] for n in nodes}, info
+    return {n: np.array([*sol.dxy[k], sol.dyaw[k]]) for k, n in enumerate(nodes)}, info
 
 
 def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePrior:
@@ -284,7 +277,7 @@ def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePr
         # adjustment then stays near it (forward motion trades a camera's error along the road for its points'
         # depths). Poses chained from the images' own relative poses start it where the images agree.
         chained, chain_info = chain_from_images(list(all_views.values()), measured, poses, opts.adjust_min_inliers,
-                                                _metadata_sigmas(store)[0])
+                                                opts.accuracy(store.graph).position_sigma_m)
         poses = {**poses, **chained}
         info["image_chain"] = chain_info
     clouds = _clouds(views_by_dir, poses, matches, opts)
@@ -331,15 +324,7 @@ def _chained_from_images(store: ReferenceStore, edge: int) -> bool:
     opts = store.config.priors
     views = [v for node, _ in chain_headings(store, edge) for v in store.views_of(node)]
     return (opts.bundle_adjust and opts.image_chain and bool(views) and not all(v.is_level for v in views)
-            and _metadata_sigmas(store)[0] >= opts.image_chain_min_sigma_m)
-
-
-def _metadata_sigmas(store: ReferenceStore) -> tuple[float, float]:
-    """(position sigma m, rotation sigma deg) of the references' metadata: the store's options, else the graph's."""
-    opts, meta = store.config.priors, store.graph.metadata
-    sigma_xy = float(opts.gnss_sigma_m if opts.gnss_sigma_m is not None else meta.get("gnss_sigma_m", 1.5))
-    sigma_rot = float(opts.yaw_sigma_deg if opts.yaw_sigma_deg is not None else meta.get("yaw_sigma_deg", 2.0))
-    return sigma_xy, sigma_rot
+            and opts.accuracy(store.graph).position_sigma_m >= opts.image_chain_min_sigma_m)
 
 
 #: Chained (or image-adjusted) poses that fit the metadata worse than this many of its sigmas (RMS) are rejected.
@@ -505,8 +490,9 @@ def adjust_photos(store: ReferenceStore, views_by_dir: dict[str, list[View]], po
     from solvers import PosePriors, bundle_adjust_with_priors, rotation_error_deg
 
     opts = store.config.priors
-    sigma_xy, sigma_rot = _metadata_sigmas(store)
-    sigma_xy, sigma_rot = max(sigma_xy, opts.ba_min_center_sigma_m), max(sigma_rot, opts.ba_min_rotation_sigma_deg)
+    accuracy = opts.accuracy(store.graph)
+    sigma_xy = max(accuracy.position_sigma_m, opts.ba_min_center_sigma_m)
+    sigma_rot = max(accuracy.yaw_sigma_deg, opts.ba_min_rotation_sigma_deg)
     problem = _cloud_problem(store, views_by_dir, poses, clouds, min_views=2)
     if problem is None:
         return poses, {"adjusted": False, "reason": "no cloud to adjust"}
@@ -538,7 +524,7 @@ def adjust_photos_from_images(store: ReferenceStore, views_by_dir: dict[str, lis
     cloud, views, names, obs, cams, before = problem
     _, refined, err = bundle_adjust_images(cloud.points3D, obs, cams, loss_scale_px=1.0)
     placed, scale, residual = _placed_on_metadata(dict(zip(names, refined)), {n: views[n].pose for n in names})
-    rms, sigma = float(np.sqrt(np.mean(residual ** 2))), _metadata_sigmas(store)[0]
+    rms, sigma = float(np.sqrt(np.mean(residual ** 2))), store.config.priors.accuracy(store.graph).position_sigma_m
     if rms > CHAIN_MAX_FIT_SIGMAS * sigma:
         return poses, {"adjusted": False, "reason": f"the adjusted poses fit the metadata to {rms:.2f} m RMS (more "
                                                     f"than {CHAIN_MAX_FIT_SIGMAS:g} x {sigma:g} m): not used"}

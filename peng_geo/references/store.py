@@ -41,11 +41,13 @@ from peng_geo.geo import angle_diff_deg
 # this module, which reads them, both import it); re-exported here, where they were first defined.
 from peng_geo.references.edge_prior import (DIRECTIONS, EdgeCloud, EdgePrior, PairPrior,  # noqa: F401
                                             read_edge_prior)
+from peng_geo.references.observations import MetadataAccuracy
 from peng_geo.references.views import View, ViewOptions, parse_view_name
 from solvers import Camera, Observations, Pose
 
 FORMAT = "peng-geo/refstore"
-VERSION = 2   # 2: edge files hold one consistent point cloud per direction (EdgeCloud)
+VERSION = 3   # 2: edge files hold one consistent point cloud per direction (EdgeCloud); 3: the per-edge adjustment is
+              # refine's (references.adjustment), so version-2 edge files hold other adjusted poses
 
 
 @dataclass(frozen=True)
@@ -59,13 +61,13 @@ class PriorOptions:
     triangulation_max_error_px: float = 3.0
     min_triangulation_angle_deg: float = 1.0
     triangulation_refine_iterations: int = 0   # Gauss-Newton steps on the pixel error after DLT (3 measured no better)
-    adjust: bool = True              # adjust the edge's reference poses to the relative poses (robust least squares)
-    gnss_sigma_m: float | None = None   # sigma of the metadata positions; None: graph metadata "gnss_sigma_m", else 1.5
-    yaw_sigma_deg: float | None = None  # sigma of the metadata yaws; None: graph metadata "yaw_sigma_deg", else 2.0
-    relative_rotation_sigma_deg: float = 0.3
-    relative_direction_sigma_deg: float = 1.5
+    adjust: bool = True              # adjust the edge's reference poses to the relative poses (priors.adjust_edge:
+                                     # refine's adjustment on the edge; its relative-pose accuracy is AdjustOptions')
+    gnss_sigma_m: float | None = None   # sigma of the metadata positions and yaws; None: as the graph declares, else
+    yaw_sigma_deg: float | None = None  # MetadataAccuracy's defaults (MetadataAccuracy.resolve, see accuracy())
     adjust_min_inliers: int = 30     # relative poses with fewer inliers are not used by the adjustment
-    adjust_loss: str = "cauchy"      # scipy least_squares loss: a wrong relative pose must not drag its nodes
+    view_heading_tolerance_deg: float = 45.0   # a crop stands for its node along a road (priors.chain_views) or
+                                     # across a junction (refine.relative.crossing_pairs) when it faces within this
     cloud_max_span: int = 3          # the edge's cloud matches views up to this many apart along the chain ...
     min_covisibility: float = 0.05   # ... whose frusta overlap at least this much (peng_geo.references.covisibility)
     cloud_min_angle_deg: float = 0.5  # a track's widest ray angle; far points ahead of a forward-moving camera keep
@@ -77,6 +79,10 @@ class PriorOptions:
     image_chain: bool = True                # photo edges whose GNSS sigma is at least image_chain_min_sigma_m start
     image_chain_min_sigma_m: float = 0.5    # the adjustment from poses chained from the images, not the metadata
                                             # (priors.chain_from_images)
+
+    def accuracy(self, graph: CityGraph) -> MetadataAccuracy:
+        """The metadata accuracy of ``graph``'s references under these options."""
+        return MetadataAccuracy.resolve(graph.metadata, self.gnss_sigma_m, self.yaw_sigma_deg)
 
 
 @dataclass(frozen=True)

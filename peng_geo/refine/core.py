@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from peng_geo.errors import RefineError
 from peng_geo.fileio import atomic_write_json, link_source_images, resolve_inside
 from peng_geo.geo import wrap_deg
 from peng_geo.graph.camera import NodeCamera
@@ -47,14 +48,13 @@ from peng_geo.graph.headings import ImageEvidence, graph_evidence, graph_heading
 from peng_geo.graph.io import load_graph
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import load_image
+from peng_geo.references.adjustment import AdjustOptions, Problem, Solution
+from peng_geo.references.observations import RelativeObservation, ScaleObservation
 from peng_geo.references.store import safe_name
-from peng_geo.refine.adjust import AdjustOptions, Problem, Solution
 from peng_geo.refine.orthophoto import (OrthophotoSource, OrthophotoTiles, cut_orthophoto_tiles, open_orthophoto,
                                         rejected_registration)
-from peng_geo.refine.relative import (RelativeObservation, ScaleObservation, edge_observations,
-                                      edge_scale_observations, junction_observations)
-from peng_geo.refine.satellite import (PhotoGeometry, RefineError, RegistrationResult, SatelliteOptions,
-                                      register_to_tile)
+from peng_geo.refine.relative import edge_observations, edge_scale_observations, junction_observations
+from peng_geo.refine.satellite import PhotoGeometry, RegistrationResult, SatelliteOptions, register_to_tile
 
 FORMAT = "peng-geo/refine"
 VERSION = 2                 # 2: photos registered with their own cameras (intrinsics, pitch, roll, height)
@@ -463,10 +463,11 @@ def _report(graph: CityGraph, sol: Solution, regs: dict[int, RegistrationResult]
                                                      "scale_ratios": int(scale_count[i])},
                       "prior_fallback": not used})
     shift = np.hypot(sol.dxy[:, 0], sol.dxy[:, 1])
+    accuracy = problem.opts.accuracy(graph)
     status = [nd["satellite"]["status"] for nd in nodes]
     sources = [o.source for o in observations]
     return {"format": FORMAT, "version": VERSION, "nodes_total": n, "camera_height_m": height,
-            "prior_sigmas": dict(zip(("gnss_sigma_m", "yaw_sigma_deg"), problem.opts.sigmas(graph))),
+            "prior_sigmas": {"gnss_sigma_m": accuracy.position_sigma_m, "yaw_sigma_deg": accuracy.yaw_sigma_deg},
             "satellite": {s: status.count(s) for s in ("used", "rejected", "outlier", "missing")},
             "relative": {"edge": sources.count("edge"), "junction": sources.count("junction"),
                          "down_weighted": int(np.sum(sol.relative_weight < 0.25)),

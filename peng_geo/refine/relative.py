@@ -8,8 +8,9 @@
   registries' matcher and ``solvers.estimate_relative_pose``, with the store's prior options). This links the drives
   of the two edges directly, not only through the junction node.
 
-An observation says: the centre of view b, seen from view a, lies along ``direction`` (unit, camera a's frame), and
-b's rotation is ``R`` times a's (``R_b = R R_a``); ``inliers`` weighs it.
+An observation (:class:`~peng_geo.references.observations.RelativeObservation`, the type the precompute's per-edge
+adjustment uses too) says: the centre of view b, seen from view a, lies along ``direction`` (unit, camera a's frame),
+and b's rotation is ``R`` times a's (``R_b = R R_a``); ``inliers`` weighs it.
 
 Directions alone leave the spacing of the references along a straight road free (every pairwise direction of
 collinear cameras is the same), and a satellite tile mid-block constrains a node only across the road. The metric
@@ -22,44 +23,15 @@ edge, the ratios carry the junctions' well-registered positions into the middle 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from peng_geo.geo import angle_diff_deg
+from peng_geo.references.observations import RelativeObservation, ScaleObservation
 from peng_geo.references.store import DIRECTIONS, ReferenceStore
 from peng_geo.references.views import View, closest_view
 from solvers import estimate_relative_pose
-
-
-@dataclass(frozen=True)
-class RelativeObservation:
-    """One measured relative pose between views ``view_a`` and ``view_b`` (names), of nodes ``node_a``/``node_b``
-    facing ``heading_a``/``heading_b`` (degrees, the store's labels). ``R`` (3, 3) cam_b-from-cam_a; ``direction``
-    (3,) unit centre of b in a's frame; ``source`` "edge" or "junction"."""
-
-    view_a: str
-    view_b: str
-    node_a: int
-    node_b: int
-    heading_a: float
-    heading_b: float
-    R: np.ndarray
-    direction: np.ndarray
-    inliers: int
-    source: str
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"view_a": self.view_a, "view_b": self.view_b, "node_a": self.node_a, "node_b": self.node_b,
-                "heading_a": self.heading_a, "heading_b": self.heading_b, "R": self.R.tolist(),
-                "direction": self.direction.tolist(), "inliers": self.inliers, "source": self.source}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "RelativeObservation":
-        return cls(str(d["view_a"]), str(d["view_b"]), int(d["node_a"]), int(d["node_b"]), float(d["heading_a"]),
-                   float(d["heading_b"]), np.array(d["R"], float), np.array(d["direction"], float),
-                   int(d["inliers"]), str(d["source"]))
 
 
 def edge_observations(store: ReferenceStore, edge: int) -> list[RelativeObservation]:
@@ -73,26 +45,8 @@ def edge_observations(store: ReferenceStore, edge: int) -> list[RelativeObservat
             if p.relative is None:
                 continue
             va, vb = store.view(p.view_a), store.view(p.view_b)
-            out.append(_observation(va, vb, p.relative.R, p.relative.t, p.num_inliers, "edge"))
+            out.append(RelativeObservation.from_pose(va, vb, p.relative, p.num_inliers, "edge"))
     return out
-
-
-@dataclass(frozen=True)
-class ScaleObservation:
-    """The measured spacing ratio ``|C_c - C_b| / |C_b - C_a|`` of three consecutive references (nodes ``node_a``,
-    ``node_b``, ``node_c`` of one edge, views facing one way) as ``log_ratio``, with its standard error
-    ``sigma`` (from the spread of the per-point ratios) and the number of shared points ``points``."""
-
-    node_a: int
-    node_b: int
-    node_c: int
-    log_ratio: float
-    sigma: float
-    points: int
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"node_a": self.node_a, "node_b": self.node_b, "node_c": self.node_c, "log_ratio": self.log_ratio,
-                "sigma": self.sigma, "points": self.points}
 
 
 def edge_scale_observations(store: ReferenceStore, edge: int, min_points: int = 12,
@@ -141,17 +95,12 @@ def _scale_ratio(store: ReferenceStore, poses: dict, first, second, min_points: 
     return ScaleObservation(*nodes, centre, max(spread, sigma_floor), int(ok.sum()))
 
 
-def _observation(va: View, vb: View, R: np.ndarray, t: np.ndarray, inliers: int, source: str) -> RelativeObservation:
-    direction = -(np.asarray(R).T @ np.asarray(t))
-    direction = direction / max(float(np.linalg.norm(direction)), 1e-12)
-    return RelativeObservation(va.name, vb.name, va.node, vb.node, va.heading_deg, vb.heading_deg,
-                               np.asarray(R, float), direction, int(inliers), source)
-
-
 def crossing_pairs(store: ReferenceStore, junction: int, straight_tol_deg: float = 25.0) -> list[tuple[View, View]]:
     """View pairs across ``junction``: for each two edges leaving it in opposite directions, the node before and the
-    node after it, both facing along the crossing (both ways)."""
+    node after it, both facing along the crossing (both ways: crops within ``PriorOptions.view_heading_tolerance_deg``
+    of it, as along an edge)."""
     g = store.graph
+    tolerance = store.config.priors.view_heading_tolerance_deg
     legs = []
     for e in g.edges_at(junction):
         if e.u == e.v:
@@ -169,8 +118,8 @@ def crossing_pairs(store: ReferenceStore, junction: int, straight_tol_deg: float
             if float(angle_diff_deg(b1, b2 + 180.0)) > straight_tol_deg or n1 == n2:
                 continue
             for before, after, heading in ((n1, n2, b2), (n2, n1, b1)):
-                va = closest_view(store.views_of(before), heading, max_diff_deg=45.0)
-                vb = closest_view(store.views_of(after), heading, max_diff_deg=45.0)
+                va = closest_view(store.views_of(before), heading, max_diff_deg=tolerance)
+                vb = closest_view(store.views_of(after), heading, max_diff_deg=tolerance)
                 if va is not None and vb is not None:
                     pairs.append((va, vb))
     return pairs
@@ -186,5 +135,5 @@ def junction_observations(store: ReferenceStore, matcher: Any, junction: int) ->
                                      max_error_px=opts.max_error_px, max_iterations=opts.max_iterations,
                                      min_inliers=opts.min_inliers, seed=0)
         if rel.success:
-            out.append(_observation(va, vb, rel.pose.R, rel.pose.t, int(rel.inliers.sum()), "junction"))
+            out.append(RelativeObservation.from_pose(va, vb, rel.pose, int(rel.inliers.sum()), "junction"))
     return out

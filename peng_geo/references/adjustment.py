@@ -1,4 +1,7 @@
-"""The joint adjustment over the whole city: one robust least-squares problem (``scipy.optimize.least_squares``).
+"""The pose adjustment of the references: one robust least-squares problem (``scipy.optimize.least_squares``), solved
+per edge by the precompute (:func:`peng_geo.references.priors.adjust_edge`: the edge's nodes, its relative poses, no
+satellite) and over the whole city by ``peng-geo refine`` (:mod:`peng_geo.refine.core`: every node, the satellite
+registrations, the relative poses along edges and across junctions, the spacing ratios).
 
 Unknowns: per node, the correction (dx, dy metres east/north, dyaw degrees) of its stored position and yaw. Residuals,
 each in units of its own standard deviation:
@@ -7,16 +10,16 @@ each in units of its own standard deviation:
   is a Gauss-Markov process (correlation length ``gnss_correlation_m``): the exact whitening of that prior is the first
   node's correction over sigma and every next node's innovation ``(d_k - rho d_(k-1)) / (sigma sqrt(1 - rho^2))``
   with ``rho = exp(-step / correlation)``. Junction nodes get independent priors. ``gnss_correlation_m = 0`` makes every
-  node independent.
+  node independent. The sigma is the metadata's (:class:`~peng_geo.references.observations.MetadataAccuracy`).
 * **Compass prior** (quadratic): dyaw / sigma_yaw per node.
-* **Satellite** (robust): the registered camera position (whitened with its 2 x 2 covariance) and, where measured,
-  its yaw correction.
+* **Satellite** (robust, optional): the registered camera position (whitened with its 2 x 2 covariance) and, where
+  measured, its yaw correction.
 * **Relative poses** (robust): per observation, the rotation error of the predicted relative rotation (3 components,
-  degrees) and the difference of the predicted and measured unit directions (3 components); sigmas grow as
-  ``sqrt(reference_inliers / inliers)`` when fewer inliers support a pose.
-* **Scale ratios** (robust): per consecutive triplet (a, b, c) of an edge, ``log|C_c - C_b| - log|C_b - C_a|`` against
-  the measured log ratio, over its sigma times ``scale_sigma_factor``; the metric link along a straight road that the
-  directions cannot give (see :mod:`peng_geo.refine.relative`).
+  degrees) and the difference of the predicted and measured unit directions (3 components); sigmas from
+  :class:`~peng_geo.references.observations.RelativeAccuracy`, growing when fewer inliers support a pose.
+* **Scale ratios** (robust, optional): per consecutive triplet (a, b, c) of an edge, ``log|C_c - C_b| - log|C_b -
+  C_a|`` against the measured log ratio, over its sigma times ``scale_sigma_factor``; the metric link along a straight
+  road that the directions cannot give (see :mod:`peng_geo.refine.relative`).
 
 The robust rows use a Cauchy loss with scale ``robust_scale`` (in sigmas): an outlier's pull fades instead of growing,
 so a wrong tile or a wrong relative pose loses to the rest; the priors stay quadratic. The Cauchy loss is not convex,
@@ -28,28 +31,38 @@ come from the inverse of J^T J at the solution (the Jacobian of the loss-weighte
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import asdict, dataclass, field
+from typing import Any, Mapping, Protocol, Sequence
 
 import numpy as np
 from scipy import sparse
 
+from peng_geo.errors import RefineError
 from peng_geo.graph.model import CityGraph
-from peng_geo.refine.relative import RelativeObservation, ScaleObservation
-from peng_geo.refine.satellite import RefineError, RegistrationResult
+from peng_geo.references.observations import (MetadataAccuracy, RelativeAccuracy, RelativeObservation,
+                                              ScaleObservation)
+
+
+class Registration(Protocol):
+    """What the adjustment reads of a satellite registration (``peng_geo.refine.satellite.RegistrationResult``):
+    the camera's offset (2,) metres from its tile's centre, its covariance (2, 2) m^2, and the yaw correction
+    (degrees) with its sigma (NaN where not measured)."""
+
+    offset_m: np.ndarray
+    cov_m2: np.ndarray
+    dyaw_deg: float
+    sigma_yaw_deg: float
 
 
 @dataclass(frozen=True)
 class AdjustOptions:
-    """Sigmas and the robust loss of the joint adjustment. ``None`` sigmas come from the graph's metadata
-    (``gnss_sigma_m``, ``yaw_sigma_deg``) or else 1.5 m / 2 deg."""
+    """Sigmas and the robust loss of the adjustment. ``None`` metadata sigmas (``gnss_sigma_m``, ``yaw_sigma_deg``)
+    come from the graph (:meth:`MetadataAccuracy.resolve`); ``relative`` is the accuracy of a relative pose."""
 
     gnss_sigma_m: float | None = None
     yaw_sigma_deg: float | None = None
     gnss_correlation_m: float = 60.0
-    relative_rotation_sigma_deg: float = 0.15
-    relative_direction_sigma_deg: float = 0.4
-    reference_inliers: int = 100
+    relative: RelativeAccuracy = field(default_factory=RelativeAccuracy)
     robust_scale: float = 2.0
     use_satellite: bool = True
     use_relative: bool = True
@@ -61,23 +74,21 @@ class AdjustOptions:
     def __post_init__(self) -> None:
         if not self.graduated_floors or self.graduated_floors[-1] != 0.0 or min(self.graduated_floors) < 0:
             raise RefineError(f"graduated_floors must be >= 0 and end with 0, got {self.graduated_floors!r}")
-        for name in ("relative_rotation_sigma_deg", "relative_direction_sigma_deg", "robust_scale",
-                     "scale_sigma_factor"):
-            if not float(getattr(self, name)) > 0:
-                raise RefineError(f"adjust option {name} must be > 0, got {getattr(self, name)!r}")
+        for name, v in (("relative.rotation_sigma_deg", self.relative.rotation_sigma_deg),
+                        ("relative.direction_sigma_deg", self.relative.direction_sigma_deg),
+                        ("robust_scale", self.robust_scale), ("scale_sigma_factor", self.scale_sigma_factor)):
+            if not float(v) > 0:
+                raise RefineError(f"adjust option {name} must be > 0, got {v!r}")
         for name in ("gnss_sigma_m", "yaw_sigma_deg"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise RefineError(f"adjust option {name} must be a number > 0 (or None), got {v!r}")
-        if not self.gnss_correlation_m >= 0 or self.reference_inliers < 1:
-            raise RefineError("gnss_correlation_m must be >= 0 and reference_inliers >= 1")
+        if not self.gnss_correlation_m >= 0 or self.relative.reference_inliers < 1:
+            raise RefineError("gnss_correlation_m must be >= 0 and relative.reference_inliers >= 1")
 
-    def sigmas(self, graph: CityGraph) -> tuple[float, float]:
-        """(GNSS sigma metres, compass sigma degrees) for ``graph``."""
-        meta = graph.metadata
-        s_xy = self.gnss_sigma_m if self.gnss_sigma_m is not None else float(meta.get("gnss_sigma_m", 1.5))
-        s_yaw = self.yaw_sigma_deg if self.yaw_sigma_deg is not None else float(meta.get("yaw_sigma_deg", 2.0))
-        return s_xy, s_yaw
+    def accuracy(self, graph: CityGraph) -> MetadataAccuracy:
+        """The metadata accuracy of ``graph``'s references under these options."""
+        return MetadataAccuracy.resolve(graph.metadata, self.gnss_sigma_m, self.yaw_sigma_deg)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -129,21 +140,34 @@ def gnss_prior_operator(graph: CityGraph, correlation_m: float) -> sparse.csr_ma
 
 
 class Problem:
-    """The adjustment problem of one city (see the module docstring). ``tile_xy`` (N, 2): the local position each
-    node's tile is centred on; ``registrations``: node -> accepted RegistrationResult; ``scales``: the spacing
-    ratios (used when ``opts.use_relative`` and ``opts.use_scale``)."""
+    """The adjustment problem of ``graph``'s nodes (see the module docstring): every node (the city), or only
+    ``nodes`` (one edge's; the others are not unknowns, and every observation must be between listed nodes). The
+    unknowns' order and every per-node array of the :class:`Solution` follow ``nodes`` (graph order when None).
 
-    def __init__(self, graph: CityGraph, tile_xy: np.ndarray, registrations: dict[int, RegistrationResult],
-                 observations: list[RelativeObservation], camera_height_m: float, opts: AdjustOptions,
-                 scales: list[ScaleObservation] | None = None) -> None:
-        self.graph, self.opts, self.h = graph, opts, float(camera_height_m)
-        self.n = graph.num_nodes
-        self.xy = graph.xy.copy()
-        self.s_xy, self.s_yaw = opts.sigmas(graph)
-        self.W = gnss_prior_operator(graph, opts.gnss_correlation_m) / self.s_xy
-        self.sat_nodes = np.array(sorted(registrations) if opts.use_satellite else [], dtype=int)
-        regs = [registrations[i] for i in self.sat_nodes]
-        self.sat_target = np.array([tile_xy[i] + r.offset_m for i, r in zip(self.sat_nodes, regs)]).reshape(-1, 2)
+    ``tile_xy`` (graph N, 2): the local position each node's tile is centred on; ``registrations``: graph node ->
+    accepted registration; ``camera_height_m``: the cameras' height, one for all or one per unknown node (n,);
+    ``scales``: the spacing ratios (used when ``opts.use_relative`` and ``opts.use_scale``)."""
+
+    def __init__(self, graph: CityGraph, tile_xy: np.ndarray | None, registrations: Mapping[int, Registration],
+                 observations: list[RelativeObservation], camera_height_m: float | np.ndarray, opts: AdjustOptions,
+                 scales: list[ScaleObservation] | None = None, nodes: Sequence[int] | None = None) -> None:
+        self.graph, self.opts = graph, opts
+        self.nodes = np.arange(graph.num_nodes) if nodes is None else np.asarray(nodes, int)
+        col = np.full(graph.num_nodes, -1)          # graph node -> unknown's index (-1: not an unknown)
+        col[self.nodes] = np.arange(len(self.nodes))
+        self.n = len(self.nodes)
+        self.xy = graph.xy[self.nodes]
+        self.h = np.broadcast_to(np.asarray(camera_height_m, float), (self.n,))
+        accuracy = opts.accuracy(graph)
+        self.s_xy, self.s_yaw = accuracy.position_sigma_m, accuracy.yaw_sigma_deg
+        W = gnss_prior_operator(graph, opts.gnss_correlation_m)
+        if nodes is not None:     # an edge's nodes: its drive's correlation kept, nothing links it to other edges
+            W = W[self.nodes][:, self.nodes]
+        self.W = W / self.s_xy
+        sat = np.array(sorted(registrations) if opts.use_satellite else [], dtype=int)
+        regs = [registrations[i] for i in sat]
+        self.sat_nodes = col[sat]
+        self.sat_target = np.array([tile_xy[i] + r.offset_m for i, r in zip(sat, regs)]).reshape(-1, 2)
         # Whitening L^T with L L^T = inverse covariance, so that |L^T e|^2 is the Mahalanobis distance.
         self.sat_cov = np.array([r.cov_m2 for r in regs]).reshape(-1, 2, 2)
         self.sat_white = self._whitening(0.0)
@@ -154,18 +178,15 @@ class Problem:
         self.yaw_sigma = self.yaw_sigma0.copy()
         obs = observations if opts.use_relative else []
         self.obs = obs
-        self.a = np.array([o.node_a for o in obs], int)
-        self.b = np.array([o.node_b for o in obs], int)
+        self.a = col[np.array([o.node_a for o in obs], int)]
+        self.b = col[np.array([o.node_b for o in obs], int)]
         self.ha = np.array([o.heading_a for o in obs], float)
         self.hb = np.array([o.heading_b for o in obs], float)
         self.Rm = np.array([o.R for o in obs]).reshape(-1, 3, 3)
         self.dm = np.array([o.direction for o in obs]).reshape(-1, 3)
-        inl = np.array([max(o.inliers, 1) for o in obs], float)
-        factor = np.sqrt(np.maximum(1.0, opts.reference_inliers / inl)) if len(obs) else np.zeros(0)
-        self.rot_sigma = opts.relative_rotation_sigma_deg * factor
-        self.dir_sigma = math.radians(opts.relative_direction_sigma_deg) * factor
+        self.rot_sigma, self.dir_sigma = opts.relative.sigmas(np.array([o.inliers for o in obs], float))
         self.scales = list(scales or []) if opts.use_relative and opts.use_scale else []
-        self.abc = np.array([(o.node_a, o.node_b, o.node_c) for o in self.scales], int).reshape(-1, 3)
+        self.abc = col[np.array([(o.node_a, o.node_b, o.node_c) for o in self.scales], int).reshape(-1, 3)]
         self.log_ratio = np.array([o.log_ratio for o in self.scales], float)
         self.ratio_sigma0 = np.array([o.sigma for o in self.scales], float) * opts.scale_sigma_factor
         self.ratio_sigma = self.ratio_sigma0.copy()
@@ -219,8 +240,8 @@ class Problem:
         E = np.einsum("kij,klj->kil", self.Rm, pred)             # R_m pred^T: identity when they agree
         rot = np.degrees(0.5 * np.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0],
                                          E[:, 1, 0] - E[:, 0, 1]], axis=1)) / self.rot_sigma[:, None]
-        Ca = np.column_stack([self.xy[self.a] + c[self.a, :2], np.full(len(self.a), self.h)])
-        Cb = np.column_stack([self.xy[self.b] + c[self.b, :2], np.full(len(self.b), self.h)])
+        Ca = np.column_stack([self.xy[self.a] + c[self.a, :2], self.h[self.a]])
+        Cb = np.column_stack([self.xy[self.b] + c[self.b, :2], self.h[self.b]])
         d = np.einsum("kij,kj->ki", Ra, Cb - Ca)
         d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
         return np.hstack([rot, (d - self.dm) / self.dir_sigma[:, None]])
