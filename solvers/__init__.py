@@ -7,7 +7,7 @@ from solvers.bundle import (Observations, PosePriors, bundle_adjust_images, bund
 from solvers.camera import Camera
 from solvers.errors import SolverInputError
 from solvers.geometry import (LiftedMatches, LiftSource, angle_diff_deg, camera_rotation, intersect_rays, lift_matches,
-                              rotation_mean, triangulate_pair, wrap_deg, yaw_pitch_roll_deg)
+                              link_by_votes, rotation_mean, triangulate_pair, wrap_deg, yaw_pitch_roll_deg)
 from solvers.pose import (PENG_ROTATION_WEIGHTS, Pose, rotation_error_deg, rotation_to_pitch_roll_yaw_deg,
                           translation_direction_error_deg, weighted_rotation_error_deg)
 from solvers.relative import RELATIVE_METHODS, estimate_relative_pose
@@ -22,5 +22,5 @@ __all__ = ["Camera", "Pose", "SolverInputError", "PENG_ROTATION_WEIGHTS", "rotat
            "Observations", "PosePriors", "bundle_adjust_images", "bundle_adjust_with_priors", "refine_structure",
            "triangulate_ml", "triangulate_tracks",
            "wrap_deg", "angle_diff_deg", "camera_rotation", "yaw_pitch_roll_deg", "rotation_mean", "intersect_rays",
-           "triangulate_pair", "LiftSource", "LiftedMatches", "lift_matches",
+           "triangulate_pair", "LiftSource", "LiftedMatches", "lift_matches", "link_by_votes",
            "make_colmap_camera", "to_colmap_pixels"]  # COLMAP export: a pycolmap camera, pixels in its convention

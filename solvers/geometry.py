@@ -7,7 +7,8 @@
 * positioning from bearings: :func:`intersect_rays` (the least-squares meeting point of rays, damped towards a prior
   point with a weight the caller states, in 3-D or in the horizontal plane only);
 * two-view structure: :func:`triangulate_pair` (the valid points of a pair's matches under explicit filters) and
-  :func:`lift_matches` (a query's matches to views -> the 3-D points those views' features carry).
+  :func:`lift_matches` (a query's matches to views -> the 3-D points those views' features carry; first match
+  wins) and :func:`link_by_votes` (the same onto a multi-view structure, where the views' matches vote).
 
 Knows nothing of images, cities or data sets: only arrays, :class:`~solvers.camera.Camera` and
 :class:`~solvers.pose.Pose`.
@@ -15,7 +16,7 @@ Knows nothing of images, cities or data sets: only arrays, :class:`~solvers.came
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Hashable, Sequence
+from typing import Hashable, Iterable, Sequence
 
 import numpy as np
 
@@ -195,3 +196,28 @@ def lift_matches(sources: Sequence[LiftSource]) -> LiftedMatches:
                 pts.append(points[r])
     return LiftedMatches(np.array(src, dtype=np.int64), np.array(rows, dtype=np.int64),
                          np.array(pts, dtype=float).reshape(-1, 3))
+
+
+def link_by_votes(votes: Iterable[tuple[Hashable, int]]) -> tuple[list, np.ndarray]:
+    """One-to-one links between query features and points from votes (the lift onto a multi-view structure,
+    where a query feature matched in several views may name a different point through each).
+
+    ``votes``: in order, one (query feature key, point id) per match whose view feature observes a point. Each query
+    feature takes the point most of its votes name (ties: the pair voted first); then each point keeps, of the query
+    features that took it, the one with most votes (ties: the query feature that voted first).
+
+    Returns the linked query keys (K,) and their point ids (K,): the points in the order they were first taken,
+    query features taking theirs in the order of their first votes (an order PnP's seeded sampling depends on).
+    """
+    count: dict[tuple[Hashable, int], int] = {}
+    for key in votes:
+        count[key] = count.get(key, 0) + 1
+    best_q: dict[Hashable, tuple[int, int]] = {}
+    for (q, t), n in count.items():
+        if q not in best_q or n > best_q[q][1]:
+            best_q[q] = (t, n)
+    best_t: dict[int, tuple[Hashable, int]] = {}
+    for q, (t, n) in best_q.items():
+        if t not in best_t or n > best_t[t][1]:
+            best_t[t] = (q, n)
+    return [q for q, _ in best_t.values()], np.array(list(best_t.keys()), dtype=np.int64)

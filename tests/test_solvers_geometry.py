@@ -181,3 +181,18 @@ def test_the_products_old_import_paths_are_the_kernels_functions():
     assert geo.wrap_deg is solvers.wrap_deg and geo.angle_diff_deg is solvers.angle_diff_deg
     assert imagery.camera_rotation is solvers.camera_rotation
     assert imagery.yaw_pitch_roll_deg is solvers.yaw_pitch_roll_deg
+
+
+def test_votes_link_each_query_feature_to_its_most_voted_point_and_each_point_to_one_feature():
+    from solvers import link_by_votes
+    votes = [("a", 1), ("b", 2), ("c", 3),       # view 0
+             ("a", 4), ("b", 2), ("c", 3),       # view 1
+             ("a", 4), ("d", 3), ("e", 5),       # view 2
+             ("d", 3), ("f", 5)]                 # view 3
+    keys, points = link_by_votes(votes)
+    # a: point 4 (2 votes) over point 1 (1); b: 2 (2); c: 3 (2); d: 3 (2); e: 5 (1); f: 5 (1).
+    # point 3: c and d tie on 2 votes, c voted first; point 5: e and f tie on 1, e voted first.
+    # Order: the query features in the order of their first vote, each with the point it took.
+    assert list(zip(keys, points.tolist())) == [("a", 4), ("b", 2), ("c", 3), ("e", 5)]
+    keys, points = link_by_votes([])
+    assert keys == [] and points.shape == (0,)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from benchmarks.rpe.cache import PairMatches
-from solvers import Camera, Pose
+from solvers import Camera, Pose, link_by_votes
 from solvers.tracks import PairLinks, TrackMap
 from solvers.tracks import build_tracks as solvers_build_tracks
 
@@ -35,32 +35,20 @@ def build_tracks(pairs: list[tuple[int, int, PairMatches]], views: list[tuple[Ca
 
 def link_query(tracks: TrackMap,
                query_matches: list[tuple[int, PairMatches]]) -> tuple[np.ndarray, np.ndarray, list]:
-    """The query's keypoints that match a valid track through ``(reference view, query->reference matches)``.
-
-    A query feature voted for by several references takes the track with most votes (ties: the first reference
-    listed, the nearest); a track takes at most one query feature (the best voted). Returns query pixels (K, 2),
-    track ids (K,) and the query features' keys (K,)."""
-    votes: dict = {}
-    pixel: dict = {}
-    for rank, (v, m) in enumerate(query_matches):
+    """The query's keypoints that match a valid track through ``(reference view, query->reference matches)``: the
+    product's vote (:func:`solvers.link_by_votes`, as stage 2 links a query to an edge's cloud). A query feature
+    voted for by several references takes the track with most votes (ties: the first reference listed, the
+    nearest); a track takes at most one query feature (the best voted; ties: the one that voted first). Returns
+    query pixels (K, 2), track ids (K,) and the query features' keys (K,)."""
+    votes, pixel = [], {}
+    for v, m in query_matches:
         for qk, rk, pq in zip(feature_keys(m, 0), feature_keys(m, 1), m.keypoints0):
             t = tracks.feature_track.get((v, rk))
-            if t is None:
-                continue
-            n, first = votes.get((qk, t), (0, rank))
-            votes[(qk, t)] = (n + 1, first)
-            pixel[qk] = pq
-    best_q: dict = {}
-    for (qk, t), (n, first) in votes.items():  # per query feature: most votes, then the nearest reference
-        if qk not in best_q or (-n, first) < best_q[qk][1]:
-            best_q[qk] = (t, (-n, first))
-    best_t: dict = {}
-    for qk, (t, s) in best_q.items():
-        if t not in best_t or s < best_t[t][1]:
-            best_t[t] = (qk, s)
-    q_keys = [qk for qk, _ in best_t.values()]
-    return (np.array([pixel[k] for k in q_keys], float).reshape(-1, 2),
-            np.array(list(best_t.keys()), int), q_keys)
+            if t is not None:
+                votes.append((qk, t))
+                pixel[qk] = pq
+    q_keys, track_ids = link_by_votes(votes)
+    return np.array([pixel[k] for k in q_keys], float).reshape(-1, 2), track_ids, q_keys
 
 
 def track_descriptors(tracks: TrackMap, descriptors: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

@@ -33,8 +33,8 @@ from peng_geo.references.store import EdgeCloud, EdgePrior, ReferenceStore
 from peng_geo.references.views import View
 from peng_geo.retrieval.base import QueryFeatures
 from solvers import (Camera, LiftSource, Pose, angle_diff_deg, camera_rotation, estimate_absolute_pose,
-                     estimate_relative_pose, intersect_rays, lift_matches, rotation_mean, triangulate_pair,
-                     weighted_rotation_error_deg, yaw_pitch_roll_deg)
+                     estimate_relative_pose, intersect_rays, lift_matches, link_by_votes, rotation_mean,
+                     triangulate_pair, weighted_rotation_error_deg, yaw_pitch_roll_deg)
 
 
 @dataclass
@@ -218,29 +218,19 @@ class CloudLinks:
 
 
 def cloud_correspondences(ctx: QueryContext, cloud: EdgeCloud, views: list[View]) -> CloudLinks:
-    """2D-3D correspondences of the query with ``cloud`` through ``views`` (:class:`CloudLinks`).
-    Each query keypoint takes the point most of its view matches vote for (ties: the first view listed); each point
-    takes the query keypoint with most votes."""
-    votes: dict[tuple[int, int], int] = {}
+    """2D-3D correspondences of the query with ``cloud`` through ``views`` (:class:`CloudLinks`): every match of a
+    view keypoint that observes a cloud point votes (:func:`solvers.link_by_votes`): each query keypoint takes the
+    point most of its view matches vote for (ties: the first view listed); each point takes the query keypoint with
+    most votes."""
+    votes = []
     for v in views:
         kps, tracks = cloud.keypoints[v.name], cloud.tracks[v.name]
         m = ctx.match_subset(v, kps)
-        if not len(m):
-            continue
-        row = {int(k): int(t) for k, t in zip(kps, tracks)}
-        for iq, iv in m:
-            key = (int(iq), row[int(iv)])
-            votes[key] = votes.get(key, 0) + 1
-    best_q: dict[int, tuple[int, int]] = {}
-    for (q, t), n in votes.items():
-        if q not in best_q or n > best_q[q][1]:
-            best_q[q] = (t, n)
-    best_t: dict[int, tuple[int, int]] = {}
-    for q, (t, n) in best_q.items():
-        if t not in best_t or n > best_t[t][1]:
-            best_t[t] = (q, n)
-    q_ids = np.array([q for q, _ in best_t.values()], dtype=np.int64)
-    t_ids = np.array(list(best_t.keys()), dtype=np.int64)
+        if len(m):
+            track_of = dict(zip(np.asarray(kps).tolist(), np.asarray(tracks).tolist()))
+            votes += [(iq, track_of[iv]) for iq, iv in m.tolist()]
+    q_keys, t_ids = link_by_votes(votes)
+    q_ids = np.array(q_keys, dtype=np.int64)
     kp = ctx.features.features.keypoints
     return CloudLinks(q_ids, kp[q_ids].reshape(-1, 2).astype(float), t_ids, cloud.points3D[t_ids].reshape(-1, 3))
 
@@ -291,8 +281,7 @@ def joint_refinement(ctx: QueryContext, cloud: EdgeCloud, prior: EdgePrior, near
 def _index_settings(matcher: Any) -> tuple[float | None, int]:
     """The ratio test and FLANN checks of ``matcher`` (an OpenCV feature matcher's config; else 0.8 and 64) for
     searches of a reference's ``FeatureIndex``."""
-    config = getattr(matcher, "config", {}) or {}
-    return config.get("ratio", 0.8), int(config.get("flann_checks", 64))
+    return getattr(matcher.config, "ratio", 0.8), int(getattr(matcher.config, "flann_checks", 64))
 
 
 def lift_to_3d(sources: list[tuple[np.ndarray, np.ndarray, np.ndarray]], query_keypoints: np.ndarray) -> \
