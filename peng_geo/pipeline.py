@@ -55,7 +55,8 @@ Oversized queries are refused, not downscaled: above ``matchers.MAX_IMAGE_PIXELS
 
 STRICT_ENV = "PENG_GEO_STRICT"
 """The environment variable that makes every :class:`PEnG` built without ``strict=`` strict (``1``; ``0`` or unset:
-not): how the test suite, the ``evaluate`` runs and the CLI are made to raise a bug instead of recording it."""
+not): how the test suite makes every pipeline raise a bug, and how a user debugging ``peng-geo evaluate`` or
+``localise`` gets the bug as an internal error with its traceback instead of a failed result."""
 
 
 def strict_from_env() -> bool:
@@ -141,10 +142,11 @@ class PEnG:
         except Exception as exc:         # a bug: kept with its traceback, so one query cannot lose the batch
             if self.strict:
                 raise
-            return failed(query.id, f"internal error: {type(exc).__name__}: {exc}",
+            return failed(getattr(query, "id", "query"), f"internal error: {type(exc).__name__}: {exc}",
                           timings={"total_s": time.perf_counter() - start}, error_traceback=traceback.format_exc())
 
     def _localise(self, query: Query, start: float) -> Localisation:
+        """:meth:`localise_query` without its handlers: features, then graph search or the hloc-style peer."""
         try:
             ctx, extract_s = self._context(query)
         except PengGeoError as exc:
@@ -333,19 +335,18 @@ class PEnG:
 def _brute_force_variant(matcher: Any) -> Any:
     """The same matcher with brute-force search, for matching against a few hundred descriptors (a FLANN index costs
     more to build than such a search); the matcher itself where it has no such option."""
-    import matchers
-    if matcher.config.get("matcher") == "flann":
-        return matchers.get_matcher(matcher.name, **{**matcher.config, "matcher": "bf"})
+    if getattr(matcher.config, "matcher", None) == "flann":
+        return matcher.with_options(matcher="bf")
     return matcher
 
 
 def _capped_variant(matcher: Any, max_side: int | None) -> Any:
     """The same matcher extracting at most ``max_side`` px on the long side (keypoints still in the original pixels);
     the matcher itself without a cap, or where its own ``resize_max`` is already at most that."""
-    own = matcher.config.get("resize_max", "absent")
-    if max_side is None or own == "absent" or (own is not None and own <= max_side):
+    own = matcher.config.resize_max
+    if max_side is None or (own is not None and own <= max_side):
         return matcher
-    return matchers.get_matcher(matcher.name, **{**matcher.config, "resize_max": int(max_side)})
+    return matcher.with_options(resize_max=int(max_side))
 
 
 def _accepted(est: EdgeEstimate, cfg: PipelineConfig, query: Query) -> bool:

@@ -176,6 +176,29 @@ def test_evaluate_records_keep_the_traceback(three_queries, monkeypatch, tmp_pat
 
 
 # ---------------------------------------------------------------------------------------------------- the CLI
+def test_cli_localise_reports_a_bug_per_query_and_strict_makes_it_an_internal_error(three_queries, monkeypatch,
+                                                                                    tmp_path, capsys):
+    city_dir, store, queries = three_queries
+    images = [str(q.image) for q in queries[:2]]
+    headings = [str(q.heading_deg) for q in queries[:2]]
+    _plant(monkeypatch, images[1], ZeroDivisionError("planted"))       # the CLI names a query by its path
+    hfov = np.degrees(2 * np.arctan(queries[0].camera.width / (2 * queries[0].camera.fx)))
+    argv = ["localise", str(city_dir), *images, "--store", str(store), "--heading", *headings,
+            "--fov", f"{hfov:.6f}", "--out", str(tmp_path / "fixes.geojson")]
+    monkeypatch.setenv(pipeline.STRICT_ENV, "0")
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[1] == f"{images[1]}: failed: internal error: ZeroDivisionError: planted" and "failed" not in out[0]
+    features = json.loads((tmp_path / "fixes.geojson").read_text())["features"]
+    assert "error_traceback" not in features[0]["properties"]
+    assert features[1]["properties"]["error_traceback"].splitlines()[-1] == "ZeroDivisionError: planted"
+    monkeypatch.setenv(pipeline.STRICT_ENV, "1")
+    monkeypatch.setenv("PENG_GEO_TRACEBACK_DIR", str(tmp_path))
+    assert cli.main(argv) == cli.EXIT_INTERNAL
+    err = capsys.readouterr().err.splitlines()
+    assert err[-1].startswith("peng-geo: internal error: ZeroDivisionError: planted (a bug")
+
+
 def _cli(func, capsys) -> tuple[int, list[str]]:
     code = cli.run(func, argparse.Namespace())
     return code, capsys.readouterr().err.splitlines()
