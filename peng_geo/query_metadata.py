@@ -45,7 +45,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from peng_geo.errors import QueryError
+from peng_geo.errors import QueryError, UsageError
 from peng_geo.localisation import GnssFix, Query, Truth
 
 QUERY_COLUMNS = ("image", "lat", "lon", "gnss_sigma_m", "heading", "heading_sigma_deg", "fx", "fy", "cx", "cy",
@@ -171,7 +171,7 @@ def read_queries(path: str | Path, *, default_fov_deg: float | None = None,
         QueryError: naming the file, line and column of the first bad cell.
     """
     if on_bad_image not in ("error", "keep"):
-        raise ValueError(f"on_bad_image must be 'error' or 'keep', got {on_bad_image!r}")
+        raise UsageError(f"{{name}} must be 'error' or 'keep', got {on_bad_image!r}", argument="on_bad_image")
     rows = _read_rows(path, QUERY_COLUMNS, ("image",), "query metadata")
     out: list[Query] = []
     seen: dict[str, int] = {}

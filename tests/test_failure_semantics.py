@@ -56,6 +56,17 @@ def test_every_exception_class_of_peng_geo_is_defined_in_errors_py():
     assert not stray, f"exception classes outside peng_geo/errors.py: {stray}"
 
 
+def test_a_bad_mode_argument_is_a_usage_error_naming_it(tmp_path):
+    """A mode string the API does not know is the caller's mistake (ours: exit 2 on the CLI), not a bug's ValueError;
+    it is refused before the file is read."""
+    from peng_geo.graph.panos import read_links
+    from peng_geo.query_metadata import read_queries
+    with pytest.raises(errors.UsageError, match="^on_dangling must be 'error' or 'drop', got 'keep'$"):
+        read_links(tmp_path / "links.txt", {}, on_dangling="keep")
+    with pytest.raises(errors.UsageError, match="^on_bad_image must be 'error' or 'keep', got 'skip'$"):
+        read_queries(tmp_path / "queries.csv", on_bad_image="skip")
+
+
 # ------------------------------------------------------------------------------------- corrupt files, still named
 # These handlers catch a library's ValueError (json, h5py) and used to catch our errors through it too; now that ours
 # are not ValueErrors they name them, so a corrupt file is still reported with the file's name, not as a bare error.

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from peng_geo.errors import GraphFormatError
+from peng_geo.errors import GraphFormatError, UsageError
 from peng_geo.graph.model import CityGraph
 from peng_geo.graph.topology import decompose
 
@@ -64,7 +64,7 @@ def read_links(path: Path, index_of: dict[str, int], on_dangling: str = "error")
     means they come from different releases); ``on_dangling="drop"`` drops and counts them instead.
     """
     if on_dangling not in ("error", "drop"):
-        raise ValueError(f"on_dangling must be 'error' or 'drop', got {on_dangling!r}")
+        raise UsageError(f"{{name}} must be 'error' or 'drop', got {on_dangling!r}", argument="on_dangling")
     links, dangling = [], 0
     for lineno, (a, heading, b) in _rows(path, 3, "from_pano_id"):
         try:
