@@ -18,7 +18,7 @@ from __future__ import annotations
 from typing import Any
 
 from matchers.base import (MAX_IMAGE_PIXELS, MIN_IMAGE_SIDE, FeatureMatcher, Features, ImageHeader, ImageLike, Matcher,
-                           Matches, Resize, load_image, plan_resize, probe_image)
+                           MatcherConfig, Matches, Resize, load_image, plan_resize, probe_image)
 from matchers.errors import MatcherError, MatchersBaseError, MatcherUnavailable
 from matchers.index import FeatureIndex
 from matchers.registry import ENTRY_POINT_GROUP, available, get_matcher, names, register
@@ -35,7 +35,8 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'matchers' has no attribute {name!r}")
 
 
-__all__ = ["Features", "Matches", "FeatureIndex", "Matcher", "FeatureMatcher", "ImageLike", "Resize", "plan_resize", "load_image",
+__all__ = ["Features", "Matches", "FeatureIndex", "Matcher", "MatcherConfig", "FeatureMatcher", "ImageLike", "Resize",
+           "plan_resize", "load_image",
            "probe_image", "ImageHeader", "MAX_IMAGE_PIXELS", "MIN_IMAGE_SIDE",
            "MatcherError", "MatcherUnavailable", "MatchersBaseError", "ENTRY_POINT_GROUP", "available",
            "get_matcher", "names", "register", "FeatureStore", "extract_to_store"]

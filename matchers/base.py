@@ -20,7 +20,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar, Mapping, Union
 
@@ -756,19 +756,24 @@ def apply_resize(image: np.ndarray, plan: Resize) -> np.ndarray:
     return cv2.resize(image, plan.new_size, interpolation=interpolation)
 
 
-def check_positive_int(config: dict[str, Any], key: str, allow_none: bool = False) -> None:
-    """Config validator: ``config[key]`` is a positive integer (or None when allowed); normalised to ``int``."""
-    value = config[key]
+def set_option(config: "MatcherConfig", key: str, value: Any) -> None:
+    """Store a normalised option value on a (frozen) config, from its ``__post_init__``."""
+    object.__setattr__(config, key, value)
+
+
+def check_positive_int(config: "MatcherConfig", key: str, allow_none: bool = False) -> None:
+    """Config validator: option ``key`` is a positive integer (or None when allowed); normalised to ``int``."""
+    value = getattr(config, key)
     if value is None and allow_none:
         return
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
         raise MatcherError(f"{key} must be a positive integer{' or None' if allow_none else ''}, got {value!r}")
-    config[key] = int(value)
+    set_option(config, key, int(value))
 
 
-def check_path(config: dict[str, Any], key: str) -> None:
-    """Config validator: ``config[key]`` is a path (str or PathLike) or None."""
-    value = config[key]
+def check_path(config: "MatcherConfig", key: str) -> None:
+    """Config validator: option ``key`` is a path (str or PathLike) or None."""
+    value = getattr(config, key)
     if value is not None and not isinstance(value, (str, os.PathLike)):
         raise MatcherError(f"{key} must be a path (str or Path) or None, got {type(value).__name__}")
 
@@ -785,34 +790,59 @@ def _check_resize_max(value: Any) -> int | None:
 # Base classes
 # ---------------------------------------------------------------------------------------------------------------------
 
+@dataclass(frozen=True)
+class MatcherConfig:
+    """A matcher's options. Each matcher declares a frozen dataclass subclass of this as its ``Config``: every option
+    a field with its default (a subclass may redeclare a field to change its default), values checked and normalised
+    in ``__post_init__`` (call ``super().__post_init__()``; raise :class:`MatcherError`; store a normalised value with
+    :func:`set_option`). ``resize_max``: the longest side in pixels images are resized to, None for full resolution.
+    """
+
+    resize_max: int | None = None
+
+    def __post_init__(self) -> None:
+        set_option(self, "resize_max", _check_resize_max(self.resize_max))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The options as plain data (what feature caches and stores record)."""
+        return asdict(self)
+
+    def changed(self) -> dict[str, Any]:
+        """The options that differ from their defaults."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) != f.default}
+
+
+def make_matcher_config(config_type: type[MatcherConfig], options: Mapping[str, Any], matcher: str) -> MatcherConfig:
+    """``config_type(**options)``, refusing an unknown option by name and listing the valid ones."""
+    valid = sorted(f.name for f in fields(config_type))
+    unknown = sorted(set(options) - set(valid))
+    if unknown:
+        raise MatcherError(f"unknown config key(s) {unknown} for matcher {matcher!r}; valid keys: {valid}")
+    return config_type(**options)
+
+
 class Matcher(abc.ABC):
     """An image-pair matcher: ``match(image0, image1) -> Matches``.
 
-    Configuration is plain data: ``default_config`` (a class attribute, flat dict) lists every accepted key with its
-    default; ``Matcher(**config)`` refuses unknown keys, and :meth:`validate_config` checks values. Subclasses that
-    need optional packages or weights override :meth:`availability` (which must not import heavy packages) so that
-    the registry can say why a matcher cannot run without constructing it.
+    Configuration is typed: ``Matcher(**options)`` builds the class's ``Config`` (a :class:`MatcherConfig` dataclass;
+    unknown options refused, values checked) as ``self.config``. Subclasses that need optional packages or weights
+    override :meth:`availability` (which must not import heavy packages) so that the registry can say why a matcher
+    cannot run without constructing it.
     """
 
     name: ClassVar[str] = ""
-    default_config: ClassVar[dict[str, Any]] = {"resize_max": None}
+    Config: ClassVar[type[MatcherConfig]] = MatcherConfig
 
-    def __init__(self, **config: Any) -> None:
-        unknown = sorted(set(config) - set(self.default_config))
-        if unknown:
-            raise MatcherError(f"unknown config key(s) {unknown} for matcher {self.name or type(self).__name__!r}; "
-                               f"valid keys: {sorted(self.default_config)}")
-        merged = {**self.default_config, **config}
-        merged["resize_max"] = _check_resize_max(merged.get("resize_max"))
-        self.config: dict[str, Any] = self.validate_config(merged)
+    def __init__(self, **options: Any) -> None:
+        self.config = make_matcher_config(self.Config, options, self.name or type(self).__name__)
 
-    def validate_config(self, config: dict[str, Any]) -> dict[str, Any]:
-        """Check (and normalise) config values; raise :class:`MatcherError` on a bad one. Default: accept."""
-        return config
+    def with_options(self, **changes: Any) -> "Matcher":
+        """A new matcher of the same kind with some options changed (e.g. ``matcher="bf"``)."""
+        return type(self)(**{**self.config.to_dict(), **changes})
 
     @classmethod
-    def availability(cls, **config: Any) -> bool | str:
-        """``True`` when the matcher can run with ``config``, else a reason saying how to fix it. Must stay cheap."""
+    def availability(cls, **options: Any) -> bool | str:
+        """``True`` when the matcher can run with ``options``, else a reason saying how to fix it. Must stay cheap."""
         return True
 
     @abc.abstractmethod
@@ -820,8 +850,7 @@ class Matcher(abc.ABC):
         """Match two images (arrays or paths); coordinates in the original images' pixels."""
 
     def __repr__(self) -> str:
-        changed = {k: v for k, v in self.config.items() if self.default_config.get(k) != v}
-        return f"{type(self).__name__}({', '.join(f'{k}={v!r}' for k, v in changed.items())})"
+        return f"{type(self).__name__}({', '.join(f'{k}={v!r}' for k, v in self.config.changed().items())})"
 
 
 class FeatureMatcher(Matcher):
@@ -835,7 +864,7 @@ class FeatureMatcher(Matcher):
         """Detect and describe ``image``; keypoints in the ORIGINAL image's pixels."""
         rgb = load_image(image)
         height, width = rgb.shape[:2]
-        plan = plan_resize(width, height, self.config["resize_max"])
+        plan = plan_resize(width, height, self.config.resize_max)
         keypoints, descriptors, scores = self._detect(apply_resize(rgb, plan))
         return Features(plan.to_original(keypoints), descriptors, scores, (width, height))
 

@@ -18,14 +18,15 @@ image; LightGlue 1024 x 1024 keypoints ~6 s without early stopping (trained weig
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 
 from matchers._weights import WeightsSpec, find_weights, missing_modules
-from matchers.base import (FeatureMatcher, Features, ImageLike, Matcher, Matches, apply_resize, check_path,
-                           check_positive_int, load_image, plan_resize, rgb_to_grey)
+from matchers.base import (FeatureMatcher, Features, ImageLike, Matcher, MatcherConfig, Matches, apply_resize,
+                           check_path, check_positive_int, load_image, plan_resize, rgb_to_grey, set_option)
 from matchers.errors import MatcherError, MatcherUnavailable
 from matchers.registry import register
 
@@ -59,16 +60,16 @@ def _missing_packages_reason() -> str | None:
     return None
 
 
-def _check_choice(config: dict[str, Any], key: str, choices: Any) -> None:
-    if config[key] not in choices:
-        raise MatcherError(f"{key} must be one of {sorted(choices)}, got {config[key]!r}")
+def _check_choice(config: MatcherConfig, key: str, choices: Any) -> None:
+    if getattr(config, key) not in choices:
+        raise MatcherError(f"{key} must be one of {sorted(choices)}, got {getattr(config, key)!r}")
 
 
-def _check_float(config: dict[str, Any], key: str, low: float, high: float) -> None:
-    value = config[key]
+def _check_float(config: MatcherConfig, key: str, low: float, high: float) -> None:
+    value = getattr(config, key)
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
         raise MatcherError(f"{key} must be a number in [{low}, {high}], got {value!r}")
-    config[key] = float(value)
+    set_option(config, key, float(value))
 
 
 def _resolve_device(device: str | None) -> Any:
@@ -134,6 +135,57 @@ def _rgb_tensor(image: np.ndarray, device: Any) -> Any:
 
 # --- LoFTR -------------------------------------------------------------------------------------------------------------
 
+@dataclass(frozen=True)
+class LoFTRConfig(MatcherConfig):
+    """``resize_max`` 640 (LoFTR's training size); ``pretrained``: "outdoor" (MegaDepth), "indoor", "indoor_new"
+    (ScanNet); ``weights``: the checkpoint, else PENG_GEO_LOFTR_WEIGHTS, else the torch hub cache;
+    ``match_threshold``: the coarse dual-softmax confidence threshold (kornia's default); ``max_matches``: keep the N
+    most confident, or all; ``device``: None for cuda if available, else cpu."""
+
+    resize_max: int | None = 640
+    pretrained: str = "outdoor"
+    weights: str | None = None
+    match_threshold: float = 0.2
+    max_matches: int | None = None
+    device: str | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_choice(self, "pretrained", LOFTR_WEIGHTS)
+        check_path(self, "weights")
+        _check_float(self, "match_threshold", 0.0, 1.0)
+        check_positive_int(self, "max_matches", allow_none=True)
+
+
+@dataclass(frozen=True)
+class DiskLightGlueConfig(MatcherConfig):
+    """``disk_checkpoint``: "depth" (more precise) or "epipolar" (covers more of the image); ``disk_weights`` /
+    ``lightglue_weights``: checkpoints, else PENG_GEO_DISK_WEIGHTS / PENG_GEO_LIGHTGLUE_WEIGHTS, else the torch hub
+    cache; ``match_threshold``: LightGlue's filter_threshold; ``depth_confidence`` (early stopping) and
+    ``width_confidence`` (point pruning): -1 disables."""
+
+    resize_max: int | None = 1024
+    max_keypoints: int | None = 2048
+    disk_checkpoint: str = "depth"
+    disk_weights: str | None = None
+    lightglue_weights: str | None = None
+    match_threshold: float = 0.1
+    depth_confidence: float = 0.95
+    width_confidence: float = 0.99
+    device: str | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_choice(self, "disk_checkpoint", DISK_WEIGHTS)
+        check_path(self, "disk_weights")
+        check_path(self, "lightglue_weights")
+        check_positive_int(self, "max_keypoints", allow_none=True)
+        _check_float(self, "match_threshold", 0.0, 1.0)
+        for key in ("depth_confidence", "width_confidence"):
+            if getattr(self, key) != -1:
+                _check_float(self, key, 0.0, 1.0)
+
+
 @register("loftr")
 class LoFTRMatcher(Matcher):
     """kornia LoFTR: dense transformer matching of two grey images, no detector.
@@ -143,36 +195,22 @@ class LoFTRMatcher(Matcher):
     mapped back exactly (per-axis scales).
     """
 
-    default_config: ClassVar[dict[str, Any]] = {
-        "resize_max": 640,
-        "pretrained": "outdoor",     # "outdoor" (MegaDepth), "indoor", "indoor_new" (ScanNet)
-        "weights": None,             # path to the checkpoint; else PENG_GEO_LOFTR_WEIGHTS; else the torch hub cache
-        "match_threshold": 0.2,      # coarse dual-softmax confidence threshold (kornia's default)
-        "max_matches": None,         # keep the N most confident, or all
-        "device": None,              # None: cuda if available, else cpu
-    }
+    Config = LoFTRConfig
 
     @classmethod
-    def availability(cls, **config: Any) -> bool | str:
+    def availability(cls, **options: Any) -> bool | str:
         reason = _missing_packages_reason()
         if reason:
             return reason
-        pretrained = config.get("pretrained", cls.default_config["pretrained"])
+        pretrained = options.get("pretrained", cls.Config.pretrained)
         if pretrained not in LOFTR_WEIGHTS:
             raise MatcherError(f"pretrained must be one of {sorted(LOFTR_WEIGHTS)}, got {pretrained!r}")
-        found = find_weights(LOFTR_WEIGHTS[pretrained], config.get("weights"))
+        found = find_weights(LOFTR_WEIGHTS[pretrained], options.get("weights"))
         return found if isinstance(found, str) else True
-
-    def validate_config(self, config: dict[str, Any]) -> dict[str, Any]:
-        _check_choice(config, "pretrained", LOFTR_WEIGHTS)
-        check_path(config, "weights")
-        _check_float(config, "match_threshold", 0.0, 1.0)
-        check_positive_int(config, "max_matches", allow_none=True)
-        return config
 
     def __init__(self, **config: Any) -> None:
         super().__init__(**config)
-        self._device = _resolve_device(self.config["device"])
+        self._device = _resolve_device(self.config.device)
         self._model = self._build()
 
     def _build(self) -> Any:
@@ -180,14 +218,14 @@ class LoFTRMatcher(Matcher):
 
         from kornia.feature.loftr.loftr import LoFTR, default_cfg
 
-        spec = LOFTR_WEIGHTS[self.config["pretrained"]]
-        path = _weights_or_raise(spec, self.config["weights"])
+        spec = LOFTR_WEIGHTS[self.config.pretrained]
+        path = _weights_or_raise(spec, self.config.weights)
         model_config = copy.deepcopy(default_cfg)
-        model_config["match_coarse"]["thr"] = self.config["match_threshold"]
-        if self.config["pretrained"] == "indoor_new":
+        model_config["match_coarse"]["thr"] = self.config.match_threshold
+        if self.config.pretrained == "indoor_new":
             model_config["coarse"]["temp_bug_fix"] = True  # that checkpoint was trained with the fixed encoding
         model = LoFTR(pretrained=None, config=model_config)
-        load_into(model, load_state_dict_file(path), path, f"LoFTR ({self.config['pretrained']})")
+        load_into(model, load_state_dict_file(path), path, f"LoFTR ({self.config.pretrained})")
         return model.to(self._device)
 
     def _prepare(self, image: ImageLike) -> tuple[Any, Any]:
@@ -196,7 +234,7 @@ class LoFTRMatcher(Matcher):
 
         grey = rgb_to_grey(load_image(image))
         height, width = grey.shape
-        plan = plan_resize(width, height, self.config["resize_max"], multiple=8)
+        plan = plan_resize(width, height, self.config.resize_max, multiple=8)
         resized = apply_resize(grey, plan)
         return torch.from_numpy(resized)[None, None].float().div_(255.0).to(self._device), plan
 
@@ -212,7 +250,7 @@ class LoFTRMatcher(Matcher):
         keypoints0 = out["keypoints0"].double().cpu().numpy() - 0.5  # reference frame -> OpenCV frame
         keypoints1 = out["keypoints1"].double().cpu().numpy() - 0.5
         scores = out["confidence"].double().cpu().numpy()
-        order = np.argsort(-scores, kind="stable")[: self.config["max_matches"]]
+        order = np.argsort(-scores, kind="stable")[: self.config.max_matches]
         end = time.perf_counter()
         return Matches(plan0.to_original(keypoints0[order]), plan1.to_original(keypoints1[order]), scores[order],
                        {"preprocess_s": prepared - start, "match_s": end - prepared, "total_s": end - start})
@@ -228,52 +266,31 @@ class DISKLightGlueMatcher(FeatureMatcher):
     by the image size, so features in the original frame match exactly as they would in the resized one.
     """
 
-    default_config: ClassVar[dict[str, Any]] = {
-        "resize_max": 1024,
-        "max_keypoints": 2048,
-        "disk_checkpoint": "depth",   # "depth" (more precise) or "epipolar" (covers more of the image)
-        "disk_weights": None,         # else PENG_GEO_DISK_WEIGHTS, else the torch hub cache
-        "lightglue_weights": None,    # else PENG_GEO_LIGHTGLUE_WEIGHTS, else the torch hub cache
-        "match_threshold": 0.1,       # LightGlue filter_threshold
-        "depth_confidence": 0.95,     # early stopping; -1 disables
-        "width_confidence": 0.99,     # point pruning; -1 disables
-        "device": None,
-    }
+    Config = DiskLightGlueConfig
 
     @classmethod
-    def availability(cls, **config: Any) -> bool | str:
+    def availability(cls, **options: Any) -> bool | str:
         reason = _missing_packages_reason()
         if reason:
             return reason
-        checkpoint = config.get("disk_checkpoint", cls.default_config["disk_checkpoint"])
+        checkpoint = options.get("disk_checkpoint", cls.Config.disk_checkpoint)
         if checkpoint not in DISK_WEIGHTS:
             raise MatcherError(f"disk_checkpoint must be one of {sorted(DISK_WEIGHTS)}, got {checkpoint!r}")
-        reasons = [found for found in (find_weights(DISK_WEIGHTS[checkpoint], config.get("disk_weights")),
-                                       find_weights(LIGHTGLUE_DISK_WEIGHTS, config.get("lightglue_weights")))
+        reasons = [found for found in (find_weights(DISK_WEIGHTS[checkpoint], options.get("disk_weights")),
+                                       find_weights(LIGHTGLUE_DISK_WEIGHTS, options.get("lightglue_weights")))
                    if isinstance(found, str)]
         return "; ".join(reasons) if reasons else True
 
-    def validate_config(self, config: dict[str, Any]) -> dict[str, Any]:
-        _check_choice(config, "disk_checkpoint", DISK_WEIGHTS)
-        check_path(config, "disk_weights")
-        check_path(config, "lightglue_weights")
-        check_positive_int(config, "max_keypoints", allow_none=True)
-        _check_float(config, "match_threshold", 0.0, 1.0)
-        for key in ("depth_confidence", "width_confidence"):
-            if config[key] != -1:
-                _check_float(config, key, 0.0, 1.0)
-        return config
-
     def __init__(self, **config: Any) -> None:
         super().__init__(**config)
-        self._device = _resolve_device(self.config["device"])
+        self._device = _resolve_device(self.config.device)
         self._disk = self._build_disk()
         self._lightglue = self._build_lightglue()
 
     def _build_disk(self) -> Any:
         from kornia.feature import DISK
 
-        path = _weights_or_raise(DISK_WEIGHTS[self.config["disk_checkpoint"]], self.config["disk_weights"])
+        path = _weights_or_raise(DISK_WEIGHTS[self.config.disk_checkpoint], self.config.disk_weights)
         model = DISK()
         load_into(model, load_state_dict_file(path, ("extractor", "state_dict", "model")), path, "DISK")
         return model.to(self._device)
@@ -281,11 +298,11 @@ class DISKLightGlueMatcher(FeatureMatcher):
     def _build_lightglue(self) -> Any:
         from kornia.feature import LightGlue
 
-        path = _weights_or_raise(LIGHTGLUE_DISK_WEIGHTS, self.config["lightglue_weights"])
+        path = _weights_or_raise(LIGHTGLUE_DISK_WEIGHTS, self.config.lightglue_weights)
         # features=None builds the architecture without downloading; input_dim=128 is the "disk" preset.
-        model = LightGlue(features=None, input_dim=128, filter_threshold=self.config["match_threshold"],
-                          depth_confidence=self.config["depth_confidence"],
-                          width_confidence=self.config["width_confidence"])
+        model = LightGlue(features=None, input_dim=128, filter_threshold=self.config.match_threshold,
+                          depth_confidence=self.config.depth_confidence,
+                          width_confidence=self.config.width_confidence)
         state_dict = _rename_lightglue_keys(load_state_dict_file(path), model.conf.n_layers)
         # confidence_thresholds is derived from the config, not learned; released checkpoints may lack it.
         load_into(model, state_dict, path, "LightGlue (DISK)", optional_buffers=("confidence_thresholds",))
@@ -299,7 +316,7 @@ class DISKLightGlueMatcher(FeatureMatcher):
             # single cell: an image this small has no features.
             return np.empty((0, 2)), np.empty((0, 128), np.float32), np.empty(0)
         with torch.inference_mode():
-            features = self._disk(_rgb_tensor(image, self._device), n=self.config["max_keypoints"],
+            features = self._disk(_rgb_tensor(image, self._device), n=self.config.max_keypoints,
                                   window_size=5, score_threshold=0.0, pad_if_not_divisible=True)[0]
         return (features.keypoints.double().cpu().numpy(), features.descriptors.float().cpu().numpy(),
                 features.detection_scores.double().cpu().numpy())

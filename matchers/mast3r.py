@@ -26,14 +26,15 @@ import ast
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 
 from matchers._weights import missing_modules
-from matchers.base import (ImageLike, Matcher, Matches, Resize, apply_resize, check_path, check_positive_int,
-                           load_image)
+from matchers.base import (ImageLike, Matcher, MatcherConfig, Matches, Resize, apply_resize, check_path,
+                           check_positive_int, load_image)
 from matchers.errors import MatcherError, MatcherUnavailable
 from matchers.registry import register
 
@@ -44,10 +45,10 @@ _REQUIRED_MODULES = ("torch", "torchvision", "roma", "einops", "huggingface_hub"
 _BORDER_PX = 3
 
 
-def _setting(config: dict[str, Any], key: str, env: str) -> tuple[str | None, str]:
+def _setting(options: dict[str, Any], key: str, env: str) -> tuple[str | None, str]:
     """The value of a path setting and where it came from (for messages)."""
-    if config.get(key) is not None:
-        return str(config[key]), f"config {key}"
+    if options.get(key) is not None:
+        return str(options[key]), f"config {key}"
     if os.environ.get(env):
         return os.environ[env], f"env var {env}"
     return None, ""
@@ -146,58 +147,65 @@ def plan_network_input(width: int, height: int, long_side: int) -> tuple[Resize,
     return plan, (left, top, crop_w, crop_h)
 
 
+@dataclass(frozen=True)
+class MASt3RConfig(MatcherConfig):
+    """``resize_max`` must stay None (MASt3R's input size is ``image_size``; kept for a uniform API); ``repo_path``:
+    the clone, else PENG_GEO_MAST3R_REPO; ``checkpoint``: the .pth, else PENG_GEO_MAST3R_CHECKPOINT; ``image_size``:
+    the long side fed to the network (512 for the released checkpoint); ``subsample``: grid step of the
+    reciprocal-NN seeds, in network pixels; ``device``: None for cuda if available, else cpu."""
+
+    repo_path: str | None = None
+    checkpoint: str | None = None
+    image_size: int = 512
+    subsample: int = 8
+    max_matches: int | None = None
+    device: str | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.resize_max is not None:  # silently ignoring it would run at another size than asked for
+            raise MatcherError(f"mast3r has no resize_max (got {self.resize_max!r}): set image_size, the long "
+                               "side fed to the network (a multiple of 16, 512 for the released checkpoint)")
+        check_path(self, "repo_path")
+        check_path(self, "checkpoint")
+        for key, low in (("image_size", 64), ("subsample", 1)):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise MatcherError(f"{key} must be an integer >= {low}, got {value!r}")
+        if self.image_size % 16:
+            raise MatcherError(f"image_size must be a multiple of 16 (the ViT patch size), got {self.image_size}")
+        check_positive_int(self, "max_matches", allow_none=True)
+
+
 @register("mast3r")
 class MASt3RMatcher(Matcher):
     """Dense matches + image 0's 3D points from a user's MASt3R checkout (see the module docstring)."""
 
-    default_config: ClassVar[dict[str, Any]] = {
-        "resize_max": None,       # must stay None: MASt3R's input size is ``image_size`` (kept for a uniform API)
-        "repo_path": None,        # the clone; else PENG_GEO_MAST3R_REPO
-        "checkpoint": None,       # the .pth; else PENG_GEO_MAST3R_CHECKPOINT
-        "image_size": 512,        # long side fed to the network (512 for the released checkpoint)
-        "subsample": 8,           # grid step of the reciprocal-NN seeds, in network pixels
-        "max_matches": None,
-        "device": None,           # None: cuda if available, else cpu
-    }
+    Config = MASt3RConfig
 
     @classmethod
-    def availability(cls, **config: Any) -> bool | str:
-        reasons = [r for r in (_repo_reason(config), _checkpoint_reason(config)) if r]
+    def availability(cls, **options: Any) -> bool | str:
+        reasons = [r for r in (_repo_reason(options), _checkpoint_reason(options)) if r]
         missing = missing_modules(*_REQUIRED_MODULES)
         if missing:
             reasons.append(f"missing Python package(s) {missing} needed by MASt3R "
                            "(pip install -r <repo>/requirements.txt -r <repo>/dust3r/requirements.txt)")
         return "; ".join(reasons) if reasons else True
 
-    def validate_config(self, config: dict[str, Any]) -> dict[str, Any]:
-        if config["resize_max"] is not None:  # silently ignoring it would run at another size than asked for
-            raise MatcherError(f"mast3r has no resize_max (got {config['resize_max']!r}): set image_size, the long "
-                               "side fed to the network (a multiple of 16, 512 for the released checkpoint)")
-        check_path(config, "repo_path")
-        check_path(config, "checkpoint")
-        for key, low in (("image_size", 64), ("subsample", 1)):
-            value = config[key]
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise MatcherError(f"{key} must be an integer >= {low}, got {value!r}")
-        if config["image_size"] % 16:
-            raise MatcherError(f"image_size must be a multiple of 16 (the ViT patch size), got {config['image_size']}")
-        check_positive_int(config, "max_matches", allow_none=True)
-        return config
-
-    def __init__(self, **config: Any) -> None:
-        super().__init__(**config)
-        reason = self.availability(**self.config)
+    def __init__(self, **options: Any) -> None:
+        super().__init__(**options)
+        reason = self.availability(**self.config.to_dict())
         if reason is not True:
             raise MatcherUnavailable(f"matcher 'mast3r' is unavailable: {reason}")
         import torch
 
         self._torch = torch
-        self._device = torch.device(self.config["device"] or ("cuda" if torch.cuda.is_available() else "cpu"))
-        repo = Path(_setting(self.config, "repo_path", REPO_ENV)[0]).expanduser().resolve()  # type: ignore[arg-type]
+        self._device = torch.device(self.config.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        repo = Path(_setting(self.config.to_dict(), "repo_path", REPO_ENV)[0]).expanduser().resolve()  # type: ignore[arg-type]
         for path in (repo, repo / "dust3r"):  # mast3r imports dust3r as a top-level package
             if str(path) not in sys.path:
                 sys.path.insert(0, str(path))
-        self._model = self._load_model(Path(_setting(self.config, "checkpoint", CHECKPOINT_ENV)[0]).expanduser())
+        self._model = self._load_model(Path(_setting(self.config.to_dict(), "checkpoint", CHECKPOINT_ENV)[0]).expanduser())
         from mast3r.fast_nn import fast_reciprocal_NNs
 
         self._reciprocal_nns = fast_reciprocal_NNs
@@ -234,7 +242,7 @@ class MASt3RMatcher(Matcher):
         torch = self._torch
         rgb = load_image(image)
         height, width = rgb.shape[:2]
-        plan, (left, top, crop_w, crop_h) = plan_network_input(width, height, self.config["image_size"])
+        plan, (left, top, crop_w, crop_h) = plan_network_input(width, height, self.config.image_size)
         resized = apply_resize(rgb, plan)[top:top + crop_h, left:left + crop_w]
         tensor = torch.from_numpy(np.ascontiguousarray(resized)).permute(2, 0, 1)[None].float()
         tensor = (tensor / 255.0 - 0.5) / 0.5  # dust3r's ImgNorm
@@ -251,7 +259,7 @@ class MASt3RMatcher(Matcher):
             pred0, pred1 = self._model(view0, view1)
         inferred = time.perf_counter()
         desc0, desc1 = pred0["desc"][0], pred1["desc"][0]  # (H, W, D), image 0 / image 1
-        xy0, xy1 = self._reciprocal_nns(desc0, desc1, subsample_or_initxy1=self.config["subsample"],
+        xy0, xy1 = self._reciprocal_nns(desc0, desc1, subsample_or_initxy1=self.config.subsample,
                                         device=self._device, dist="dot", block_size=2 ** 13)
         xy0, xy1 = np.asarray(xy0, dtype=np.int64), np.asarray(xy1, dtype=np.int64)
         keep = self._inside(xy0, crop0) & self._inside(xy1, crop1)
@@ -260,7 +268,7 @@ class MASt3RMatcher(Matcher):
         conf1 = pred1["desc_conf"][0].cpu().numpy()[xy1[:, 1], xy1[:, 0]]
         scores = 1.0 - 1.0 / np.maximum(np.minimum(conf0, conf1), 1.0)  # conf is exp-mapped to [1, inf)
         points3d = pred0["pts3d"][0].cpu().numpy()[xy0[:, 1], xy0[:, 0]].astype(np.float64)
-        order = np.argsort(-scores, kind="stable")[: self.config["max_matches"]]
+        order = np.argsort(-scores, kind="stable")[: self.config.max_matches]
         keypoints0 = plan0.to_original(xy0[order] + np.array(crop0[:2]))
         keypoints1 = plan1.to_original(xy1[order] + np.array(crop1[:2]))
         end = time.perf_counter()

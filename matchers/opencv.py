@@ -12,25 +12,98 @@ Measured on this machine (2 cores; fountain-P11 1536x1024 grey): SIFT 2.5k featu
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 
-from matchers.base import FeatureMatcher, Features, check_positive_int, rgb_to_grey
+from matchers.base import FeatureMatcher, Features, MatcherConfig, check_positive_int, rgb_to_grey, set_option
 from matchers.errors import MatcherError
 from matchers.registry import register
 
 _MATCHER_KINDS = ("bf", "flann")
 
 
-def _check_number(config: dict[str, Any], key: str, low: float, high: float, allow_none: bool = False) -> None:
-    value = config[key]
+def _check_number(config: MatcherConfig, key: str, low: float, high: float, allow_none: bool = False) -> None:
+    value = getattr(config, key)
     if value is None and allow_none:
         return
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not (low < value <= high):
         raise MatcherError(f"{key} must be a number in ({low}, {high}]{' or None' if allow_none else ''}, "
                            f"got {value!r}")
-    config[key] = float(value)
+    set_option(config, key, float(value))
+
+
+@dataclass(frozen=True)
+class OpenCVConfig(MatcherConfig):
+    """Options shared by the OpenCV detectors: ``resize_max`` (None: full resolution, best for pose accuracy),
+    ``max_keypoints`` (keep the strongest N), ``matcher`` ("bf" | "flann"), ``ratio`` (Lowe's ratio test threshold,
+    None to disable), ``mutual`` (keep only mutual nearest neighbours), ``flann_checks`` (FLANN leaf checks: 64 finds
+    ~99% of the brute-force ratio-test matches), ``flann_seed`` (FLANN's randomised trees draw from OpenCV's RNG:
+    seeded, results are repeatable)."""
+
+    max_keypoints: int = 8000
+    matcher: str = "flann"
+    ratio: float | None = 0.8
+    mutual: bool = True
+    flann_checks: int = 64
+    flann_seed: int = 0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_positive_int(self, "max_keypoints")
+        check_positive_int(self, "flann_checks")
+        if isinstance(self.flann_seed, bool) or not isinstance(self.flann_seed, (int, np.integer)):
+            raise MatcherError(f"flann_seed must be an integer, got {self.flann_seed!r}")
+        _check_number(self, "ratio", 0.0, 1.0, allow_none=True)
+        if self.matcher not in _MATCHER_KINDS:
+            raise MatcherError(f"matcher must be one of {_MATCHER_KINDS}, got {self.matcher!r}")
+        if not isinstance(self.mutual, bool):
+            raise MatcherError(f"mutual must be True or False, got {self.mutual!r}")
+
+
+@dataclass(frozen=True)
+class SIFTConfig(OpenCVConfig):
+    """SIFT's detector options (OpenCV's names)."""
+
+    contrast_threshold: float = 0.02
+    edge_threshold: float = 10.0
+    n_octave_layers: int = 3
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_number(self, "contrast_threshold", 0.0, 1.0)
+        _check_number(self, "edge_threshold", 0.0, 1e6)
+        check_positive_int(self, "n_octave_layers")
+
+
+@dataclass(frozen=True)
+class ORBConfig(OpenCVConfig):
+    """ORB's detector options; brute-force Hamming matching and 5000 keypoints by default."""
+
+    max_keypoints: int = 5000
+    matcher: str = "bf"
+    scale_factor: float = 1.2
+    n_levels: int = 8
+    fast_threshold: int = 20
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_number(self, "scale_factor", 1.0, 4.0)  # (1, 4]: a factor of 1 would repeat one level
+        check_positive_int(self, "n_levels")
+        check_positive_int(self, "fast_threshold")
+
+
+@dataclass(frozen=True)
+class AKAZEConfig(OpenCVConfig):
+    """AKAZE's detector threshold; brute-force Hamming matching by default."""
+
+    matcher: str = "bf"
+    threshold: float = 0.0005
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_number(self, "threshold", 0.0, 1.0)
 
 
 class OpenCVFeatureMatcher(FeatureMatcher):
@@ -41,30 +114,7 @@ class OpenCVFeatureMatcher(FeatureMatcher):
     #: ORB asserts on 1-pixel-high images and AKAZE corrupts the heap on them (the process aborts), and neither can
     #: place a keypoint in so small an image anyway (their descriptor patches need a border).
     min_image_side: ClassVar[int] = 1
-    default_config: ClassVar[dict[str, Any]] = {
-        "resize_max": None,        # longest side in pixels, or None for full resolution (best for pose accuracy)
-        "max_keypoints": 8000,     # keep the strongest N
-        "matcher": "flann",        # "bf" | "flann"
-        "ratio": 0.8,              # Lowe's ratio test threshold, None to disable
-        "mutual": True,            # keep only mutual nearest neighbours
-        "flann_checks": 64,        # FLANN leaf checks: 64 finds ~99% of the brute-force ratio-test matches
-        "flann_seed": 0,           # FLANN's randomised trees draw from OpenCV's RNG: seeded, results are repeatable
-    }
-
-    def validate_config(self, config: dict[str, Any]) -> dict[str, Any]:
-        check_positive_int(config, "max_keypoints")
-        check_positive_int(config, "flann_checks")
-        if isinstance(config["flann_seed"], bool) or not isinstance(config["flann_seed"], (int, np.integer)):
-            raise MatcherError(f"flann_seed must be an integer, got {config['flann_seed']!r}")
-        _check_number(config, "ratio", 0.0, 1.0, allow_none=True)
-        if config["matcher"] not in _MATCHER_KINDS:
-            raise MatcherError(f"matcher must be one of {_MATCHER_KINDS}, got {config['matcher']!r}")
-        if not isinstance(config["mutual"], bool):
-            raise MatcherError(f"mutual must be True or False, got {config['mutual']!r}")
-        return self._validate_detector_config(config)
-
-    def _validate_detector_config(self, config: dict[str, Any]) -> dict[str, Any]:
-        return config
+    Config = OpenCVConfig
 
     def __init__(self, **config: Any) -> None:
         super().__init__(**config)
@@ -96,7 +146,7 @@ class OpenCVFeatureMatcher(FeatureMatcher):
     def _strongest(self, points: np.ndarray, descriptors: np.ndarray,
                    scores: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Keep the ``max_keypoints`` highest responses (AKAZE has no cap of its own; SIFT's can overshoot on ties)."""
-        limit = self.config["max_keypoints"]
+        limit = self.config.max_keypoints
         if len(scores) <= limit:
             return points, descriptors, scores
         keep = np.sort(np.argsort(-scores, kind="stable")[:limit])
@@ -114,19 +164,19 @@ class OpenCVFeatureMatcher(FeatureMatcher):
         """
         import cv2
 
-        if self.config["matcher"] == "bf":
+        if self.config.matcher == "bf":
             matcher = cv2.BFMatcher(cv2.NORM_HAMMING if self.binary else cv2.NORM_L2)
         elif self.binary:
             # FLANN_INDEX_LSH = 6; 6 tables of 12-bit keys is the usual setting for 256-bit ORB descriptors.
             matcher = cv2.FlannBasedMatcher({"algorithm": 6, "table_number": 6, "key_size": 12,
-                                             "multi_probe_level": 1}, {"checks": self.config["flann_checks"]})
+                                             "multi_probe_level": 1}, {"checks": self.config.flann_checks})
         else:
             # FLANN_INDEX_KDTREE = 1
-            matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": self.config["flann_checks"]})
-        if self.config["matcher"] == "flann":
+            matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": self.config.flann_checks})
+        if self.config.matcher == "flann":
             # The index is built inside knnMatch from OpenCV's RNG (cv::theRNG of this thread): seed it, or the
             # randomised KD-trees / LSH tables give slightly different matches on every call.
-            cv2.setRNGSeed(int(self.config["flann_seed"]))
+            cv2.setRNGSeed(int(self.config.flann_seed))
         raw = matcher.knnMatch(query, train, k=min(k, len(train)))
         indices = np.full((len(query), k), -1, dtype=np.int64)
         distances = np.full((len(query), k), np.inf)
@@ -148,9 +198,9 @@ class OpenCVFeatureMatcher(FeatureMatcher):
             # A zero second distance means two identical descriptors: ambiguous, ratio 1 (rejected by any ratio test).
             ratio = np.where(dist[query, 1] > 0, dist[query, 0] / dist[query, 1], 1.0)
         ratio = np.where(np.isfinite(ratio), ratio, 0.0)  # no second neighbour: nothing to be confused with
-        keep = ratio < self.config["ratio"] if self.config["ratio"] is not None else np.ones(len(query), bool)
+        keep = ratio < self.config.ratio if self.config.ratio is not None else np.ones(len(query), bool)
         query, target, ratio = query[keep], target[keep], ratio[keep]
-        if self.config["mutual"] and len(query):
+        if self.config.mutual and len(query):
             query, target, ratio = self._mutual(desc0, desc1, query, target, ratio)
         return np.stack([query, target], axis=1).astype(np.int64), 1.0 - ratio
 
@@ -179,25 +229,14 @@ class SIFTMatcher(OpenCVFeatureMatcher):
     ``enable_precise_upscale`` removes the quarter-pixel bias of OpenCV's doubled first octave.
     """
 
-    default_config: ClassVar[dict[str, Any]] = {
-        **OpenCVFeatureMatcher.default_config,
-        "contrast_threshold": 0.02,
-        "edge_threshold": 10.0,
-        "n_octave_layers": 3,
-    }
-
-    def _validate_detector_config(self, config: dict[str, Any]) -> dict[str, Any]:
-        _check_number(config, "contrast_threshold", 0.0, 1.0)
-        _check_number(config, "edge_threshold", 0.0, 1e6)
-        check_positive_int(config, "n_octave_layers")
-        return config
+    Config = SIFTConfig
 
     def _create_detector(self) -> Any:
         import cv2
 
-        return cv2.SIFT_create(nfeatures=self.config["max_keypoints"], nOctaveLayers=self.config["n_octave_layers"],
-                               contrastThreshold=self.config["contrast_threshold"],
-                               edgeThreshold=self.config["edge_threshold"], sigma=1.6, enable_precise_upscale=True)
+        return cv2.SIFT_create(nfeatures=self.config.max_keypoints, nOctaveLayers=self.config.n_octave_layers,
+                               contrastThreshold=self.config.contrast_threshold,
+                               edgeThreshold=self.config.edge_threshold, sigma=1.6, enable_precise_upscale=True)
 
 
 @register("rootsift")
@@ -218,34 +257,21 @@ class ORBMatcher(OpenCVFeatureMatcher):
 
     binary: ClassVar[bool] = True
     min_image_side: ClassVar[int] = 16
-    default_config: ClassVar[dict[str, Any]] = {
-        **OpenCVFeatureMatcher.default_config,
-        "max_keypoints": 5000,
-        "matcher": "bf",
-        "scale_factor": 1.2,
-        "n_levels": 8,
-        "fast_threshold": 20,
-    }
-
-    def _validate_detector_config(self, config: dict[str, Any]) -> dict[str, Any]:
-        _check_number(config, "scale_factor", 1.0, 4.0)  # (1, 4]: a factor of 1 would repeat one level
-        check_positive_int(config, "n_levels")
-        check_positive_int(config, "fast_threshold")
-        return config
+    Config = ORBConfig
 
     def _create_detector(self) -> Any:
         import cv2
 
-        return cv2.ORB_create(nfeatures=self.config["max_keypoints"], scaleFactor=self.config["scale_factor"],
-                              nlevels=self.config["n_levels"], edgeThreshold=31, patchSize=31,
-                              fastThreshold=self.config["fast_threshold"])
+        return cv2.ORB_create(nfeatures=self.config.max_keypoints, scaleFactor=self.config.scale_factor,
+                              nlevels=self.config.n_levels, edgeThreshold=31, patchSize=31,
+                              fastThreshold=self.config.fast_threshold)
 
     def _correct_positions(self, points: np.ndarray, keypoints: Any) -> np.ndarray:
         # ORB reports a level-l keypoint as x_l * scale**l, which treats pixel corners as aligned; cv2.resize aligns
         # pixel edges, so the centre-rule position is (x_l + 0.5) * scale**l - 0.5 = reported + 0.5 * (scale**l - 1):
         # up to 1.3 px off at level 7 without this.
         levels = np.array([kp.octave for kp in keypoints], dtype=np.float64)
-        level_scale = self.config["scale_factor"] ** levels
+        level_scale = self.config.scale_factor ** levels
         return points + 0.5 * (level_scale - 1.0)[:, None]
 
 
@@ -258,21 +284,12 @@ class AKAZEMatcher(OpenCVFeatureMatcher):
 
     binary: ClassVar[bool] = True
     min_image_side: ClassVar[int] = 16
-    default_config: ClassVar[dict[str, Any]] = {
-        **OpenCVFeatureMatcher.default_config,
-        "max_keypoints": 8000,
-        "matcher": "bf",
-        "threshold": 0.0005,
-    }
-
-    def _validate_detector_config(self, config: dict[str, Any]) -> dict[str, Any]:
-        _check_number(config, "threshold", 0.0, 1.0)
-        return config
+    Config = AKAZEConfig
 
     def _create_detector(self) -> Any:
         import cv2
 
-        return cv2.AKAZE_create(threshold=self.config["threshold"])
+        return cv2.AKAZE_create(threshold=self.config.threshold)
 
 
 __all__ = ["OpenCVFeatureMatcher", "SIFTMatcher", "RootSIFTMatcher", "ORBMatcher", "AKAZEMatcher"]

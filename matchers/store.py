@@ -216,7 +216,7 @@ def _fsync_dir(directory: Path) -> None:
 
 
 def _matcher_meta(matcher: FeatureMatcher) -> dict[str, Any]:
-    return {"matcher": matcher.name or type(matcher).__name__, "config": matcher.config}
+    return {"matcher": matcher.name or type(matcher).__name__, "config": matcher.config.to_dict()}
 
 
 def extract_to_store(matcher: FeatureMatcher, images: Mapping[str, ImageLike] | Iterable[str | os.PathLike],

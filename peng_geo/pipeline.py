@@ -335,19 +335,18 @@ class PEnG:
 def _brute_force_variant(matcher: Any) -> Any:
     """The same matcher with brute-force search, for matching against a few hundred descriptors (a FLANN index costs
     more to build than such a search); the matcher itself where it has no such option."""
-    import matchers
-    if matcher.config.get("matcher") == "flann":
-        return matchers.get_matcher(matcher.name, **{**matcher.config, "matcher": "bf"})
+    if getattr(matcher.config, "matcher", None) == "flann":
+        return matcher.with_options(matcher="bf")
     return matcher
 
 
 def _capped_variant(matcher: Any, max_side: int | None) -> Any:
     """The same matcher extracting at most ``max_side`` px on the long side (keypoints still in the original pixels);
     the matcher itself without a cap, or where its own ``resize_max`` is already at most that."""
-    own = matcher.config.get("resize_max", "absent")
-    if max_side is None or own == "absent" or (own is not None and own <= max_side):
+    own = matcher.config.resize_max
+    if max_side is None or (own is not None and own <= max_side):
         return matcher
-    return matchers.get_matcher(matcher.name, **{**matcher.config, "resize_max": int(max_side)})
+    return matcher.with_options(resize_max=int(max_side))
 
 
 def _accepted(est: EdgeEstimate, cfg: PipelineConfig, query: Query) -> bool:

@@ -96,3 +96,38 @@ def test_backend_options_are_checked_before_anything_runs(name, options, message
     from peng_geo.retrieval import RetrievalError, get_backend
     with pytest.raises(RetrievalError, match=message):
         get_backend(name, **options)
+
+
+# ---------------------------------------------------------------- matchers' typed options
+def test_matcher_options_become_a_typed_config():
+    import dataclasses as dc
+    import json
+    import matchers
+    from matchers.opencv import ORBConfig, SIFTConfig
+    sift = matchers.get_matcher("sift", max_keypoints=np.int64(500), ratio=0.7)
+    assert isinstance(sift.config, SIFTConfig) and sift.config.max_keypoints == 500
+    assert type(sift.config.max_keypoints) is int and sift.config.ratio == 0.7
+    assert sift.config.changed() == {"max_keypoints": 500, "ratio": 0.7}
+    assert repr(sift) == "SIFTMatcher(max_keypoints=500, ratio=0.7)"
+    plain = json.loads(json.dumps(sift.config.to_dict()))             # what feature caches record: plain data
+    assert matchers.get_matcher("sift", **plain).config == sift.config
+    with pytest.raises(dc.FrozenInstanceError):
+        sift.config.ratio = 0.9
+    brute = sift.with_options(matcher="bf")
+    assert brute.config.matcher == "bf" and brute.config.ratio == 0.7 and sift.config.matcher == "flann"
+    # a subclass redeclares a default without moving the field
+    assert ORBConfig().max_keypoints == 5000 and ORBConfig().matcher == "bf" and SIFTConfig().matcher == "flann"
+    assert [f.name for f in dc.fields(ORBConfig)][:3] == ["resize_max", "max_keypoints", "matcher"]
+
+
+@pytest.mark.parametrize("name, options, message", [
+    ("sift", {"nfeatures": 10}, r"unknown config key\(s\) \['nfeatures'\] for matcher 'sift'; valid keys: .*'ratio'"),
+    ("sift", {"ratio": 1.5}, r"ratio must be a number in \(0.0, 1.0\]"),
+    ("sift", {"resize_max": 8}, "resize_max must be None or an integer >= 16"),
+    ("orb", {"scale_factor": 1.0}, r"scale_factor must be a number in \(1.0, 4.0\]"),
+    ("akaze", {"matcher": "annoy"}, "matcher must be one of"),
+])
+def test_matcher_options_are_checked_when_built(name, options, message):
+    import matchers
+    with pytest.raises(matchers.MatcherError, match=message):
+        matchers.get_matcher(name, **options)

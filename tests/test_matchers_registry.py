@@ -4,7 +4,6 @@ from __future__ import annotations
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any, ClassVar
 
 import numpy as np
 import pytest
@@ -58,8 +57,6 @@ def test_available_reports_reasons_for_learned_matchers(monkeypatch: pytest.Monk
 
 class _NullMatcher(FeatureMatcher):
     """Matches nothing; used to test run-time registration."""
-
-    default_config: ClassVar[dict[str, Any]] = {"resize_max": None}
 
     def _detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return np.empty((0, 2)), np.empty((0, 4), np.float32), np.empty(0)

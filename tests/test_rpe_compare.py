@@ -249,8 +249,8 @@ def test_query_size_sweep_candidates_follow_the_query_native_size():
             assert [m.query_px for m in members] == sizes and all(m.family == f"{name}-qval" for m in members)
             for m in members[:-1]:  # downscaled queries: own caches (their query features differ)
                 assert dict(m.query_config) == {"resize_max": m.query_px} and m.cache_name == f"{name}-q{m.query_px}"
-                assert m.create(query=True).config["resize_max"] == m.query_px and \
-                    m.create().config["resize_max"] is None  # references stay at full resolution
+                assert m.create(query=True).config.resize_max == m.query_px and \
+                    m.create().config.resize_max is None  # references stay at full resolution
             full = members[-1]  # the full-size query is the plain matcher: it shares that row's cache
             assert full.query_config == () and full.cache_name == methods.MatcherSpec(name, name).cache_name
 

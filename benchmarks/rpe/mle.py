@@ -136,7 +136,7 @@ def joint_refine(item: Item, model: RefModel, q_px: np.ndarray, q_track: np.ndar
 
 def _ratio(prov) -> float | None:
     """The matcher's own ratio-test threshold, which the index searches apply too."""
-    return prov.matcher.config.get("ratio", 0.8)
+    return getattr(prov.matcher.config, "ratio", 0.8)
 
 
 def solve_mle(item: Item, prov, solver: str, threshold: float | None) -> tuple[Pose | None, str, int]:

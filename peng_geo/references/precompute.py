@@ -94,7 +94,7 @@ def compute_node(store: ReferenceStore, matcher: Any, node: int) -> None:
     with atomic_path(store.node_file(node)) as tmp:
         fs = FeatureStore(tmp)
         for key, feats in entries.items():
-            fs.put(key, feats, meta={"matcher": matcher.name, "config": {"matcher": matcher.config,
+            fs.put(key, feats, meta={"matcher": matcher.name, "config": {"matcher": matcher.config.to_dict(),
                                                                          "view": metas[key]}})
 
 
