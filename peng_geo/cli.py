@@ -50,12 +50,11 @@ import traceback
 from collections.abc import Callable
 
 from peng_geo import __version__
+from peng_geo.cliutil import EXIT_BROKEN_PIPE, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_PARTIAL, EXIT_USAGE
 from peng_geo.errors import EXPECTED_ERRORS, PengGeoError
 
 # Sub-command modules, in the order ``peng-geo --help`` lists them.
 COMMANDS = ("demo", "precompute", "localise", "evaluate", "refine", "graph", "synth", "train_crossview")
-
-EXIT_USAGE, EXIT_INTERNAL, EXIT_PARTIAL, EXIT_INTERRUPTED, EXIT_BROKEN_PIPE = 2, 1, 3, 130, 141
 
 
 class CliParser(argparse.ArgumentParser):

@@ -16,6 +16,10 @@ from pathlib import Path
 
 from peng_geo.errors import UsageError
 
+#: The exit codes of ``peng-geo`` (the module docstring of :mod:`peng_geo.cli` says when each is returned). Here, below
+#: the sub-commands, so that a command returns one without importing the CLI that dispatches to it.
+EXIT_USAGE, EXIT_INTERNAL, EXIT_PARTIAL, EXIT_INTERRUPTED, EXIT_BROKEN_PIPE = 2, 1, 3, 130, 141
+
 
 # ---------------------------------------------------------------------------------------------- argparse types
 def int_type(minimum: int | None = None) -> Callable[[str], int]:

@@ -194,6 +194,44 @@ def test_no_reach_into_another_package_private_modules() -> None:
     assert not wrong, "\n".join(wrong)
 
 
+def _package(module: str) -> str:
+    """The package a module belongs to for the layer rules: ``peng_geo.<sub>`` inside peng_geo, else the top."""
+    parts = module.split(".")
+    return ".".join(parts[:2]) if parts[0] == "peng_geo" and len(parts) > 1 else parts[0]
+
+
+def test_the_library_never_imports_the_command_line() -> None:
+    """The command line sits on top (docs/architecture.md): no library module imports ``peng_geo.cli``,
+    ``peng_geo.cliutil`` or a ``peng_geo.commands`` module; a command returns an exit code without importing the CLI
+    that dispatches to it. (Benchmarks are scripts with command lines of their own: they may use the CLI helpers.)"""
+    graph, _ = project_graph()
+    top = {"peng_geo.cli", "peng_geo.cliutil", "peng_geo.commands", "peng_geo.__main__"}
+    wrong = [f"{module} (line {line}) imports {target}" for module, targets in graph.items()
+             for target, line in targets.items()
+             if _package(target) in top and module.startswith("peng_geo") and _package(module) not in top]
+    wrong += [f"{module} (line {line}) imports {target}" for module, targets in graph.items()
+              for target, line in targets.items()
+              if _package(module) == "peng_geo.commands" and target == "peng_geo.cli"]
+    assert not wrong, "\n".join(wrong)
+
+
+#: Package-level circles that are no circle between modules (each a function-level import, documented in
+#: docs/architecture.md). Listed so that a new one fails here: fix it, or argue for it in the architecture doc.
+KNOWN_PACKAGE_CIRCLES = [["peng_geo.crossview", "peng_geo.retrieval"], ["peng_geo.refine", "peng_geo.synth"]]
+
+
+def test_package_level_circles_are_only_the_known_ones() -> None:
+    graph, _ = project_graph()
+    packages: dict[str, dict[str, int]] = {}
+    for module, targets in graph.items():
+        edges = packages.setdefault(_package(module), {})
+        for target, line in targets.items():
+            if _package(target) != _package(module):
+                edges.setdefault(_package(target), line)
+                packages.setdefault(_package(target), {})
+    assert sorted(cycles(packages)) == KNOWN_PACKAGE_CIRCLES
+
+
 # ---------------------------------------------------------------------------------------------------- the checker
 def _write(root: Path, files: dict[str, str]) -> None:
     for rel, text in files.items():

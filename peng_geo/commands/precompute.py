@@ -6,7 +6,7 @@ import json
 import os
 from pathlib import Path
 
-from peng_geo.cliutil import float_type, input_folder, int_type, output_folder
+from peng_geo.cliutil import EXIT_PARTIAL, float_type, input_folder, int_type, output_folder
 from peng_geo.fileio import add_allow_outside_paths_flag
 
 #: Kept in step with peng_geo.references.precompute.MAX_CROP_SIDE (not imported: that module pulls in the matchers,
@@ -93,7 +93,6 @@ def _run(args: argparse.Namespace) -> int:
                                       if failures else ""))
     print_store_warnings(report)
     if failures:
-        from peng_geo.cli import EXIT_PARTIAL
         return EXIT_PARTIAL      # the store holds everything that succeeded; scripts must still see the failures
     return 0
 
