@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from peng_geo.graph.io import load_graph
+from peng_geo.graph.io import load_graph, save_graph
+from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import camera_rotation, load_image, save_image
 from peng_geo.refine import RefineError, RefineOptions, SatelliteOptions, node_errors, refine_city, register_to_tile
 from peng_geo.synth import load_synth_city
@@ -67,7 +68,6 @@ def test_a_refined_city_precomputes_and_localises_through_its_links(refined, tmp
     from peng_geo import PEnG, PipelineConfig
     from peng_geo.evaluate import synth_queries
     from peng_geo.graph.io import save_graph
-    from peng_geo.graph.model import CityGraph
     from peng_geo.references.precompute import precompute
     _, _, out, _ = refined
     g = load_graph(out / "graph.json")                  # no opt-in: every path is inside OUT
@@ -223,7 +223,6 @@ def _straight_road_problem(use_scale: bool, spacings_m: np.ndarray | None = None
     ratios are exact (``ratio_sign`` -1 flips every log ratio: a planted sign slip). Returns the true positions
     (11, 2) and the solved ones."""
     from peng_geo.geo import LocalFrame
-    from peng_geo.graph.model import CityGraph
     from peng_geo.references.adjustment import AdjustOptions, Problem, _rotations
     from peng_geo.references.observations import RelativeObservation, ScaleObservation
     from peng_geo.refine.satellite import RegistrationResult
@@ -291,58 +290,78 @@ def test_spacing_ratios_measured_from_the_store_match_the_true_spacing(tiny_stor
 
 
 @pytest.mark.slow
-def test_photos_register_with_their_own_cameras_and_a_refined_photo_city_loads(photo_dir, tmp_path):  # noqa: F811
-    """Reference photos at varied FOV, principal point, pitch (-5 to 15 deg) and roll: projected with each photo's
-    own camera from graph.json, the registrations place the camera on its tile (truth: the manifest's true minus
-    stored position) far more often than with one assumed camera (a 90 deg level pinhole); and refining the photo
-    city without a store (satellite only) writes a city that loads, with the references' error cut."""
-    from peng_geo.evaluate import reference_position_errors
-    from peng_geo.refine import AdjustOptions
+def test_photos_register_with_their_own_cameras_and_the_attitude_search_undoes_stored_tilt_errors(photo_dir):  # noqa: F811
+    """Reference photos at varied FOV, principal point, pitch (-5 to 15 deg) and roll, registered over every 6th
+    node (truth: the manifest's true minus stored position) three ways. Projected with each photo's own camera from
+    graph.json, searching pitch and roll (the default), they land on their tile within 1 m far more often than with
+    one assumed camera (a 90 deg level pinhole). And the stored pitch and roll are ~1 deg off, which moves a photo's
+    ground 10-20 m ahead by metres: the search places the camera clearly closer than the stored attitude as given.
+    (Measured: 14 of 24 within 1 m with their own cameras, 4 assumed; median 0.72 m searched against 2.04 m stored.)"""
     from peng_geo.refine.satellite import PhotoGeometry
 
     city = load_synth_city(photo_dir)
     graph = load_graph(photo_dir / "graph.json")
-    opts = SatelliteOptions()
-    close = {"own": 0, "assumed": 0}
+    ways = {"search": (SatelliteOptions(), True), "stored": (SatelliteOptions(attitude_range_deg=0.0), True),
+            "assumed": (SatelliteOptions(), False)}
+    err: dict[str, list[float]] = {name: [] for name in ways}
     for n in city.nodes[::6]:
         street, tile = load_image(n.image), load_image(n.satellite)
         truth = n.pose.center[:2] - n.satellite_centre_xy
-        own, height = PhotoGeometry.resolve(graph.cameras[n.index], street.shape[1::-1], opts), 2.5
-        assert own.camera.size == (1024, 768) and np.isclose(own.pitch_deg, n.stored_pitch_deg)
-        for name, photo in (("own", own), ("assumed", None)):
-            r = register_to_tile(street, tile, n.stored_yaw_deg, height, opts, photo)
-            close[name] += bool(r.accepted and np.linalg.norm(r.offset_m - truth) < 1.0)
-    # measured: 9 of 24 within 1 m with their own cameras, 1 assumed (a photo's ground at 10-20 m moves ~1.5 m per
-    # degree of pitch error, and the stored pitch carries 1 deg: the refinement's robust adjustment combines them)
-    assert close["own"] >= 0.25 * len(city.nodes[::6]) and close["own"] >= 2 * close["assumed"], close
-    out = tmp_path / "refined"
-    report = refine_city(photo_dir, out, RefineOptions(adjust=AdjustOptions(use_relative=False), colmap=False,
-                                                       heading_check=False),
-                         workers=2, progress=False)
-    assert report["satellite"]["used"] > 0.4 * graph.num_nodes
-    assert load_graph(out / "graph.json").cameras == graph.cameras     # photos stay posed cameras once refined
-    before = reference_position_errors(city)
-    after = reference_position_errors(load_synth_city(out))          # the refined manifest keeps photo fields
-    assert np.median(after) < 0.6 * np.median(before), (np.median(before), np.median(after))
+        for name, (opts, own_camera) in ways.items():
+            photo = PhotoGeometry.resolve(graph.cameras[n.index], street.shape[1::-1], opts) if own_camera else None
+            if photo is not None:
+                assert photo.camera.size == (1024, 768) and np.isclose(photo.pitch_deg, n.stored_pitch_deg)
+            r = register_to_tile(street, tile, n.stored_yaw_deg, 2.5, opts, photo)
+            err[name].append(float(np.linalg.norm(r.offset_m - truth)) if r.accepted else np.inf)
+    close = {name: int(np.sum(np.array(e) < 1.0)) for name, e in err.items()}
+    assert close["search"] >= 0.25 * len(city.nodes[::6]) and close["search"] >= 2 * close["assumed"], close
+    med = {name: float(np.median(e)) for name, e in err.items()}
+    assert med["search"] < 0.6 * med["stored"], med
+
+
+def _photo_sub_city(photo_dir: Path, out: Path, n_edges: int) -> Path:
+    """The first ``n_edges`` edges of the photo city as a synthetic city of its own: their nodes' graph.json columns
+    (cameras included) and manifest truth, no queries, the image folders linked in. Refining it exercises all that
+    refining the whole city does, with a fraction of its registrations."""
+    g = load_graph(photo_dir / "graph.json")
+    chains = [[e.u, *e.secondary, e.v] for e in g.edges[:n_edges]]
+    used = sorted({i for c in chains for i in c})
+    new = {old: k for k, old in enumerate(used)}
+    out.mkdir()
+    for top in {ref.split("/")[0] for ref in (*g.street_images, *g.satellite_images)}:
+        (out / top).symlink_to((photo_dir / top).resolve(), target_is_directory=True)
+    sub = CityGraph.from_chains(node_ids=[g.node_ids[i] for i in used], lat=g.lat[used], lon=g.lon[used],
+                                chains=[[new[i] for i in c] for c in chains], yaw_deg=g.yaw_deg[used], frame=g.frame,
+                                street_images=[g.street_images[i] for i in used],
+                                satellite_images=[g.satellite_images[i] for i in used],
+                                cameras=[g.cameras[i] for i in used], metadata=dict(g.metadata))
+    save_graph(sub, out / "graph.json")
+    man = json.loads((photo_dir / "manifest.json").read_text())
+    man["nodes"] = [{**man["nodes"][i], "index": new[i]} for i in used]
+    man["queries"] = []
+    man.pop("orthophoto", None)           # the sub-city's nodes have their own tiles
+    (out / "manifest.json").write_text(json.dumps(man))
+    return out
 
 
 @pytest.mark.slow
-def test_the_attitude_search_undoes_a_photos_stored_pitch_and_roll_errors(photo_dir):  # noqa: F811
-    """The stored pitch and roll of the realistic photo city are ~1 deg off, which moves a photo's ground 10-20 m
-    ahead by metres; searching them (the default) places the camera on its tile clearly closer to the truth (the
-    manifest's true minus stored position) than registering with the stored attitude as given (measured: median 0.72 m
-    against 2.04 m over every 6th node)."""
-    from peng_geo.refine.satellite import PhotoGeometry
+def test_a_refined_photo_city_keeps_its_cameras_and_cuts_the_references_error(photo_dir, tmp_path):  # noqa: F811
+    """Refining a photo city without a store (satellite only) uses most registrations, writes a city that loads as a
+    synthetic city (the refined manifest keeps the photo fields), keeps the photos' posed cameras, and cuts the
+    references' position error against the truth. Two edges (29 nodes) of the photo city, not all 141: the
+    registrations are per node, so the whole city tells nothing more (measured: 17 of 29 used, median error 1.19 m ->
+    0.49 m; on the whole city 178 s instead of 31 s)."""
+    from peng_geo.evaluate import reference_position_errors
+    from peng_geo.refine import AdjustOptions
 
-    city = load_synth_city(photo_dir)
-    graph = load_graph(photo_dir / "graph.json")
-    err = {"search": [], "stored": []}
-    for n in city.nodes[::6]:
-        street, tile = load_image(n.image), load_image(n.satellite)
-        truth = n.pose.center[:2] - n.satellite_centre_xy
-        for name, opts in (("search", SatelliteOptions()), ("stored", SatelliteOptions(attitude_range_deg=0.0))):
-            photo, height = PhotoGeometry.resolve(graph.cameras[n.index], street.shape[1::-1], opts), 2.5
-            r = register_to_tile(street, tile, n.stored_yaw_deg, height, opts, photo)
-            err[name].append(np.linalg.norm(r.offset_m - truth) if r.accepted else np.inf)
-    med = {k: float(np.median(v)) for k, v in err.items()}
-    assert med["search"] < 0.6 * med["stored"], med
+    part = _photo_sub_city(photo_dir, tmp_path / "part", n_edges=2)
+    graph = load_graph(part / "graph.json")
+    assert graph.num_nodes >= 25 and all(c is not None for c in graph.cameras)
+    out = tmp_path / "refined"
+    report = refine_city(part, out, RefineOptions(adjust=AdjustOptions(use_relative=False), colmap=False,
+                                                  heading_check=False), workers=2, progress=False)
+    assert report["satellite"]["used"] > 0.4 * graph.num_nodes
+    assert load_graph(out / "graph.json").cameras == graph.cameras     # photos stay posed cameras once refined
+    before = reference_position_errors(load_synth_city(part))
+    after = reference_position_errors(load_synth_city(out))          # the refined manifest keeps photo fields
+    assert np.median(after) < 0.6 * np.median(before), (np.median(before), np.median(after))
