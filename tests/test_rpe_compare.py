@@ -273,7 +273,8 @@ def test_query_size_sweep_reports_the_member_chosen_on_validation_as_its_own_row
     from dataclasses import replace
 
     from benchmarks.rpe.runner import run_dataset
-    ds = datasets.load_synthetic(tiny_dir, "exact", limit=8)
+    ds = datasets.load_synthetic(tiny_dir, "exact", limit=5)   # items 0 and 4 validate, 1-3 are the test
+    assert [it.split for it in ds.items] == ["val", "test", "test", "test", "val"]
     solvers = {"absolute": ["pycolmap"], "relative": []}
     logged: list[str] = []
     rows = [r.row for r in run_dataset(ds, [methods.query_sweep("sift")], solvers, ("map",), tmp_path / "cache",
