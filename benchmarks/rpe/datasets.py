@@ -25,7 +25,7 @@ from typing import Callable, Union
 import numpy as np
 
 from benchmarks.rpe.metrics import reference_offset_m
-from solvers import Camera, Pose
+from solvers import Camera, Pose, camera_rotation
 
 VALIDATION_EVERY = 4
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -247,7 +247,6 @@ def load_synthetic(root: Path, metadata: str = "exact", limit: int | None = None
     ``camera_rotation(yaw_n + yaw_q - stored_yaw_n)`` with ``yaw_n`` the true or the stored yaw. ``crop`` "query"
     cuts crops at the query's image size, "native" at the panorama's own angular resolution."""
     from peng_geo.errors import SynthError
-    from peng_geo.imagery import camera_rotation
     from peng_geo.synth import load_synth_city
     if metadata not in ("exact", "stored"):
         raise ValueError(f"metadata must be 'exact' or 'stored', got {metadata!r}")

@@ -3,7 +3,7 @@
 Paths (every one runs on the same cached matches of its matcher):
 
 * ``tri2``: triangulate the matches of the two neighbouring references with their poses (the kernel's
-  ``solvers.triangulate_pair`` under :data:`TRIANGULATION`, the product's online filters), lift the query's matches
+  ``solvers.triangulate_pair`` under :data:`TRIANGULATION`: stage 2's online filters), lift the query's matches
   to BOTH references onto those 3D points (``solvers.lift_matches``, as stage 2's ``lift_to_3d``), then PnP with
   an absolute solver.
 * ``tri4``: as ``tri2`` plus the outer pairs (refs[2], refs[0]) and (refs[1], refs[3]); a query keypoint takes its
@@ -44,6 +44,7 @@ from benchmarks.rpe.cache import MatchCache, PairMatches
 from benchmarks.rpe.datasets import Item, View
 from benchmarks.rpe.metrics import FAILED, PoseErrors, relative_pose_errors
 from benchmarks.rpe.tracks import feature_keys
+from peng_geo.localise.config import PipelineConfig
 from solvers import (ABSOLUTE_METHODS, RELATIVE_METHODS, Camera, LiftSource, Pose, estimate_absolute_pose,
                      estimate_relative_pose, intersect_rays, lift_matches, rotation_error_deg, rotation_mean,
                      triangulate_pair)
@@ -62,11 +63,16 @@ MLE_THRESHOLDS_PX = (0.5, 1.0, 2.0, 4.0)
 MLE_SOLVERS = ("poselib",)
 RELATIVE_THRESHOLDS_PX = (0.5, 1.0, 2.0, 4.0)
 SOLVER_PACKAGES = {"pycolmap": "pycolmap", "poselib": "poselib"}
-#: The tri paths' filters on a reference pair's points (``solvers.triangulate_pair``): a point within 4 px of both
-#: matches, rays at least 1 deg apart, in front of both cameras.
-TRIANGULATION = {"max_reprojection_error_px": 4.0, "min_triangulation_angle_deg": 1.0, "min_depth": 0.0}
+#: The tri paths' filters on a reference pair's points (``solvers.triangulate_pair``): the product's own, those of
+#: stage 2's online triangulation (``PipelineConfig``'s defaults: 4 px, 1 deg, 0.5 m).
+_PRODUCT = PipelineConfig()
+TRIANGULATION = {"max_reprojection_error_px": _PRODUCT.triangulation_max_error_px,
+                 "min_triangulation_angle_deg": _PRODUCT.triangulation_min_angle_deg,
+                 "min_depth": _PRODUCT.triangulation_min_depth_m}
 #: The ``rel`` path's pull of the rays' meeting point towards the references' mean centre: only enough to keep
-#: (near-)parallel rays solvable; the rays alone decide the position (stage 2's road-specific pull is 1e-2).
+#: (near-)parallel rays solvable; the rays alone decide the position (stage 2's road-specific pull is 1e-2 towards
+#: its coarse position: on KITTI, sift, that pull towards refs[0] gives 4.78 m median against 7.1-10.5 m here,
+#: i.e. it mostly reports the reference's own position; see ``peng_geo.localise.edge.RELATIVE_PRIOR_WEIGHT``).
 REL_PRIOR_WEIGHT = 1e-9
 
 

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from matchers import Features
 from peng_geo.localisation import EdgeEstimate, Query
 from peng_geo.localise.config import PipelineConfig
 from peng_geo.references.store import EdgeCloud, EdgePrior, ReferenceStore
@@ -35,6 +36,7 @@ from peng_geo.retrieval.base import QueryFeatures
 from solvers import (Camera, LiftSource, Pose, angle_diff_deg, camera_rotation, estimate_absolute_pose,
                      estimate_relative_pose, intersect_rays, lift_matches, link_by_votes, rotation_mean,
                      triangulate_pair, weighted_rotation_error_deg, yaw_pitch_roll_deg)
+from solvers.tracks import query_only_tracks, refine_query_pose
 
 
 @dataclass
@@ -66,7 +68,6 @@ class QueryContext:
         key = (view.name, keypoints.tobytes())
         hit = self._subset_matches.get(key)
         if hit is None:
-            from matchers import Features
             f = self.store.features(view)
             sub = Features(f.keypoints[keypoints], f.descriptors[keypoints], f.scores[keypoints], f.image_size)
             # From the view's few hundred descriptors to the query's thousands: the ratio test then compares each
@@ -242,8 +243,6 @@ def joint_refinement(ctx: QueryContext, cloud: EdgeCloud, prior: EdgePrior, near
     full matches to the ``near`` views whose reference keypoint is in no cloud track (the near road beside a
     reference, which the reference ahead no longer sees: what pins the position along the road) - refined jointly
     with the query pose, the reference poses fixed. Falls back to ``pose0`` when the refinement diverges."""
-    from solvers.tracks import query_only_tracks, refine_query_pose
-
     store, cfg = ctx.store, ctx.config
     keep = np.flatnonzero(inliers)
     keep = keep[np.unique(links.tracks[keep], return_index=True)[1]]
@@ -375,6 +374,9 @@ def _refine_pnp(ctx: QueryContext, views: list[View], poses: dict[str, Pose], a:
 #: The relative path's pull of the rays' meeting point towards the coarse position (the best reference's centre),
 #: in the horizontal plane: on a straight road both rays run along it and only the pull fixes the position there
 #: (weight per m^2 of squared distance, against 1 per ray). The benchmark's ``rel`` path states its own (3-D, 1e-9).
+#: Measured 2026-12-18: the rays alone (1e-9) give 0.44 m median on the exact-metadata tiny city (8 queries, the
+#: stage-2 test) against 2.49 m with this pull, but on KITTI they are worse than the pull (sift, 31 queries: 7.1-10.5
+#: m median with 1e-9 against 4.78 m with 1e-2 towards refs[0]), so the paper-like strong pull stays.
 RELATIVE_PRIOR_WEIGHT = 1e-2
 
 
