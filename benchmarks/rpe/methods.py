@@ -205,7 +205,7 @@ class MatchProvider:
 
     def _extract(self, names: list[str], views: dict[str, View], commit_every: int) -> None:
         present = set(self.store.names())
-        meta = {"matcher": self.matcher.name or self.spec.name, "config": self.matcher.config}
+        meta = {"matcher": self.matcher.name or self.spec.name, "config": self.matcher.config.to_dict()}
         pending = {}
         for name in names:
             if name in present and name in self.cache.extract_s:
