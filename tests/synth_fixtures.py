@@ -1,5 +1,10 @@
-"""Session-scoped synthetic-city fixtures shared by the tests/test_synth*.py modules (import them there)."""
+"""Session-scoped synthetic-city fixtures (registered in conftest.py only), and ``city_part``: a few edges of a
+city as a city of their own."""
 from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
 
 import pytest
 
@@ -36,4 +41,33 @@ def photo_dir(tmp_path_factory):
     summary = generate_city(out, preset="tiny", seed=0, difficulty_name="realistic", workers=2, progress=False,
                             reference_photos=True)
     assert summary["skipped"] == 0
+    return out
+
+
+def city_part(src: Path, out: Path, edges: Sequence[int]) -> Path:
+    """A city of its own in ``out`` made of the edges ``edges`` of the (synthetic) city ``src``: graph.json with
+    those edges' nodes and every node column (images, tiles, cameras, yaws), the image folders linked in, and when
+    ``src`` has a manifest, the truth of those nodes (no queries). For tests whose fact is per node or per scheduler,
+    not per city: precomputing or refining a few edges shows it at a fraction of the whole city's cost."""
+    from peng_geo.graph.io import load_graph, save_graph
+    from peng_geo.graph.model import CityGraph
+    g = load_graph(src / "graph.json")
+    chains = [[g.edges[k].u, *g.edges[k].secondary, g.edges[k].v] for k in edges]
+    used = sorted({i for c in chains for i in c})
+    new = {old: k for k, old in enumerate(used)}
+    out.mkdir(parents=True)
+    for top in {ref.split("/")[0] for ref in (*g.street_images, *g.satellite_images) if ref is not None}:
+        (out / top).symlink_to((src / top).resolve(), target_is_directory=True)
+    part = CityGraph.from_chains(node_ids=[g.node_ids[i] for i in used], lat=g.lat[used], lon=g.lon[used],
+                                 chains=[[new[i] for i in c] for c in chains], yaw_deg=g.yaw_deg[used], frame=g.frame,
+                                 street_images=[g.street_images[i] for i in used],
+                                 satellite_images=[g.satellite_images[i] for i in used],
+                                 cameras=[g.cameras[i] for i in used], metadata=dict(g.metadata))
+    save_graph(part, out / "graph.json")
+    if (src / "manifest.json").is_file():
+        man = json.loads((src / "manifest.json").read_text(encoding="utf-8"))
+        man["nodes"] = [{**man["nodes"][i], "index": new[i]} for i in used]
+        man["queries"] = []
+        man.pop("orthophoto", None)           # the part's nodes have their own tiles
+        (out / "manifest.json").write_text(json.dumps(man), encoding="utf-8")
     return out

@@ -13,6 +13,7 @@ import pytest
 
 from matchers import FeatureStore
 from peng_geo.errors import ReferenceStoreError
+from peng_geo.graph.io import load_graph
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import camera_rotation
 from peng_geo.references.precompute import precompute
@@ -20,6 +21,7 @@ from peng_geo.references.store import ReferenceStore, StoreConfig
 from peng_geo.references.views import canonical_headings
 from peng_geo.synth import load_synth_city
 from solvers import Pose, rotation_error_deg, translation_direction_error_deg
+from synth_fixtures import city_part
 
 
 def _cross() -> CityGraph:
@@ -80,9 +82,14 @@ def test_store_views_and_priors_match_the_truth(tiny_store):
 
 @pytest.mark.slow
 def test_precompute_resumes_after_sigkill_without_recomputing(tiny_dir, tmp_path):
+    """Killed after 8 of its nodes' views, a precompute resumes where it stopped. On four edges of the tiny city
+    (25 nodes, a junction among them): what a kill leaves is per file, not per city size."""
+    city = city_part(tiny_dir, tmp_path / "part", edges=[0, 1, 6, 8])
+    n_nodes = load_graph(city / "graph.json").num_nodes
+    assert n_nodes == 25
     store = tmp_path / "store"
     code = ("from peng_geo.references.precompute import precompute; "
-            f"precompute({str(tiny_dir)!r}, {str(store)!r}, workers=1, progress=False)")
+            f"precompute({str(city)!r}, {str(store)!r}, workers=1, progress=False)")
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and len(list((store / "views").glob("*.h5"))) < 8:
@@ -90,30 +97,35 @@ def test_precompute_resumes_after_sigkill_without_recomputing(tiny_dir, tmp_path
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     done = {p: p.stat().st_mtime_ns for p in (store / "views").glob("*.h5")}
-    assert 8 <= len(done) < 69 and not (store / "report.json").exists()
+    assert 8 <= len(done) < n_nodes and not (store / "report.json").exists()
     for p in done:                                    # whatever is there is whole
         assert FeatureStore(p).names()
     with pytest.raises(ReferenceStoreError, match="incomplete"):
-        ReferenceStore.open(tiny_dir, store)
+        ReferenceStore.open(city, store)
     # what a kill inside a write leaves (fileio.atomic_path's private folder), whether or not this kill did
     (store / "views" / ".E9S9.h5.x1y2z3.tmp").mkdir(exist_ok=True)
     (store / "views" / ".E9S9.h5.x1y2z3.tmp" / "E9S9.h5").write_bytes(b"half")
-    report = precompute(tiny_dir, store, workers=1, progress=False)
-    assert report["computed"]["nodes"] == 69 - len(done)
+    report = precompute(city, store, workers=1, progress=False)
+    assert report["computed"]["nodes"] == n_nodes - len(done)
     assert all(p.stat().st_mtime_ns == t for p, t in done.items())   # nothing done was redone
     assert not list((store / "views").glob(".*"))                    # no stray partial files
-    assert ReferenceStore.open(tiny_dir, store).index.vectors.shape[0] == report["views"]
+    assert ReferenceStore.open(city, store).index.vectors.shape[0] == report["views"]
 
 
 @pytest.mark.slow
-def test_dask_gives_the_same_store_as_local_processes(tiny_store, tmp_path):
+def test_dask_gives_the_same_store_as_local_processes(tiny_dir, tmp_path):
+    """Two edges of the tiny city (13 nodes) precomputed with two local processes and with a local dask cluster:
+    the same store, view by view and pair by pair (the scheduler only carries tasks; the city's size adds nothing)."""
     pytest.importorskip("distributed", reason="dask.distributed is the [dask] extra (in [dev])")
-    city_dir, local_root, _ = tiny_store
-    dask_root = tmp_path / "dask-store"
+    city_dir = city_part(tiny_dir, tmp_path / "part", edges=[0, 6])
+    local_root, dask_root = tmp_path / "local-store", tmp_path / "dask-store"
+    precompute(city_dir, local_root, workers=2, progress=False)
     precompute(city_dir, dask_root, workers=2, scheduler="local", progress=False)
     a, b = ReferenceStore.open(city_dir, local_root), ReferenceStore.open(city_dir, dask_root)
+    # every secondary's 2 views, the corner junction's 4 (two roads, both ways), each road end's 2
+    assert len(a.all_views()) == 10 * 2 + 4 + 2 * 2 and all(a.edge_prior(k).pairs["forward"] for k in (0, 1))
     assert [v.name for v in a.all_views()] == [v.name for v in b.all_views()]
-    for va in a.all_views()[::7]:
+    for va in a.all_views():
         np.testing.assert_array_equal(a.features(va).keypoints, b.features(b.view(va.name)).keypoints)
     for k in range(len(a.graph.edges)):
         pa, pb = a.edge_prior(k), b.edge_prior(k)

@@ -8,11 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from peng_geo.graph.io import load_graph, save_graph
+from peng_geo.graph.io import load_graph
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import camera_rotation, load_image, save_image
 from peng_geo.refine import RefineError, RefineOptions, SatelliteOptions, node_errors, refine_city, register_to_tile
 from peng_geo.synth import load_synth_city
+from synth_fixtures import city_part
 
 PRIOR_SIGMA_M = 1.5      # the realistic city's GNSS sigma, the adjustment's default prior
 
@@ -319,31 +320,6 @@ def test_photos_register_with_their_own_cameras_and_the_attitude_search_undoes_s
     assert med["search"] < 0.6 * med["stored"], med
 
 
-def _photo_sub_city(photo_dir: Path, out: Path, n_edges: int) -> Path:
-    """The first ``n_edges`` edges of the photo city as a synthetic city of its own: their nodes' graph.json columns
-    (cameras included) and manifest truth, no queries, the image folders linked in. Refining it exercises all that
-    refining the whole city does, with a fraction of its registrations."""
-    g = load_graph(photo_dir / "graph.json")
-    chains = [[e.u, *e.secondary, e.v] for e in g.edges[:n_edges]]
-    used = sorted({i for c in chains for i in c})
-    new = {old: k for k, old in enumerate(used)}
-    out.mkdir()
-    for top in {ref.split("/")[0] for ref in (*g.street_images, *g.satellite_images)}:
-        (out / top).symlink_to((photo_dir / top).resolve(), target_is_directory=True)
-    sub = CityGraph.from_chains(node_ids=[g.node_ids[i] for i in used], lat=g.lat[used], lon=g.lon[used],
-                                chains=[[new[i] for i in c] for c in chains], yaw_deg=g.yaw_deg[used], frame=g.frame,
-                                street_images=[g.street_images[i] for i in used],
-                                satellite_images=[g.satellite_images[i] for i in used],
-                                cameras=[g.cameras[i] for i in used], metadata=dict(g.metadata))
-    save_graph(sub, out / "graph.json")
-    man = json.loads((photo_dir / "manifest.json").read_text())
-    man["nodes"] = [{**man["nodes"][i], "index": new[i]} for i in used]
-    man["queries"] = []
-    man.pop("orthophoto", None)           # the sub-city's nodes have their own tiles
-    (out / "manifest.json").write_text(json.dumps(man))
-    return out
-
-
 @pytest.mark.slow
 def test_a_refined_photo_city_keeps_its_cameras_and_cuts_the_references_error(photo_dir, tmp_path):  # noqa: F811
     """Refining a photo city without a store (satellite only) uses most registrations, writes a city that loads as a
@@ -354,7 +330,7 @@ def test_a_refined_photo_city_keeps_its_cameras_and_cuts_the_references_error(ph
     from peng_geo.evaluate import reference_position_errors
     from peng_geo.refine import AdjustOptions
 
-    part = _photo_sub_city(photo_dir, tmp_path / "part", n_edges=2)
+    part = city_part(photo_dir, tmp_path / "part", edges=[0, 1])
     graph = load_graph(part / "graph.json")
     assert graph.num_nodes >= 25 and all(c is not None for c in graph.cameras)
     out = tmp_path / "refined"
