@@ -251,10 +251,12 @@ def test_both_adjustments_read_one_metadata_accuracy_and_one_relative_accuracy()
 
 
 def _hand_made_edge(yaw_error_deg: np.ndarray, xy_error_m: np.ndarray, wrong_pair: int | None = None):
-    """A bent road of 7 references 10 m apart (one edge: junction, 5 secondary nodes, junction) whose stored poses
-    are the truth plus the given errors; the relative poses between consecutive references, both ways along the
-    road, are the true ones (``wrong_pair``: that pair's forward rotation 15 deg off, a pose locked onto a repeated
-    facade). Returns (a stand-in store, views, measurements, true centres (7, 2), true yaws (7,))."""
+    """A bent road of 7 references 10 m apart (one edge: junction, 5 secondary nodes, junction; graph nodes 2-8,
+    after a lead-in edge 0-1-2, so that the edge's problem is a strict subset of the graph's nodes) whose stored
+    poses are the truth plus the given errors; the relative poses between consecutive references, both ways along
+    the road, are the true ones (``wrong_pair``: that pair's forward rotation 15 deg off, a pose locked onto a
+    repeated facade). Returns (a stand-in store, views, measurements, the edge's graph nodes (7,), true centres
+    (7, 2), true yaws (7,))."""
     from types import SimpleNamespace
 
     from peng_geo.geo import LocalFrame
@@ -268,17 +270,18 @@ def _hand_made_edge(yaw_error_deg: np.ndarray, xy_error_m: np.ndarray, wrong_pai
     true_xy = np.vstack([[0.0, 0.0], np.cumsum(10.0 * np.column_stack([np.sin(bearing), np.cos(bearing)]), 0)])
     true_yaw = np.degrees(np.concatenate([bearing, bearing[-1:]]))
     frame = LocalFrame(52.52, 13.40)
-    lat, lon = frame.to_latlon(true_xy + xy_error_m)
-    graph = CityGraph.from_chains(node_ids=[f"n{i}" for i in range(7)], lat=lat, lon=lon, chains=[list(range(7))],
-                                  yaw_deg=true_yaw + yaw_error_deg, frame=frame,
-                                  metadata={"gnss_sigma_m": 1.0, "yaw_sigma_deg": 2.0})
-    true_xy = graph.xy - xy_error_m                    # the truth in the graph's own frame (round trip through lat/lon)
+    nodes = np.arange(2, 9)
+    lat, lon = frame.to_latlon(np.vstack([[[-20.0, 0.0], [-10.0, 0.0]], true_xy + xy_error_m]))
+    graph = CityGraph.from_chains(node_ids=[f"n{i}" for i in range(9)], lat=lat, lon=lon,
+                                  chains=[[0, 1, 2], list(nodes)], yaw_deg=np.r_[90.0, 90.0, true_yaw + yaw_error_deg],
+                                  frame=frame, metadata={"gnss_sigma_m": 1.0, "yaw_sigma_deg": 2.0})
+    true_xy = graph.xy[nodes] - xy_error_m         # the truth in the graph's own frame (round trip through lat/lon)
     cam = Camera(320.0, 320.0, 320.0, 240.0, 640, 480)
 
     def pose(xy: np.ndarray, yaw: float) -> Pose:
         return Pose.from_center(camera_rotation(float(yaw)), np.array([xy[0], xy[1], 2.5]))
 
-    views = [View(f"n{i}@h", i, float(graph.yaw_deg[i]), cam, pose(graph.xy[i], graph.yaw_deg[i])) for i in range(7)]
+    views = [View(f"n{i}@h", i, float(graph.yaw_deg[i]), cam, pose(graph.xy[i], graph.yaw_deg[i])) for i in nodes]
     truth = [pose(true_xy[i], true_yaw[i]) for i in range(7)]
     measured = []
     for i in range(6):
@@ -290,7 +293,7 @@ def _hand_made_edge(yaw_error_deg: np.ndarray, xy_error_m: np.ndarray, wrong_pai
             measured.append(_Measured(direction, views[a], views[b], obs, np.zeros((0, 2)), np.zeros((0, 2)),
                                       np.zeros((0, 2), int)))
     store = SimpleNamespace(graph=graph, config=SimpleNamespace(priors=PriorOptions()))
-    return store, views, measured, true_xy, true_yaw
+    return store, views, measured, nodes, true_xy, true_yaw
 
 
 def _pose_errors_deg(xy: np.ndarray, yaw: np.ndarray, true_xy: np.ndarray, true_yaw: np.ndarray) -> \
@@ -313,18 +316,38 @@ def test_the_edge_adjustment_recovers_a_hand_made_edges_relative_geometry(wrong_
     from peng_geo.references.priors import adjust_edge
 
     rng = np.random.default_rng(3)
-    store, views, measured, true_xy, true_yaw = _hand_made_edge(rng.normal(0.0, 2.0, 7), rng.normal(0.0, 0.8, (7, 2)),
-                                                                wrong_pair)
+    store, views, measured, nodes, true_xy, true_yaw = _hand_made_edge(rng.normal(0.0, 2.0, 7),
+                                                                       rng.normal(0.0, 0.8, (7, 2)), wrong_pair)
     corrections, info = adjust_edge(store, views, measured)
-    d = np.array([corrections[i] for i in range(7)])
-    assert info["adjusted"] and info["relative_poses"] == 12
-    yaw_before, bearing_before = _pose_errors_deg(store.graph.xy, store.graph.yaw_deg, true_xy, true_yaw)
-    yaw_after, bearing_after = _pose_errors_deg(store.graph.xy + d[:, :2], store.graph.yaw_deg + d[:, 2], true_xy,
-                                                true_yaw)
+    assert sorted(corrections) == nodes.tolist() and info["adjusted"] and info["relative_poses"] == 12
+    d = np.array([corrections[i] for i in nodes])
+    xy, yaw = store.graph.xy[nodes], store.graph.yaw_deg[nodes]
+    yaw_before, bearing_before = _pose_errors_deg(xy, yaw, true_xy, true_yaw)
+    yaw_after, bearing_after = _pose_errors_deg(xy + d[:, :2], yaw + d[:, 2], true_xy, true_yaw)
     assert np.abs(yaw_before).max() > 4.0 and np.abs(bearing_before).max() > 5.0
     # measured: 0.03 / 0.05 deg (the priors' pull), 0.03 / 0.12 deg with the wrong pair (a quadratic loss: degrees)
     tolerance = 0.1 if wrong_pair is None else 0.3
     assert np.abs(yaw_after).max() < tolerance and np.abs(bearing_after).max() < tolerance, (yaw_after, bearing_after)
+
+
+def test_the_edge_problem_is_the_city_problem_given_only_the_edges_evidence():
+    """The per-edge adjustment solves refine's problem on the edge's nodes only; refine's problem over the whole
+    graph with the same evidence must give the same corrections and sigmas on those nodes (the edge's GNSS prior is
+    not linked to the lead-in edge's: junction priors are independent) and leave the lead-in untouched."""
+    from peng_geo.references.adjustment import Problem
+    from peng_geo.references.priors import edge_adjust_options
+
+    rng = np.random.default_rng(5)
+    store, _, measured, nodes, _, _ = _hand_made_edge(rng.normal(0.0, 2.0, 7), rng.normal(0.0, 0.8, (7, 2)))
+    obs = [m.observation for m in measured]
+    opts = edge_adjust_options(store.config.priors.accuracy(store.graph))
+    city = Problem(store.graph, None, {}, obs, 2.5, opts).solve()
+    edge = Problem(store.graph, None, {}, obs, np.full(7, 2.5), opts, nodes=nodes).solve()
+    assert np.abs(city.dxy[nodes]).max() > 0.3                    # the evidence does move the edge
+    np.testing.assert_allclose(edge.dxy, city.dxy[nodes], atol=1e-5)
+    np.testing.assert_allclose(edge.dyaw, city.dyaw[nodes], atol=1e-5)
+    np.testing.assert_allclose(edge.sigma_xy, city.sigma_xy[nodes], rtol=1e-4)
+    assert np.abs(city.dxy[:2]).max() < 1e-6 and np.allclose(city.sigma_xy[:2], 1.0)   # the lead-in: prior only
 
 
 def test_exact_metadata_is_not_adjusted():
@@ -332,7 +355,7 @@ def test_exact_metadata_is_not_adjusted():
 
     from peng_geo.references.priors import adjust_edge
 
-    store, views, measured, _, _ = _hand_made_edge(np.ones(7), np.ones((7, 2)))
+    store, views, measured, _, _, _ = _hand_made_edge(np.ones(7), np.ones((7, 2)))
     store.graph.metadata["gnss_sigma_m"] = 0.0
     corrections, info = adjust_edge(store, views, measured)
     assert not info["adjusted"] and all(not c.any() for c in corrections.values())

@@ -96,10 +96,10 @@ class AdjustOptions:
 
 @dataclass
 class Solution:
-    """Per node (N,): corrections ``dxy`` (N, 2) metres and ``dyaw`` (N,) degrees, standard deviations ``sigma_xy``
-    (N,) metres (the larger semi-axis of the 2 x 2 covariance) and ``sigma_yaw`` (N,) degrees; per observation the
-    robust weight in [0, 1] (``satellite_weight`` (N,), NaN where none was used; ``relative_weight`` (K,);
-    ``scale_weight`` (S,)); and solver information."""
+    """Per unknown node (N, in the problem's ``nodes`` order): corrections ``dxy`` (N, 2) metres and ``dyaw`` (N,)
+    degrees, standard deviations ``sigma_xy`` (N,) metres (the larger semi-axis of the 2 x 2 covariance) and
+    ``sigma_yaw`` (N,) degrees; per observation the robust weight in [0, 1] (``satellite_weight`` (N,), NaN where
+    none was used; ``relative_weight`` (K,); ``scale_weight`` (S,)); and solver information."""
 
     dxy: np.ndarray
     dyaw: np.ndarray
