@@ -129,8 +129,9 @@ def test_a_bug_in_one_query_is_a_failed_result_with_its_traceback_and_the_batch_
                                                                                         exc):
     city_dir, store, queries = three_queries
     victim = queries[1].id
-    _plant(monkeypatch, victim, exc)
     peng = PEnG(city_dir, PipelineConfig(retrieval="oracle"), store_dir=store, strict=False)
+    clean = {q.id: peng.localise_query(q) for q in queries if q.id != victim}     # before the bug is planted
+    _plant(monkeypatch, victim, exc)
     fixes = {f.query_id: f for f in peng.localise_batch(queries)}
     assert list(fixes) == [q.id for q in queries]
     bad = fixes.pop(victim)
@@ -140,11 +141,9 @@ def test_a_bug_in_one_query_is_a_failed_result_with_its_traceback_and_the_batch_
     assert bad.error_traceback.splitlines()[-1].endswith(f"{name}: {exc}")   # numpy's is "numpy.linalg.LinAlgError"
     assert "in planted" in bad.error_traceback and "Traceback (most recent call last)" in bad.error_traceback
     assert bad.to_dict()["error_traceback"] == bad.error_traceback
-    for q in queries:                                   # the others: localised, within 5 m of the truth
-        if q.id in fixes:
-            fix = fixes[q.id]
-            assert fix.success and fix.error_traceback == "" and fix.to_dict()["error_traceback"] is None
-            assert np.linalg.norm(fix.position[:2] - q.truth.position[:2]) < 5.0
+    for qid, fix in fixes.items():                      # the others: the very fixes they get without the bug
+        assert fix.success and fix.error_traceback == "" and fix.to_dict()["error_traceback"] is None
+        assert np.array_equal(fix.position, clean[qid].position) and np.array_equal(fix.pose.R, clean[qid].pose.R)
 
 
 def test_strict_raises_the_bug_itself(three_queries, monkeypatch):
