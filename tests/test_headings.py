@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import csv
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -137,7 +135,7 @@ def _positions(path: Path, rows, headings) -> None:
 
 @pytest.mark.slow
 def test_a_compass_180_deg_off_for_half_the_images_is_flagged_at_build_with_the_images_named(tmp_path, tiny_plan,
-                                                                                               tiny_model):
+                                                                                               tiny_model, capsys):
     """A walk along a street, forwards and at the facades to the side; the compass of the first half is 180 deg
     off. The build names exactly those images; auto takes their yaw from the images (within a few degrees of the
     truth), compass keeps them, and the sideways photos are not mistaken for flips."""
@@ -162,13 +160,14 @@ def test_a_compass_180_deg_off_for_half_the_images_is_flagged_at_build_with_the_
     assert all(angle_diff_deg(dict(zip(kept.node_ids, kept.yaw_deg))[n], t) > 170 for n, t in
                zip(flipped, truth))
 
-    # The command line names them too (first and last of the stretch), and says what auto did.
-    out = tmp_path / "graph.json"
-    r = subprocess.run([sys.executable, "-m", "peng_geo.cli", "graph", "build", "--from", "images",
-                        str(tmp_path / "walk"), "--positions", str(tmp_path / "positions.csv"), "--out", str(out),
-                        "--no-progress"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    assert f"{flipped[0]} .. {flipped[-1]}" in r.stderr and "not used: their yaw comes from the images" in r.stderr
+    # The command line names them too (first and last of the stretch), and says what auto did (in process: the
+    # command's exit code and messages are main's; the subprocess paths are tested in test_bad_inputs_cli).
+    from peng_geo.cli import main
+    capsys.readouterr()
+    assert main(["graph", "build", "--from", "images", str(tmp_path / "walk"), "--positions",
+                 str(tmp_path / "positions.csv"), "--out", str(tmp_path / "graph.json"), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert f"{flipped[0]} .. {flipped[-1]}" in err and "not used: their yaw comes from the images" in err, err
 
 
 @pytest.mark.slow
