@@ -62,7 +62,8 @@ def test_the_compass_tolerance_has_one_default():
 
 
 @pytest.mark.parametrize("name", ["triangulation_max_error_px", "triangulation_min_angle_deg",
-                                  "triangulation_min_depth_m", "relative_max_error_px", "hloc_partner_heading_deg"])
+                                  "triangulation_min_depth_m", "relative_max_error_px", "relative_prior_weight",
+                                  "hloc_partner_heading_deg"])
 def test_geometry_thresholds_are_validated(name):
     from peng_geo.errors import PengGeoError
     with pytest.raises(PengGeoError, match=name):

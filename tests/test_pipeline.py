@@ -278,7 +278,7 @@ def test_the_rotational_score_is_the_weighted_error_of_the_true_rotation_against
 def test_every_selectable_stage2_path_runs_and_lands_where_measured(easy_store):
     """The paths no other test runs, on the exact-metadata city (first 8 queries, oracle retrieval; medians measured
     2026-12-18, bounds ~3x): PnP 0.033 m; the paper's relative-pose RPE 2.49 m (its rays nearly parallel along a
-    straight road: metres, as in README's ablation); without a compass (the edge's median rotation scores the
+    straight road: metres, as in README's ablation; 0.44 m with the rays alone, relative_prior_weight 1e-9); without a compass (the edge's median rotation scores the
     estimate, the heading comes from the pose) the same fixes as with one; the joint refinement on every query
     ("always", by default photo references only) 0.024 m."""
     import dataclasses
@@ -294,8 +294,11 @@ def test_every_selectable_stage2_path_runs_and_lands_where_measured(easy_store):
         return np.array([np.linalg.norm(f.position - q.truth.position) for f, q in zip(fixes, queries)])
 
     pnp, relative = errors({}), errors({"refine": "relative"})
-    assert np.median(pnp) < 0.1 and 0.3 < np.median(relative) < 7.5, (pnp, relative)
+    assert np.median(pnp) < 0.1 and 0.83 < np.median(relative) < 7.5, (pnp, relative)
     assert np.median(relative) > 5 * np.median(pnp)
+    # The pull towards the coarse position is the relative path's own knob: the rays alone land at 0.44 m here.
+    rays_only = errors({"refine": "relative", "relative_prior_weight": 1e-9})
+    assert 0.15 < np.median(rays_only) < 1.3 and np.median(rays_only) < 0.5 * np.median(relative), rays_only
     np.testing.assert_allclose(errors({}, compass=False), pnp, atol=1e-6)
     assert np.median(errors({"joint_refinement": "always"})) < 0.075
 

@@ -72,7 +72,7 @@ TRIANGULATION = {"max_reprojection_error_px": _PRODUCT.triangulation_max_error_p
 #: The ``rel`` path's pull of the rays' meeting point towards the references' mean centre: only enough to keep
 #: (near-)parallel rays solvable; the rays alone decide the position (stage 2's road-specific pull is 1e-2 towards
 #: its coarse position: on KITTI, sift, that pull towards refs[0] gives 4.78 m median against 7.1-10.5 m here,
-#: i.e. it mostly reports the reference's own position; see ``peng_geo.localise.edge.RELATIVE_PRIOR_WEIGHT``).
+#: i.e. it mostly reports the reference's own position; see ``PipelineConfig.relative_prior_weight``).
 REL_PRIOR_WEIGHT = 1e-9
 
 

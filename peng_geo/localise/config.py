@@ -71,6 +71,12 @@ class PipelineConfig:
     triangulation_min_depth_m: float = 0.5
     # The relative pose of the query to a reference (refine="relative"): RANSAC threshold in pixels.
     relative_max_error_px: float = 1.0
+    # refine="relative": the pull of the rays' meeting point towards the coarse position (the best reference's
+    # centre), horizontal: on a straight road both rays run along it and only the pull fixes the position there (weight
+    # per m^2 of squared distance, against 1 per ray). Measured 2026-12-18: the rays alone (1e-9) give 0.44 m median on
+    # the exact-metadata tiny city (8 queries, the stage-2 test) against 2.49 m with this pull, but on KITTI they are
+    # worse (sift, 31 queries: 7.1-10.5 m median with 1e-9 against 4.78 m with 1e-2), so the paper-like pull stays.
+    relative_prior_weight: float = 1e-2
     pnp_window: int = 1
     refine_nearest: int = 2
     joint_refinement: str = "photos"   # the ML query refinement: "photos" (photo references only), "always", "never"
@@ -120,6 +126,7 @@ class PipelineConfig:
                      "max_height_diff_m", "max_edge_distance_m", "default_hfov_deg", "hloc_neighbour_m",
                      "joint_scale_px", "joint_max_shift_m", "triangulation_max_error_px",
                      "triangulation_min_angle_deg", "triangulation_min_depth_m", "relative_max_error_px",
+                     "relative_prior_weight",
                      "hloc_partner_heading_deg"):
             value = getattr(self, name)
             if not is_finite_number(value) or not value > 0:

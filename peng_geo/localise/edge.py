@@ -371,20 +371,13 @@ def _refine_pnp(ctx: QueryContext, views: list[View], poses: dict[str, Pose], a:
     return pose, n, (f"{reason} (references {views[a].name}, {views[b].name})" if pose is None else "")
 
 
-#: The relative path's pull of the rays' meeting point towards the coarse position (the best reference's centre),
-#: in the horizontal plane: on a straight road both rays run along it and only the pull fixes the position there
-#: (weight per m^2 of squared distance, against 1 per ray). The benchmark's ``rel`` path states its own (3-D, 1e-9).
-#: Measured 2026-12-18: the rays alone (1e-9) give 0.44 m median on the exact-metadata tiny city (8 queries, the
-#: stage-2 test) against 2.49 m with this pull, but on KITTI they are worse than the pull (sift, 31 queries: 7.1-10.5
-#: m median with 1e-9 against 4.78 m with 1e-2 towards refs[0]), so the paper-like strong pull stays.
-RELATIVE_PRIOR_WEIGHT = 1e-2
 
 
 def _refine_relative(ctx: QueryContext, edge: int, views: list[View], poses: dict[str, Pose], a: int, b: int,
                      coarse_c: np.ndarray) -> tuple[Pose | None, int, str]:
     """The paper's "relative" refinement: the relative pose to each of references a and b gives the query's
     rotation and a ray from the reference towards it; the position is where the rays meet
-    (:func:`solvers.intersect_rays`, horizontal, pulled towards ``coarse_c`` by :data:`RELATIVE_PRIOR_WEIGHT`),
+    (:func:`solvers.intersect_rays`, horizontal, pulled towards ``coarse_c`` by ``PipelineConfig.relative_prior_weight``),
     projected onto the edge within its limits as the paper does, at the coarse height; the rotation is the chordal
     mean of the two. (pose or None, summed inliers, reason)."""
     centres, directions, rotations, total = [], [], [], 0
@@ -402,6 +395,7 @@ def _refine_relative(ctx: QueryContext, edge: int, views: list[View], poses: dic
         total += rel.num_inliers
     if not rotations:
         return None, 0, f"relative pose to {views[a].name} and {views[b].name} failed"
-    C = intersect_rays(np.array(centres), np.array(directions), coarse_c, RELATIVE_PRIOR_WEIGHT, horizontal=True)
+    C = intersect_rays(np.array(centres), np.array(directions), coarse_c, ctx.config.relative_prior_weight,
+                       horizontal=True)
     xy, _ = ctx.store.graph.project_on_edge(edge, C[:2])
     return Pose.from_center(rotation_mean(rotations), np.array([xy[0], xy[1], coarse_c[2]])), total, ""
