@@ -1,7 +1,11 @@
-"""The ``peng-geo graph`` command line, run as a user runs it (a subprocess)."""
+"""The ``peng-geo graph`` command line: in process through ``cli.main`` (what a command prints and returns is
+main's), and as a user runs it (a subprocess) where the process itself is the point: no traceback, --debug."""
+import contextlib
+import io
 import json
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -9,10 +13,22 @@ import pytest
 from test_graph_panos import write_panos
 
 
-def run_cli(*args, check=True):
-    proc = subprocess.run([sys.executable, "-m", "peng_geo", *map(str, args)], capture_output=True, text=True)
+def run_cli(*args, check=True, process=False):
+    """``peng-geo ARGS``: its exit code, stdout and stderr; ``process``: in a subprocess of its own."""
+    argv = list(map(str, args))
+    if process:
+        proc = subprocess.run([sys.executable, "-m", "peng_geo", *argv], capture_output=True, text=True)
+    else:
+        from peng_geo.cli import main
+        out, err = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main(argv)
+            except SystemExit as exc:        # argparse's own exits (usage errors, --help)
+                code = exc.code if isinstance(exc.code, int) else 2
+        proc = SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
     if check and proc.returncode != 0:
-        raise AssertionError(f"peng-geo {' '.join(map(str, args))} failed ({proc.returncode}):\n{proc.stderr}")
+        raise AssertionError(f"peng-geo {' '.join(argv)} failed ({proc.returncode}):\n{proc.stderr}")
     return proc
 
 
@@ -122,7 +138,7 @@ def test_raw_tracebacks_of_the_issue_are_one_line_errors(tmp_path):
              (("synth", "--seed", "-1", "--out", tmp_path / "city"), "--seed"),
              (("synth", "--out", graph), "--out")]
     for argv, flag in cases:
-        proc = run_cli(*argv, check=False)
+        proc = run_cli(*argv, check=False, process=True)
         assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
         assert len(proc.stderr.strip().splitlines()) == 1 and flag in proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["adir", "g.json", "g.report.json", "panos"]
@@ -149,7 +165,7 @@ def test_unexpected_errors_give_one_line_and_a_traceback_file(tmp_path, capsys, 
 
 
 def test_debug_flag_after_the_sub_command_shows_the_traceback(tmp_path):
-    proc = run_cli("graph", "stats", tmp_path / "nope.json", "--debug", check=False)
+    proc = run_cli("graph", "stats", tmp_path / "nope.json", "--debug", check=False, process=True)
     assert proc.returncode == 2 and "Traceback" in proc.stderr and "UsageError" in proc.stderr
     assert proc.stderr.strip().splitlines()[-1].startswith("peng-geo: error: GRAPH")
 
