@@ -47,16 +47,20 @@ def photo_dir(tmp_path_factory):
 def city_part(src: Path, out: Path, edges: Sequence[int]) -> Path:
     """A city of its own in ``out`` made of the edges ``edges`` of the (synthetic) city ``src``: graph.json with
     those edges' nodes and every node column (images, tiles, cameras, yaws), the image folders linked in, and when
-    ``src`` has a manifest, the truth of those nodes (no queries). For tests whose fact is per node or per scheduler,
-    not per city: precomputing or refining a few edges shows it at a fraction of the whole city's cost."""
+    ``src`` has a manifest, the truth of those nodes and of the queries on those edges (edge ``edges[k]`` is the
+    part's edge k). For tests whose fact is per node, per query or per scheduler, not per city: precomputing or
+    refining a few edges shows it at a fraction of the whole city's cost."""
     from peng_geo.graph.io import load_graph, save_graph
     from peng_geo.graph.model import CityGraph
+    from peng_geo.synth.dataset import manifest_image_paths
     g = load_graph(src / "graph.json")
     chains = [[g.edges[k].u, *g.edges[k].secondary, g.edges[k].v] for k in edges]
     used = sorted({i for c in chains for i in c})
     new = {old: k for k, old in enumerate(used)}
+    man = json.loads((src / "manifest.json").read_text(encoding="utf-8")) if (src / "manifest.json").is_file() else None
+    refs = [*g.street_images, *g.satellite_images, *(manifest_image_paths(man) if man else [])]
     out.mkdir(parents=True)
-    for top in {ref.split("/")[0] for ref in (*g.street_images, *g.satellite_images) if ref is not None}:
+    for top in {ref.split("/")[0] for ref in refs if ref is not None}:
         (out / top).symlink_to((src / top).resolve(), target_is_directory=True)
     part = CityGraph.from_chains(node_ids=[g.node_ids[i] for i in used], lat=g.lat[used], lon=g.lon[used],
                                  chains=[[new[i] for i in c] for c in chains], yaw_deg=g.yaw_deg[used], frame=g.frame,
@@ -64,10 +68,9 @@ def city_part(src: Path, out: Path, edges: Sequence[int]) -> Path:
                                  satellite_images=[g.satellite_images[i] for i in used],
                                  cameras=[g.cameras[i] for i in used], metadata=dict(g.metadata))
     save_graph(part, out / "graph.json")
-    if (src / "manifest.json").is_file():
-        man = json.loads((src / "manifest.json").read_text(encoding="utf-8"))
+    if man is not None:
         man["nodes"] = [{**man["nodes"][i], "index": new[i]} for i in used]
-        man["queries"] = []
+        man["queries"] = [{**q, "edge": list(edges).index(q["edge"])} for q in man["queries"] if q["edge"] in edges]
         man.pop("orthophoto", None)           # the part's nodes have their own tiles
         (out / "manifest.json").write_text(json.dumps(man), encoding="utf-8")
     return out

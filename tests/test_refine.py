@@ -291,7 +291,7 @@ def test_spacing_ratios_measured_from_the_store_match_the_true_spacing(tiny_stor
 
 
 @pytest.mark.slow
-def test_photos_register_with_their_own_cameras_and_the_attitude_search_undoes_stored_tilt_errors(photo_dir):  # noqa: F811
+def test_photos_register_with_their_own_cameras_and_a_searched_pitch_and_roll(photo_dir):  # noqa: F811
     """Reference photos at varied FOV, principal point, pitch (-5 to 15 deg) and roll, registered over every 6th
     node (truth: the manifest's true minus stored position) three ways. Projected with each photo's own camera from
     graph.json, searching pitch and roll (the default), they land on their tile within 1 m far more often than with
