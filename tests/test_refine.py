@@ -326,7 +326,7 @@ def test_a_refined_photo_city_keeps_its_cameras_and_cuts_the_references_error(ph
     synthetic city (the refined manifest keeps the photo fields), keeps the photos' posed cameras, and cuts the
     references' position error against the truth. Two edges (29 nodes) of the photo city, not all 141: the
     registrations are per node, so the whole city tells nothing more (measured: 17 of 29 used, median error 1.19 m ->
-    0.49 m; on the whole city 178 s instead of 31 s)."""
+    0.49 m; the whole city: 101 of 141, 1.87 m -> 0.55 m, in 178 s instead of 31 s)."""
     from peng_geo.evaluate import reference_position_errors
     from peng_geo.refine import AdjustOptions
 
