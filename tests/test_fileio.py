@@ -98,7 +98,7 @@ def test_the_precompute_node_file_is_written_through_the_helper(tmp_path, monkey
 
     import numpy as np
 
-    from matchers import FeatureStore, Features
+    from matchers import FeatureStore, Features, MatcherConfig
     from solvers import Pose
 
     precompute = importlib.import_module("peng_geo.references.precompute")   # (the package exports a function so named)
@@ -110,7 +110,7 @@ def test_the_precompute_node_file_is_written_through_the_helper(tmp_path, monkey
                             graph=SimpleNamespace(node_ids=["n0"], yaw_deg=[0.0]),
                             config=SimpleNamespace(views=SimpleNamespace()))
     feats = Features(np.array([[1.0, 2.0]]), np.ones((1, 4), np.float32), np.array([0.5]), (64, 48))
-    matcher = SimpleNamespace(name="fake", config={}, extract=lambda image: feats)
+    matcher = SimpleNamespace(name="fake", config=MatcherConfig(), extract=lambda image: feats)
     monkeypatch.setattr(precompute, "load_image", lambda path: np.zeros((48, 64, 3), np.uint8))
     monkeypatch.setattr(precompute, "views_of_node", lambda graph, node, opts, size: [view])
     monkeypatch.setattr(precompute, "save_image", lambda path, image, jpeg_quality=90: None)
