@@ -71,7 +71,8 @@ def test_paths_inside_the_folder_resolve_to_their_normalised_form(tmp_path):
 @pytest.mark.parametrize("ref, why", [("../x.jpg", "climbs out"), ("panos/../../x.jpg", "climbs out"),
                                       ("../../../../../../etc/passwd", "climbs out"),
                                       ("/etc/passwd", "absolute path outside"), ("", "names the folder"),
-                                      ("panos/..", "names the folder")])
+                                      ("panos/..", "names the folder"),
+                                      ("../city2/a.jpg", "climbs out")])      # a sibling sharing the folder's prefix
 def test_paths_outside_the_folder_are_refused_naming_file_path_and_opt_in(tmp_path, ref, why):
     base = tmp_path / "city"
     with pytest.raises(OutsidePathError) as info:

@@ -77,6 +77,23 @@ def test_frustum_overlap_from_geometry():
     assert frustum_overlap(cam, a, cam, f1) < frustum_overlap(cam, f1, cam, f2)
 
 
+def test_frustum_overlap_is_the_smaller_of_the_two_ways():
+    """A 120 deg and a 30 deg camera at one pose: everything the narrow one sees the wide one sees (1), but only the
+    wide one's central rays fall in the narrow one's image. That fraction, computed here from the pinhole model
+    alone (a ray at normalised (x, y) is in the narrow image when |x| and |y| are within its half extents), is the
+    overlap, whichever camera comes first."""
+    wide, narrow = Camera.from_fov(120.0, 640, 480), Camera.from_fov(30.0, 640, 480)
+    pose = Pose.from_center(camera_rotation(0.0), np.array([0.0, 0.0, 2.0]))
+    grid = np.linspace(0.05, 0.95, 7)
+    x = (grid * 640 - wide.cx) / wide.fx
+    y = (grid * 480 - wide.cy) / wide.fy
+    half_x, half_y = (narrow.cx + 0.5) / narrow.fx, (narrow.cy + 0.5) / narrow.fy
+    expected = np.mean(np.abs(x) < half_x) * np.mean(np.abs(y) < half_y)
+    assert 0.0 < expected < 0.2
+    assert frustum_overlap(wide, pose, narrow, pose) == pytest.approx(expected)
+    assert frustum_overlap(narrow, pose, wide, pose) == pytest.approx(expected)
+
+
 def _scene(rng: np.random.Generator, n: int = 400) -> np.ndarray:
     """Points on two facades either side of a street (x = +-8 m), 2-40 m ahead, 0-10 m up."""
     side = np.where(rng.random(n) < 0.5, -8.0, 8.0)

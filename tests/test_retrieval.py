@@ -137,11 +137,19 @@ def test_registry_and_plugins():
     assert len(select_candidates(b.score(None, None), 10, 0.5)) == 5
 
 
+def test_candidates_are_strictly_above_theta_c():
+    """The paper's C_k = {c_i | c_i > theta_c}: confidences 0, 0.5, 1 with theta_c 0.5 keep only the best."""
+    scores = NodeScores(np.arange(3), np.array([0.0, 1.0, 2.0]), np.zeros(3, bool))
+    assert [c.node for c in select_candidates(scores, 5, 0.5)] == [2]
+    assert [(c.node, c.confidence) for c in select_candidates(scores, 5, 0.49)] == [(2, 1.0), (1, 0.5)]
+
+
 def test_query_validation():
     with pytest.raises(QueryError, match="heading"):
         Query(np.zeros((4, 4, 3), np.uint8), heading_deg=float("nan"))
-    with pytest.raises(QueryError, match="sigma"):
-        GnssFix(40.0, -74.0, -1.0)
+    for sigma in (-1.0, 0.0):             # a zero sigma is no fix: its likelihood is a delta nobody can meet
+        with pytest.raises(QueryError, match="sigma"):
+            GnssFix(40.0, -74.0, sigma)
     with pytest.raises(QueryError, match="finite"):
         GnssFix(float("nan"), -74.0, 3.0)
 
