@@ -330,6 +330,48 @@ def test_the_edge_adjustment_recovers_a_hand_made_edges_relative_geometry(wrong_
     assert np.abs(yaw_after).max() < tolerance and np.abs(bearing_after).max() < tolerance, (yaw_after, bearing_after)
 
 
+def test_the_edge_problems_graduated_passes_pull_in_a_node_metres_off_that_one_pass_leaves():
+    """The edge problem follows refine's graduated floors on its relative poses (``graduate_relative``; refine's
+    problem floors its satellites only). A node 3 m across the road and 2.5 deg off its true yaw, and one of its
+    pair's two observations wrong (the forward pose 15 deg off, as on the demo's edge 0, whose E0S1 -> E0S2 pair lost
+    one direction): solved at full strength at once, the wrong observation and the node's offset agree well enough
+    that the correct backward observation is dropped as the outlier and the node stays metres off; the loose passes
+    first pull the node in along its other pairs, then the wrong one alone is dropped. Measured: 0.14 m against
+    1.18 m. (The band is narrow: with exact observations only, or with the node 3.25 m off, both solves end in the
+    same place; loosening a sigma never adds pull on a row already far in the Cauchy tail.)"""
+    from dataclasses import replace
+
+    from peng_geo.references.adjustment import AdjustOptions, Problem
+    from peng_geo.references.priors import edge_adjust_options
+
+    xy_error, yaw_error = np.zeros((7, 2)), np.zeros(7)
+    xy_error[3], yaw_error[3] = (0.0, 3.0), 2.5          # the road runs east: 3 m north is across it
+    store, _, measured, nodes, true_xy, _ = _hand_made_edge(yaw_error, xy_error, wrong_pair=2)
+    obs = [m.observation for m in measured]
+    opts = edge_adjust_options(store.config.priors.accuracy(store.graph))
+    assert opts.graduate_relative and opts.graduated_floors == AdjustOptions().graduated_floors
+    assert not AdjustOptions().graduate_relative                       # refine's problem: satellites only
+
+    def solve(o: AdjustOptions):
+        sol = Problem(store.graph, None, {}, obs, np.full(7, 2.5), o, nodes=nodes).solve()
+        return np.linalg.norm(store.graph.xy[nodes][3] + sol.dxy[3] - true_xy[3]), sol.relative_weight
+
+    graduated, weight = solve(opts)
+    at_once, weight_at_once = solve(replace(opts, graduate_relative=False, graduated_floors=(0.0,)))
+    wrong, right = 4, 5                                   # observations (2 -> 3) forward (wrong) and (3 -> 2) backward
+    assert graduated < 0.3 and weight[wrong] < 0.1 and np.delete(weight, wrong).min() > 0.8, (graduated, weight)
+    assert at_once > 1.0 and weight_at_once[right] < 0.1, (at_once, weight_at_once)
+    problem = Problem(store.graph, None, {}, obs, np.full(7, 2.5), opts, nodes=nodes)
+    problem.set_floor(0.6)             # the first pass: rotations 1.2 deg, directions 0.6 m over the stored baseline
+    a, b = np.array([[o.node_a, o.node_b] for o in obs]).T
+    baseline = np.linalg.norm(store.graph.xy[b] - store.graph.xy[a], axis=1)
+    assert np.allclose(problem.rot_sigma, np.hypot(problem.rot_sigma0, 1.2))
+    np.testing.assert_allclose(problem.dir_sigma, np.hypot(problem.dir_sigma0, 0.6 / baseline))
+    problem.set_floor(0.0)
+    assert np.array_equal(problem.rot_sigma, problem.rot_sigma0) and np.array_equal(problem.dir_sigma,
+                                                                                    problem.dir_sigma0)
+
+
 def test_the_edge_problem_is_the_city_problem_given_only_the_edges_evidence():
     """The per-edge adjustment solves refine's problem on the edge's nodes only; refine's problem over the whole
     graph with the same evidence must give the same corrections and sigmas on those nodes (the edge's GNSS prior is

@@ -25,7 +25,14 @@ The robust rows use a Cauchy loss with scale ``robust_scale`` (in sigmas): an ou
 so a wrong tile or a wrong relative pose loses to the rest; the priors stay quadratic. The Cauchy loss is not convex,
 and from the stored positions every good satellite fix (metres away, centimetres sigma) would look like an outlier, so
 the solve is graduated: passes with the satellite sigmas floored at ``graduated_floors`` (metres; twice that in degrees
-for yaw), each starting from the last, the final one with the measured sigmas. Per-node standard deviations
+for yaw), each starting from the last, the final one with the measured sigmas. The edge problem has no satellite; its
+gross errors are stored positions metres off, and from there the wrong one of a pair's two observations (a facade
+mismatch) can fit the stored poses better than the right one, which the Cauchy loss then drops at full strength,
+leaving the node off (the demo's edge 0). With ``graduate_relative`` the same floors loosen the relative poses: the
+rotation sigma floored at twice the floor in degrees, the direction sigma at the floor over the pair's stored
+baseline (radians), as the scale ratios' are; the loose passes pull the node in along its other pairs first.
+(Loosening adds no pull on a row already far in the Cauchy tail: a single node metres off with consistent
+observations ends where one pass does.) Per-node standard deviations
 come from the inverse of J^T J at the solution (the Jacobian of the loss-weighted residuals), marginal 3 x 3 blocks.
 """
 from __future__ import annotations
@@ -70,6 +77,7 @@ class AdjustOptions:
     use_scale: bool = True
     scale_sigma_factor: float = 1.5   # the per-point spread understates the error (points share a pose pair)
     graduated_floors: tuple[float, ...] = (0.6, 0.2, 0.0)   # satellite sigma floors (m; x 2 in deg for yaw) per pass
+    graduate_relative: bool = False   # the floors also loosen the relative poses (the edge problem: no satellite)
 
     def __post_init__(self) -> None:
         if not self.graduated_floors or self.graduated_floors[-1] != 0.0 or min(self.graduated_floors) < 0:
@@ -184,7 +192,9 @@ class Problem:
         self.hb = np.array([o.heading_b for o in obs], float)
         self.Rm = np.array([o.R for o in obs]).reshape(-1, 3, 3)
         self.dm = np.array([o.direction for o in obs]).reshape(-1, 3)
-        self.rot_sigma, self.dir_sigma = opts.relative.sigmas(np.array([o.inliers for o in obs], float))
+        self.rot_sigma0, self.dir_sigma0 = opts.relative.sigmas(np.array([o.inliers for o in obs], float))
+        self.rot_sigma, self.dir_sigma = self.rot_sigma0.copy(), self.dir_sigma0.copy()
+        self.baseline = np.maximum(np.linalg.norm(self.xy[self.b] - self.xy[self.a], axis=1), 1.0)
         self.scales = list(scales or []) if opts.use_relative and opts.use_scale else []
         self.abc = col[np.array([(o.node_a, o.node_b, o.node_c) for o in self.scales], int).reshape(-1, 3)]
         self.log_ratio = np.array([o.log_ratio for o in self.scales], float)
@@ -203,10 +213,15 @@ class Problem:
     def set_floor(self, floor_m: float) -> None:
         """Floor the satellite sigmas (one pass of the graduated solve), and the scale ratios' as the same distance
         over the triplet's spacing: at full strength from metre-off positions, the ratios would fold a chain onto
-        one end (a local minimum) before the tiles have pulled it into place."""
+        one end (a local minimum) before the tiles have pulled it into place. With ``opts.graduate_relative`` the
+        relative poses too (the rotation's as the yaw's, the direction's as the floor over the pair's stored
+        baseline; see the module docstring)."""
         self.sat_white = self._whitening(floor_m)
         self.yaw_sigma = np.hypot(self.yaw_sigma0, 2.0 * floor_m)
         self.ratio_sigma = np.hypot(self.ratio_sigma0, floor_m / self.spacing)
+        if self.opts.graduate_relative:
+            self.rot_sigma = np.hypot(self.rot_sigma0, 2.0 * floor_m)
+            self.dir_sigma = np.hypot(self.dir_sigma0, floor_m / self.baseline)
 
     # ------------------------------------------------------------------ residuals
     def residuals(self, x: np.ndarray) -> np.ndarray:

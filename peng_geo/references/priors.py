@@ -226,10 +226,12 @@ def _adjusted_pose(view: View, correction: np.ndarray) -> Pose:
 def edge_adjust_options(accuracy: MetadataAccuracy) -> AdjustOptions:
     """The options of the per-edge adjustment: refine's (the same relative-pose accuracy, robust loss and GNSS
     correlation along a drive) with the edge's metadata accuracy, and without what an edge does not have: satellite
-    registrations, and spacing ratios (measured from the points this adjustment's poses triangulate); one pass (the
-    graduated floors are the satellite's)."""
+    registrations, and spacing ratios (measured from the points this adjustment's poses triangulate). Refine's
+    graduated floors loosen the relative poses instead of the satellite's (``graduate_relative``): a node whose
+    stored position is metres off is pulled in by its pairs while they are loose, before a wrong observation that its
+    offset happens to fit can outvote the right one (``peng_geo.references.adjustment``)."""
     return AdjustOptions(gnss_sigma_m=accuracy.position_sigma_m, yaw_sigma_deg=accuracy.yaw_sigma_deg,
-                         use_satellite=False, use_scale=False, graduated_floors=(0.0,))
+                         use_satellite=False, use_scale=False, graduate_relative=True)
 
 
 def adjust_edge(store: ReferenceStore, views: list[View], measured: list[_Measured]) -> tuple[dict[int, np.ndarray],
