@@ -10,6 +10,7 @@ for our errors catches exactly our errors, and a ``ValueError`` from numpy, scip
 to see, not a failed query. :data:`EXPECTED_ERRORS` is the one tuple of "expected failure" classes: the CLI turns them
 into one line and exit 2, the pipeline into a failed result with a reason; anything else is unexpected (a bug).
 """
+import os
 from pathlib import Path
 
 from matchers.errors import MatcherError, MatcherUnavailable
@@ -120,6 +121,17 @@ class RefineError(PengGeoError):
 #: The expected failures: bad input, a bad option, a missing dependency, a folder another process writes. The CLI
 #: prints them as one line (exit 2) and the pipeline returns them as a failed result; any other exception is a bug.
 EXPECTED_ERRORS: tuple[type[Exception], ...] = (PengGeoError, SolverInputError, MatcherError, MatcherUnavailable)
+
+STRICT_ENV = "PENG_GEO_STRICT"
+"""The environment variable that makes a bug raise instead of becoming a failed result (``1``; ``0`` or unset: not):
+every :class:`~peng_geo.pipeline.PEnG` built without ``strict=`` and every precompute task follow it. How the test
+suite makes every pipeline and precompute raise a bug, and how a user debugging ``peng-geo evaluate``, ``localise`` or
+``precompute`` gets the bug as an internal error with its traceback instead of a failed result."""
+
+
+def strict_from_env() -> bool:
+    """Whether :data:`STRICT_ENV` asks for strict handling of unexpected exceptions."""
+    return os.environ.get(STRICT_ENV, "").strip().lower() not in ("", "0", "false", "no", "off")
 
 
 __all__ = ["PengGeoError", "UsageError", "GeoError", "GraphError", "GraphFormatError", "ImageError", "SynthError",

@@ -34,7 +34,8 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 import matchers
-from peng_geo.errors import EXPECTED_ERRORS, ImageError, PengGeoError, QueryError, RetrievalError
+from peng_geo.errors import (EXPECTED_ERRORS, STRICT_ENV, ImageError, PengGeoError, QueryError, RetrievalError,
+                             strict_from_env)
 from peng_geo.geo import angle_diff_deg
 from peng_geo.localisation import (Candidate, EdgeEstimate, GnssFix, Localisation, Query, Truth, failed)
 from peng_geo.localise.compass import CandidateEdge, candidate_edges
@@ -53,15 +54,6 @@ PnP of stage 2, which needs a dozen spread over the image. Such a query fails wi
 Oversized queries are refused, not downscaled: above ``matchers.MAX_IMAGE_PIXELS`` (64 MP, or
 ``$PENG_GEO_MAX_IMAGE_PIXELS``) the failed result names the size and the limit; the image is never decoded."""
 
-STRICT_ENV = "PENG_GEO_STRICT"
-"""The environment variable that makes every :class:`PEnG` built without ``strict=`` strict (``1``; ``0`` or unset:
-not): how the test suite makes every pipeline raise a bug, and how a user debugging ``peng-geo evaluate`` or
-``localise`` gets the bug as an internal error with its traceback instead of a failed result."""
-
-
-def strict_from_env() -> bool:
-    """Whether :data:`STRICT_ENV` asks for strict pipelines."""
-    return os.environ.get(STRICT_ENV, "").strip().lower() not in ("", "0", "false", "no", "off")
 
 
 @dataclass

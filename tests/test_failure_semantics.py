@@ -235,3 +235,36 @@ def test_cli_calls_a_value_error_a_bug(capsys, tmp_path, monkeypatch):
     assert lines[0].startswith("peng-geo: internal error: LinAlgError: Singular matrix (a bug")
     saved = list(tmp_path.iterdir())
     assert len(saved) == 1 and "np.linalg.inv" in saved[0].read_text()
+
+
+# ---------------------------------------------------------------------------------------------- precompute tasks
+def test_a_precompute_task_names_a_bug_as_internal_and_raises_it_when_strict(monkeypatch):
+    """A node or edge task that fails on bad input reports the error; one that fails on a bug says "internal error"
+    and where (so exit 3's report is not read as bad input), and under PENG_GEO_STRICT the bug is raised (the suite
+    sees it). Both tasks go through the one rule."""
+    import importlib
+
+    from peng_geo.errors import ImageError, STRICT_ENV
+    from peng_geo.references import priors
+    precompute = importlib.import_module("peng_geo.references.precompute")   # (the package exports a function so named)
+
+    monkeypatch.setenv(STRICT_ENV, "0")
+    assert precompute.task_failure(ImageError("n7.jpg: corrupt")) == "ImageError: n7.jpg: corrupt"
+
+    def buggy(*args):
+        return 1 / 0
+
+    from types import SimpleNamespace
+    store = SimpleNamespace(edge_file=lambda edge: f"edges/{edge}.json")
+    monkeypatch.setattr(precompute, "_worker_store", lambda city, root: (store, object()))
+    monkeypatch.setattr(priors, "compute_edge_prior", buggy)
+    monkeypatch.setattr(precompute, "compute_node", buggy)
+    for task in (precompute.edge_task, precompute.node_task):
+        kind, index, seconds, message = task("city", "store", 3)
+        assert index == 3 and seconds >= 0
+        assert message.startswith("internal error: ZeroDivisionError: division by zero (at test_failure_semantics.py:")
+    monkeypatch.setenv(STRICT_ENV, "1")
+    for task in (precompute.edge_task, precompute.node_task):
+        with pytest.raises(ZeroDivisionError):
+            task("city", "store", 3)
+    assert precompute.task_failure(ImageError("bad")) == "ImageError: bad"      # expected errors stay results

@@ -24,7 +24,7 @@ from typing import Any, Callable
 import numpy as np
 
 from matchers import FeatureStore
-from peng_geo.errors import ReferenceStoreError, SchedulerError, UsageError
+from peng_geo.errors import EXPECTED_ERRORS, ReferenceStoreError, SchedulerError, UsageError, strict_from_env
 from peng_geo.fileio import atomic_path, atomic_write_json, remove_stale_temporaries
 from peng_geo.imagery import load_image, perspective_crop, save_image
 from peng_geo.numbers import is_integer
@@ -51,8 +51,8 @@ def node_task(city: str, root: str, node: int) -> tuple[str, int, float, str]:
         store, matcher = _worker_store(city, root)
         compute_node(store, matcher, node)
         return "node", node, time.perf_counter() - start, ""
-    except Exception as exc:  # one bad image must not stop the city
-        return "node", node, time.perf_counter() - start, f"{type(exc).__name__}: {exc}"
+    except Exception as exc:  # one bad image must not stop the city; a bug is a failure too, named as one
+        return "node", node, time.perf_counter() - start, task_failure(exc)
 
 
 def edge_task(city: str, root: str, edge: int) -> tuple[str, int, float, str]:
@@ -66,8 +66,19 @@ def edge_task(city: str, root: str, edge: int) -> tuple[str, int, float, str]:
         write_edge_prior(store.edge_file(edge), compute_edge_prior(store, matcher, edge))
         return "edge", edge, time.perf_counter() - start, ""
     except Exception as exc:
-        detail = traceback.format_exc(limit=3).strip().splitlines()[-1]
-        return "edge", edge, time.perf_counter() - start, f"{type(exc).__name__}: {exc} ({detail})"
+        return "edge", edge, time.perf_counter() - start, task_failure(exc)
+
+
+def task_failure(exc: Exception) -> str:
+    """The failure message of a precompute task: an expected error (a bad image, a degenerate edge) as its type and
+    message; anything else as ``internal error: ...`` with where it was raised, so that a bug is not read as bad
+    input. Under :data:`~peng_geo.errors.STRICT_ENV` a bug is raised instead (the test suite)."""
+    if isinstance(exc, EXPECTED_ERRORS):
+        return f"{type(exc).__name__}: {exc}"
+    if strict_from_env():
+        raise exc
+    where = traceback.extract_tb(exc.__traceback__)[-1]
+    return f"internal error: {type(exc).__name__}: {exc} (at {Path(where.filename).name}:{where.lineno})"
 
 
 def compute_node(store: ReferenceStore, matcher: Any, node: int) -> None:
