@@ -278,9 +278,9 @@ def test_the_rotational_score_is_the_weighted_error_of_the_true_rotation_against
 def test_every_selectable_stage2_path_runs_and_lands_where_measured(easy_store):
     """The paths no other test runs, on the exact-metadata city (first 8 queries, oracle retrieval; medians measured
     2026-12-18, bounds ~3x): PnP 0.033 m; the paper's relative-pose RPE 2.49 m (its rays nearly parallel along a
-    straight road: metres, as in README's ablation; 0.44 m with the rays alone, relative_prior_weight 1e-9); without a compass (the edge's median rotation scores the
-    estimate, the heading comes from the pose) the same fixes as with one; the joint refinement on every query
-    ("always", by default photo references only) 0.024 m."""
+    straight road: metres, as in README's ablation; 0.44 m with the rays alone, relative_prior_weight 1e-9); without
+    a compass (the edge's median rotation scores the estimate, the heading comes from the pose) the same fixes as with
+    one; the joint refinement on every query ("always", by default photo references only) 0.024 m."""
     import dataclasses
 
     city_dir, store = easy_store
