@@ -194,18 +194,19 @@ class MASt3RMatcher(Matcher):
 
     def __init__(self, **options: Any) -> None:
         super().__init__(**options)
-        reason = self.availability(**self.config.to_dict())
+        settings = self.config.to_dict()       # the validated options, with their defaults
+        reason = self.availability(**settings)
         if reason is not True:
             raise MatcherUnavailable(f"matcher 'mast3r' is unavailable: {reason}")
         import torch
 
         self._torch = torch
         self._device = torch.device(self.config.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-        repo = Path(_setting(self.config.to_dict(), "repo_path", REPO_ENV)[0]).expanduser().resolve()  # type: ignore[arg-type]
+        repo = Path(_setting(settings, "repo_path", REPO_ENV)[0]).expanduser().resolve()  # type: ignore[arg-type]
         for path in (repo, repo / "dust3r"):  # mast3r imports dust3r as a top-level package
             if str(path) not in sys.path:
                 sys.path.insert(0, str(path))
-        self._model = self._load_model(Path(_setting(self.config.to_dict(), "checkpoint", CHECKPOINT_ENV)[0]).expanduser())
+        self._model = self._load_model(Path(_setting(settings, "checkpoint", CHECKPOINT_ENV)[0]).expanduser())
         from mast3r.fast_nn import fast_reciprocal_NNs
 
         self._reciprocal_nns = fast_reciprocal_NNs

@@ -24,7 +24,6 @@ exception that loses the rest of a batch. Failures come in two kinds, told apart
 from __future__ import annotations
 
 import math
-import os
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -34,7 +33,7 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 import matchers
-from peng_geo.errors import (EXPECTED_ERRORS, STRICT_ENV, ImageError, PengGeoError, QueryError, RetrievalError,
+from peng_geo.errors import (EXPECTED_ERRORS, ImageError, PengGeoError, QueryError, RetrievalError,
                              strict_from_env)
 from peng_geo.geo import angle_diff_deg
 from peng_geo.localisation import (Candidate, EdgeEstimate, GnssFix, Localisation, Query, Truth, failed)
@@ -53,7 +52,6 @@ PnP of stage 2, which needs a dozen spread over the image. Such a query fails wi
 
 Oversized queries are refused, not downscaled: above ``matchers.MAX_IMAGE_PIXELS`` (64 MP, or
 ``$PENG_GEO_MAX_IMAGE_PIXELS``) the failed result names the size and the limit; the image is never decoded."""
-
 
 
 @dataclass

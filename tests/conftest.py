@@ -17,7 +17,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 
 # Every pipeline the tests build, in this process and in the CLI subprocesses they start, is strict: a bug inside
 # stage 1 or 2 raises (and fails its test) instead of becoming a failed result that looks like a hard query
-# (peng_geo.pipeline.STRICT_ENV). A test of the non-strict batch passes strict=False itself.
+# (peng_geo.errors.STRICT_ENV). A test of the non-strict batch passes strict=False itself.
 os.environ.setdefault("PENG_GEO_STRICT", "1")
 
 

@@ -169,8 +169,8 @@ def test_the_test_suite_runs_strict_and_the_environment_sets_the_default(three_q
     city_dir, store, _ = three_queries
     assert PEnG(city_dir, PipelineConfig(retrieval="oracle"), store_dir=store).strict   # tests/conftest.py
     for value, strict in (("0", False), ("", False), ("1", True), ("yes", True)):
-        monkeypatch.setenv(pipeline.STRICT_ENV, value)
-        assert pipeline.strict_from_env() is strict
+        monkeypatch.setenv(errors.STRICT_ENV, value)
+        assert errors.strict_from_env() is strict
 
 
 def test_evaluate_records_keep_the_traceback(three_queries, monkeypatch, tmp_path):
@@ -195,14 +195,14 @@ def test_cli_localise_reports_a_bug_per_query_and_strict_makes_it_an_internal_er
     hfov = np.degrees(2 * np.arctan(queries[0].camera.width / (2 * queries[0].camera.fx)))
     argv = ["localise", str(city_dir), *images, "--store", str(store), "--heading", *headings,
             "--fov", f"{hfov:.6f}", "--out", str(tmp_path / "fixes.geojson")]
-    monkeypatch.setenv(pipeline.STRICT_ENV, "0")
+    monkeypatch.setenv(errors.STRICT_ENV, "0")
     assert cli.main(argv) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[1] == f"{images[1]}: failed: internal error: ZeroDivisionError: planted" and "failed" not in out[0]
     features = json.loads((tmp_path / "fixes.geojson").read_text())["features"]
     assert "error_traceback" not in features[0]["properties"]
     assert features[1]["properties"]["error_traceback"].splitlines()[-1] == "ZeroDivisionError: planted"
-    monkeypatch.setenv(pipeline.STRICT_ENV, "1")
+    monkeypatch.setenv(errors.STRICT_ENV, "1")
     monkeypatch.setenv("PENG_GEO_TRACEBACK_DIR", str(tmp_path))
     assert cli.main(argv) == cli.EXIT_INTERNAL
     err = capsys.readouterr().err.splitlines()

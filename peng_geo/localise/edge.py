@@ -371,15 +371,13 @@ def _refine_pnp(ctx: QueryContext, views: list[View], poses: dict[str, Pose], a:
     return pose, n, (f"{reason} (references {views[a].name}, {views[b].name})" if pose is None else "")
 
 
-
-
 def _refine_relative(ctx: QueryContext, edge: int, views: list[View], poses: dict[str, Pose], a: int, b: int,
                      coarse_c: np.ndarray) -> tuple[Pose | None, int, str]:
     """The paper's "relative" refinement: the relative pose to each of references a and b gives the query's
     rotation and a ray from the reference towards it; the position is where the rays meet
-    (:func:`solvers.intersect_rays`, horizontal, pulled towards ``coarse_c`` by ``PipelineConfig.relative_prior_weight``),
-    projected onto the edge within its limits as the paper does, at the coarse height; the rotation is the chordal
-    mean of the two. (pose or None, summed inliers, reason)."""
+    (:func:`solvers.intersect_rays`, horizontal, pulled towards ``coarse_c`` by
+    ``PipelineConfig.relative_prior_weight``), projected onto the edge within its limits as the paper does, at the
+    coarse height; the rotation is the chordal mean of the two. (pose or None, summed inliers, reason)."""
     centres, directions, rotations, total = [], [], [], 0
     for k in (a, b):
         m, _ = ctx.match(views[k])
