@@ -143,6 +143,12 @@ class Localisation:
         assumed: what the pipeline assumed about the query because its input did not say (e.g. its intrinsics).
         error_traceback: for a failure caused by an unexpected exception (a bug, not a hard query: ``reason`` then
             starts ``internal error: <Type>``), its formatted traceback; "" otherwise.
+        covariance_en: the fix's 2 x 2 horizontal covariance (east, north; m^2): the pose solver's own uncertainty
+            plus that of the references it stands on (:mod:`peng_geo.localise.uncertainty`); None without a fix.
+        yaw_sigma_deg: 1-sigma of ``yaw_deg`` (degrees), NaN without a fix.
+        tracking: "" for a single-image localisation; in a sequence (:mod:`peng_geo.sequential`) "fix" (a frame
+            whose own image was localised and fused with the track), "predicted" (bridged by the prediction alone:
+            the frame's image gave no accepted fix) or "lost" (no track: the frame is a failure).
     """
 
     query_id: str
@@ -160,6 +166,16 @@ class Localisation:
     timings: dict[str, float] = field(default_factory=dict)
     assumed: tuple[str, ...] = ()
     error_traceback: str = ""
+    covariance_en: np.ndarray | None = None
+    yaw_sigma_deg: float = math.nan
+    tracking: str = ""
+
+    @property
+    def horizontal_sigma_m(self) -> float:
+        """The larger semi-axis of the 1-sigma ellipse of ``covariance_en`` (metres), NaN without one."""
+        if self.covariance_en is None:
+            return math.nan
+        return float(math.sqrt(max(float(np.linalg.eigvalsh(self.covariance_en)[-1]), 0.0)))
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready summary (no arrays larger than a pose)."""
@@ -177,6 +193,10 @@ class Localisation:
                                else e.rotation_error_deg, "confidence": e.confidence,
                                "fused_confidence": e.fused_confidence, "references": list(e.references)}
                               for e in self.estimates],
+                "covariance_en": None if self.covariance_en is None
+                else [[float(v) for v in row] for row in self.covariance_en],
+                "yaw_sigma_deg": None if math.isnan(self.yaw_sigma_deg) else self.yaw_sigma_deg,
+                "tracking": self.tracking or None,
                 "timings": dict(self.timings), "assumed": list(self.assumed),
                 "error_traceback": self.error_traceback or None}
 

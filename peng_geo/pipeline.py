@@ -112,6 +112,14 @@ class PEnG:
         for q in tqdm(items, desc="localise", disable=not progress, unit="query"):
             yield self.localise_query(q)
 
+    def track(self, frames: Iterable[Any], options: Any = None) -> Iterator[Localisation]:
+        """Localise a sequence of frames (:class:`peng_geo.sequential.Frame`: a query and the odometry since the
+        previous frame) with a filter on the graph, yielding one :class:`Localisation` per frame as it is ready
+        (``tracking`` says whether the frame was fixed, bridged by the prediction, or lost). ``options``: a
+        :class:`peng_geo.sequential.TrackerOptions`. See :mod:`peng_geo.sequential`."""
+        from peng_geo.sequential import Tracker
+        return Tracker(self, options).track(frames)
+
     def stage1(self, query: Query) -> tuple[Any, list[Candidate]]:
         """Stage 1 alone: the back end's NodeScores and the selected candidates (for recall@k evaluations)."""
         if self.backend is None:
@@ -224,6 +232,13 @@ class PEnG:
             return failed(query.id, f"no edge at the {len(candidates)} candidate junction(s) agrees with the heading "
                           f"{query.heading_deg:.1f} deg within {cfg.heading_tolerance_deg} deg",
                           candidates=candidates, timings=timings)
+        return self._stage2(ctx, candidates, edges, timings)
+
+    def _stage2(self, ctx: QueryContext, candidates: tuple[Candidate, ...], edges: list[CandidateEdge],
+                timings: dict) -> Localisation:
+        """Stage 2 on ``edges`` in order (each facing the way(s) the compass allows): stop at the first accepted
+        estimate, else keep the successful one with the best fused confidence."""
+        cfg, query = self.config, ctx.query
         t2 = time.perf_counter()
         tried: list[EdgeEstimate] = []
         measured_s = 0.0
@@ -248,6 +263,32 @@ class PEnG:
                           candidates=candidates, estimates=tuple(tried), timings=timings)
         return self._fix(query, candidates, tuple(tried), chosen, chosen.pose.center, chosen.fused_confidence,
                          None, timings, pose=chosen.pose)
+
+    def localise_on_edges(self, query: Query, edges: Iterable[CandidateEdge]) -> Localisation:
+        """Stage 2 alone on ``edges`` (in the order given; each edge's ``confidence`` stands in for stage 1's), for
+        a caller that already knows where the query is likely to be (a tracker's prediction: :mod:`peng_geo
+        .sequential`). Features, the compass's choice of direction, acceptance and failures as in
+        :meth:`localise_query`; ``timings`` has no ``stage1_s``."""
+        start = time.perf_counter()
+        edges = list(edges)
+        try:
+            try:
+                ctx, extract_s = self._context(query)
+            except PengGeoError as exc:
+                return failed(query.id, f"query image: {exc}", timings={"total_s": time.perf_counter() - start})
+            if not edges:
+                return failed(query.id, "no edge to try", timings={"extract_s": extract_s, "total_s": extract_s})
+            result = self._stage2(ctx, (), edges, {})
+            timings = {"extract_s": extract_s, **result.timings}
+            timings["total_s"] = extract_s + timings.get("stage2_s", 0.0)
+            return _with(result, timings=timings)
+        except EXPECTED_ERRORS as exc:
+            return failed(query.id, f"{type(exc).__name__}: {exc}", timings={"total_s": time.perf_counter() - start})
+        except Exception as exc:
+            if self.strict:
+                raise
+            return failed(getattr(query, "id", "query"), f"internal error: {type(exc).__name__}: {exc}",
+                          timings={"total_s": time.perf_counter() - start}, error_traceback=traceback.format_exc())
 
     def _directions(self, edge: int, query: Query) -> list[str]:
         """The way(s) the query may face along ``edge``: the compass decides; without one, both are tried."""
