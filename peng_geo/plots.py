@@ -106,3 +106,59 @@ def plot_fix(graph: CityGraph, fix, out: str | Path, *, truth_xy: np.ndarray | N
     fig.savefig(buf, format="png")
     plt.close(fig)
     return atomic_write_bytes(out, buf.getvalue())
+
+
+def plot_track(graph: CityGraph, fixes, out: str | Path, *, truth_xy: np.ndarray | None = None,
+               probability: float = 0.9545, margin_m: float = 40.0, title: str | None = None,
+               dpi: int = 120) -> Path:
+    """A tracked sequence (:mod:`peng_geo.sequential`) on its map: the graph's edges in grey, the track coloured by
+    state per frame (blue: fix, orange: predicted / bridged, red crosses: lost), the ``probability`` ellipses of the
+    fixed frames, and the truth (a black line) when ``truth_xy`` (N, 2+) is given. Returns the PNG path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    from peng_geo.sequential.geojson import ellipse_xy
+
+    out = Path(out)
+    pos = np.array([f.position[:2] if f.success and f.position is not None else [np.nan, np.nan] for f in fixes],
+                   float).reshape(-1, 2)
+    pts = [pos[np.isfinite(pos[:, 0])]]
+    if truth_xy is not None:
+        pts.append(np.asarray(truth_xy, float)[:, :2])
+    pts = np.concatenate(pts) if sum(len(p) for p in pts) else graph.xy
+    lo, hi = pts.min(axis=0) - margin_m, pts.max(axis=0) + margin_m
+    fig, ax = plt.subplots(figsize=(7.0, 7.0), dpi=dpi)
+    ax.add_collection(LineCollection([e.shape_xy for e in graph.edges], colors="0.7", linewidths=0.8, zorder=1))
+    ok = np.isfinite(pos[:, 0])
+    if ok.sum() >= 2:
+        ax.plot(*pos[ok].T, color="0.3", lw=0.8, zorder=3)
+    if truth_xy is not None:
+        ax.plot(*np.asarray(truth_xy, float)[:, :2].T, color="k", lw=1.2, ls="--", zorder=2, label="truth")
+    colours = {"fix": "tab:blue", "predicted": "tab:orange"}
+    for state, colour in colours.items():
+        sel = [k for k, f in enumerate(fixes) if f.tracking == state and ok[k]]
+        if sel:
+            ax.scatter(*pos[sel].T, s=14, c=colour, zorder=5, label=f"{state} ({len(sel)})")
+    lost = [k for k, f in enumerate(fixes) if f.tracking == "lost"]
+    if lost:
+        ax.scatter([], [], marker="x", c="tab:red", label=f"lost ({len(lost)})")
+    for k, f in enumerate(fixes):
+        if ok[k] and f.covariance_en is not None:
+            ring = ellipse_xy(pos[k], f.covariance_en, probability)
+            ax.plot(*ring.T, color=colours.get(f.tracking, "tab:red"), lw=0.6, alpha=0.7, zorder=4)
+    ax.set_aspect("equal")
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title(title or f"track of {len(fixes)} frames ({probability:.2%} ellipses)", fontsize=9)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return atomic_write_bytes(out, buf.getvalue())

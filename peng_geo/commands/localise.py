@@ -39,6 +39,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="graph: PEnG (stage 1, compass, stage 2); hloc: retrieval over every view, no graph search")
     p.add_argument("--out", type=Path, default=Path("fixes.geojson"), help="GeoJSON output (default fixes.geojson)")
     p.add_argument("--plots", type=Path, default=None, help="folder for one PNG map per fix")
+    p.add_argument("--sequence", type=Path, default=None, metavar="DIR",
+                   help="track a sequence: the images of DIR (ordered by EXIF capture time, else by name) localised "
+                        "frame by frame with a filter on the graph (peng_geo.sequential); writes a GeoJSON track "
+                        "(LineString, per-frame points and 2-sigma ellipses) and, with --plots, track.png")
+    p.add_argument("--odometry", type=Path, default=None, metavar="FILE.csv",
+                   help="with --sequence: per-frame odometry (columns image, time_s, distance_m, yaw_change_deg; "
+                        "optional distance_sigma_m, yaw_sigma_deg, heading, heading_sigma_deg, lat, lon, "
+                        "gnss_sigma_m, fov); frames are then ordered by time_s")
     p.set_defaults(func=_run)
     add_allow_outside_paths_flag(p)   # after set_defaults: it wraps _run
 
@@ -47,6 +55,8 @@ def _run(args: argparse.Namespace) -> int:
     from peng_geo.localise.config import PipelineConfig
     from peng_geo.pipeline import PEnG
 
+    if args.sequence is not None or args.odometry is not None:
+        return _run_sequence(args)
     input_folder(args.city, "CITY", "city folder")
     output_file(args.out, "--out", suffixes={".geojson", ".json"}, example="fixes.geojson")
     if args.plots is not None:
@@ -169,3 +179,82 @@ def _line(fix, image: Path) -> str:
         return f"{image}: failed: {fix.reason}"
     return (f"{image}: {fix.lat:.7f}, {fix.lon:.7f}, yaw {fix.yaw_deg:.1f} deg, confidence {fix.confidence:.2f}, "
             f"{fix.timings.get('total_s', 0.0):.2f} s")
+
+
+def _run_sequence(args: argparse.Namespace) -> int:
+    """``--sequence DIR``: track the frames of DIR (peng_geo.sequential); one line per frame, a summary line with
+    the time to first fix, the GeoJSON track and, with --plots, track.png."""
+    from tqdm import tqdm
+
+    from peng_geo.cliutil import input_file
+    from peng_geo.errors import QueryError
+    from peng_geo.localise.config import PipelineConfig
+    from peng_geo.pipeline import PEnG
+    from peng_geo.sequential import Tracker, TrackerOptions, read_sequence
+    from peng_geo.sequential.geojson import track_geojson
+
+    if args.sequence is None:
+        raise UsageError("{name} needs --sequence DIR", flag="--odometry", argument="odometry")
+    if args.images or args.queries is not None:
+        raise UsageError("{name} takes no IMAGE arguments or --queries: the frames are the images of DIR",
+                         flag="--sequence", argument="sequence")
+    if args.gnss is not None:
+        raise UsageError("{name} cannot be combined with --gnss: give per-frame lat, lon, gnss_sigma_m in the "
+                         "--odometry CSV", flag="--sequence", argument="sequence")
+    if args.heading is not None and len(args.heading) != 1:
+        raise UsageError("{name} with --sequence takes one heading for every frame (per-frame headings go in the "
+                         "--odometry CSV)", flag="--heading", argument="heading")
+    input_folder(args.city, "CITY", "city folder")
+    input_folder(args.sequence, "--sequence", "sequence folder")
+    if args.odometry is not None:
+        input_file(args.odometry, "--odometry", "odometry CSV")
+    out = args.out if args.out != Path("fixes.geojson") else Path("track.geojson")
+    output_file(out, "--out", suffixes={".geojson", ".json"}, example="track.geojson")
+    if args.plots is not None:
+        output_folder(args.plots, "--plots")
+    try:
+        seq = read_sequence(args.sequence, args.odometry, heading=None if args.heading is None else args.heading[0],
+                            heading_sigma_deg=5.0 if args.heading_sigma is None else args.heading_sigma,
+                            fov_deg=args.fov)
+    except QueryError as exc:
+        raise UsageError(f"{{name}}: {exc}", flag="--odometry" if args.odometry is not None else "--sequence",
+                         argument="sequence") from None
+    peng = PEnG(args.city, PipelineConfig(retrieval=args.backend, mode=args.mode), store_dir=args.store)
+    tracker = Tracker(peng, TrackerOptions())
+    print(f"{len(seq.frames)} frames of {args.sequence}, ordered by {seq.order}")
+    fixes, warned = [], set()
+    frames = tqdm(seq.frames, desc="track", unit="frame", file=sys.stderr, disable=not sys.stderr.isatty())
+    for k, fix in enumerate(tracker.track(frames)):
+        fixes.append(fix)
+        for note in set(fix.assumed) - warned:
+            print(f"peng-geo: warning: assumed {note}", file=sys.stderr)
+            warned.add(note)
+        print(_sequence_line(k, seq.frames[k].query.id, fix))
+    summary = tracker.summary()
+    images = [f.query.id for f in seq.frames]
+    from peng_geo.fileio import atomic_write_json
+    atomic_write_json(out, track_geojson(fixes, peng.store.graph.frame, images=images, summary=summary), indent=1)
+    if args.plots is not None:
+        from peng_geo.plots import plot_track
+        truth = _synth_truth(args.city)
+        t = [truth.get(Path(f.query.image).resolve()) for f in seq.frames]
+        truth_xy = None
+        if t and all(v is not None for v in t):
+            import numpy as np
+            truth_xy = np.array(t)
+        plot_track(peng.store.graph, fixes, args.plots / "track.png", truth_xy=truth_xy)
+    first = "never" if summary["first_fix_frame"] is None else \
+        f"frame {summary['first_fix_frame']} after {summary['first_fix_s']:.2f} s"
+    median = summary["median_frame_s"] or 0.0
+    print(f"wrote {out}: {summary['frames']} frames, {summary['fixes']} fixed, {summary['predicted']} predicted, "
+          f"{summary['lost']} lost, {summary['relocalisations']} relocalisations; first fix: {first}; "
+          f"median {median:.2f} s per frame")
+    return 0
+
+
+def _sequence_line(k: int, name: str, fix) -> str:
+    state = fix.tracking or ("fix" if fix.success else "lost")
+    if not fix.success:
+        return f"{k} {name}: {state}: {fix.reason}"
+    why = f" ({fix.reason})" if fix.reason else ""
+    return (f"{k} {name}: {state}: {fix.lat:.7f}, {fix.lon:.7f} +- {fix.horizontal_sigma_m:.2f} m (1 sigma){why}")

@@ -1,0 +1,247 @@
+"""The tracker: a :class:`~peng_geo.sequential.filter.GraphParticleFilter` driven by a PEnG pipeline's vision.
+
+Per frame (:meth:`Tracker.track`):
+
+* **no track** (the first frame, or after the track was lost): the full pipeline (``localise_query``: stage 1 +
+  stage 2). A fix initialises the filter (``tracking="fix"``); a failure is a failed frame (``tracking="lost"``).
+* **tracking**: predict with the frame's odometry and compass. If the predicted horizontal 1-sigma is within
+  ``localise_sigma_m``, the frame is reported from the prediction alone (``"predicted"``, no vision). Otherwise
+  stage 2 runs only on the edges holding most particle mass (``localise_on_edges``); an accepted fix inside the gate
+  updates the filter (``"fix"``); a failed, unreadable or gated-out frame is *bridged* by the prediction
+  (``"predicted"``, ``success`` True, ``reason`` says why the image was not used).
+* after ``max_rejections`` consecutive frames without an accepted fix, or when the predicted sigma exceeds
+  ``lost_sigma_m``, the same frame is relocalised by the full pipeline; a fix re-initialises the filter (a
+  relocalisation), a failure loses the track (``"lost"``) and the next frame starts from scratch.
+
+The tracker uses only the pipeline's interface (``localise_query``, ``localise_on_edges``, ``store.graph``,
+``store.camera_height_m``, ``strict``), never imports :mod:`peng_geo.pipeline` (which imports this package).
+"""
+from __future__ import annotations
+
+import math
+import time
+import traceback
+from typing import Any, Iterable, Iterator
+
+import numpy as np
+
+from peng_geo.errors import EXPECTED_ERRORS
+from peng_geo.localisation import Localisation, Query, failed
+from peng_geo.localise.compass import CandidateEdge
+from peng_geo.sequential.filter import Estimate, GraphParticleFilter, TrackerOptions
+from peng_geo.sequential.frames import Frame
+
+
+class Tracker:
+    """Sequential localisation of frames with ``peng`` (a :class:`peng_geo.pipeline.PEnG`) and a particle filter on
+    its graph. ``first_fix`` is ``(frame index, cumulative seconds)`` of the first fixed frame (None before one);
+    :meth:`summary` the counts and timings of the frames tracked so far."""
+
+    def __init__(self, peng: Any, options: TrackerOptions | None = None) -> None:
+        self.peng = peng
+        self.options = options or TrackerOptions()
+        self.graph = peng.store.graph
+        self.filter = GraphParticleFilter(self.graph, self.options)
+        self.tracking = False
+        self.misses = 0
+        self.first_fix: tuple[int, float] | None = None
+        self.counts = {"frames": 0, "fix": 0, "predicted": 0, "lost": 0, "relocalisations": 0}
+        self.frame_seconds: list[float] = []
+        self._announced: set[str] = set()
+        self._elapsed = 0.0
+        self._last_z: float | None = None
+
+    # ------------------------------------------------------------------ public
+    def track(self, frames: Iterable[Frame | Query]) -> Iterator[Localisation]:
+        """One :class:`Localisation` per frame, in order, as each is ready (a bare :class:`Query` is a frame without
+        odometry). Never raises for a bad frame; a bug raises when ``peng.strict``, else it is a failed frame with
+        its traceback (and the track is dropped)."""
+        for index, frame in enumerate(frames):
+            if isinstance(frame, Query):
+                frame = Frame(frame)
+            start = time.perf_counter()
+            try:
+                out = self._frame(index, frame)
+            except EXPECTED_ERRORS as exc:
+                self.tracking = False
+                out = failed(frame.query.id, f"{type(exc).__name__}: {exc}", tracking="lost")
+            except Exception as exc:
+                if getattr(self.peng, "strict", False):
+                    raise
+                self.tracking = False
+                out = failed(frame.query.id, f"internal error: {type(exc).__name__}: {exc}", tracking="lost",
+                             error_traceback=traceback.format_exc())
+            if "total_s" not in out.timings:
+                out = _replace(out, timings={**out.timings, "total_s": time.perf_counter() - start})
+            self.counts["frames"] += 1
+            self.counts[out.tracking or "lost"] += 1
+            self._elapsed += out.timings["total_s"]
+            self.frame_seconds.append(out.timings["total_s"])
+            if self.first_fix is None and out.tracking == "fix":
+                self.first_fix = (index, self._elapsed)
+            yield out
+
+    def summary(self) -> dict:
+        """Frames, fixes, predicted (bridged) and lost frames, relocalisations, the first fix (frame index and
+        cumulative compute seconds until it) and the median compute seconds per frame."""
+        return {"frames": self.counts["frames"], "fixes": self.counts["fix"], "predicted": self.counts["predicted"],
+                "lost": self.counts["lost"], "relocalisations": self.counts["relocalisations"],
+                "first_fix_frame": None if self.first_fix is None else self.first_fix[0],
+                "first_fix_s": None if self.first_fix is None else self.first_fix[1],
+                "median_frame_s": float(np.median(self.frame_seconds)) if self.frame_seconds else None}
+
+    # ------------------------------------------------------------------ one frame
+    def _frame(self, index: int, frame: Frame) -> Localisation:
+        query = frame.query
+        if not self.tracking:
+            return self._relocalise(query, [], relocalisation=False)
+        o = self.options
+        notes: list[str] = []
+        t = time.perf_counter()
+        self._predict(frame, notes)
+        est = self.filter.estimate()
+        filter_s = time.perf_counter() - t
+        if est.sigma_m > o.lost_sigma_m:
+            return self._relocalise(query, notes, relocalisation=True, filter_s=filter_s,
+                                    why=f"predicted sigma {est.sigma_m:.1f} m > lost_sigma_m {o.lost_sigma_m:g}")
+        if o.localise_sigma_m > 0 and est.sigma_m <= o.localise_sigma_m:
+            return self._output(query, est, "predicted", notes, timings={"filter_s": filter_s},
+                                reason=f"predicted sigma {est.sigma_m:.2f} m <= localise_sigma_m "
+                                       f"{o.localise_sigma_m:g}: no vision needed")
+        edges = [CandidateEdge(k, m, m) for k, m in list(est.edge_mass.items())[:o.max_edges] if m >= o.near_mass]
+        if not edges:
+            edges = [CandidateEdge(est.edge, est.edge_mass.get(est.edge, 1.0), est.edge_mass.get(est.edge, 1.0))]
+        fix = self.peng.localise_on_edges(query, edges)
+        timings = _vision_timings(fix, filter_s)
+        if fix.success and fix.position is not None:
+            t = time.perf_counter()
+            cov = self._fix_cov(fix, notes)
+            update = self.filter.update_fix(np.asarray(fix.position[:2], float), cov, fix.yaw_deg,
+                                            fix.yaw_sigma_deg)
+            timings["filter_s"] += time.perf_counter() - t
+            if update.accepted:
+                self.misses = 0
+                self._last_z = float(fix.position[2]) if len(fix.position) > 2 else None
+                return self._output(query, self.filter.estimate(), "fix", notes, timings=timings, fix=fix)
+            why = (f"fix rejected by the gate: squared Mahalanobis distance {update.mahalanobis2:.1f} to the "
+                   f"prediction > {update.gate:.1f} (edge {fix.edge}: most likely the wrong edge)")
+        else:
+            why = f"image: {fix.reason}"
+        self.misses += 1
+        if self.misses >= o.max_rejections:
+            return self._relocalise(query, notes, relocalisation=True, filter_s=timings["filter_s"],
+                                    why=f"{self.misses} frames without an accepted fix (last: {why})",
+                                    spent=timings)
+        return self._output(query, est, "predicted", notes, timings=timings, fix=fix,
+                            reason=f"{why}; bridged by the prediction")
+
+    def _predict(self, frame: Frame, notes: list[str]) -> None:
+        o, q, odo = self.options, frame.query, frame.odometry
+        compass = q.heading_deg
+        if odo is None:
+            self._announce(notes, f"odometry: none for a tracked frame; zero motion with a {o.no_odometry_sigma_m:g} "
+                                  "m sigma (TrackerOptions.no_odometry_sigma_m; give an odometry CSV)")
+            self.filter.predict(0.0, None, motion_sigma_m=o.no_odometry_sigma_m, compass_deg=compass,
+                                compass_sigma_deg=q.heading_sigma_deg)
+            return
+        if odo.distance_sigma_m is None:
+            self._announce(notes, f"odometry distance noise: {o.distance_sigma_m:g} m + {o.distance_scale_sigma:g} x "
+                                  "the distance per frame (TrackerOptions.distance_sigma_m, distance_scale_sigma)")
+        if odo.yaw_sigma_deg is None:
+            self._announce(notes, f"odometry yaw-change noise: {o.yaw_rate_sigma_deg:g} deg per frame "
+                                  "(TrackerOptions.yaw_rate_sigma_deg)")
+        self.filter.predict(odo.distance_m, odo.yaw_change_deg, distance_sigma_m=odo.distance_sigma_m,
+                            yaw_sigma_deg=odo.yaw_sigma_deg, compass_deg=compass,
+                            compass_sigma_deg=q.heading_sigma_deg)
+
+    def _fix_cov(self, fix: Localisation, notes: list[str]) -> np.ndarray | None:
+        cov = fix.covariance_en
+        if cov is None or not np.all(np.isfinite(np.asarray(cov, float))):
+            self._announce(notes, f"fix covariance: none given; {self.options.default_fix_sigma_m:g} m per axis "
+                                  "(TrackerOptions.default_fix_sigma_m)")
+            return None
+        return np.asarray(cov, float)
+
+    def _relocalise(self, query: Query, notes: list[str], *, relocalisation: bool, filter_s: float = 0.0,
+                    why: str = "", spent: dict | None = None) -> Localisation:
+        """The full pipeline on this frame; a fix (re)initialises the filter, a failure loses the track."""
+        fix = self.peng.localise_query(query)
+        timings = _vision_timings(fix, filter_s)
+        if spent:
+            for key in ("extract_s", "stage1_s", "stage2_s"):
+                timings[key] = timings.get(key, 0.0) + spent.get(key, 0.0)
+            timings["total_s"] = timings["total_s"] + spent.get("total_s", 0.0) - spent.get("filter_s", 0.0)
+        if not fix.success or fix.position is None:
+            self.tracking = False
+            self.misses = 0
+            reason = f"{why}; relocalisation failed: {fix.reason}" if why else fix.reason
+            return _replace(fix, success=False, reason=reason, tracking="lost", timings=timings,
+                            assumed=tuple(notes) + fix.assumed)
+        t = time.perf_counter()
+        cov = self._fix_cov(fix, notes)
+        self.filter = GraphParticleFilter(self.graph, _reseeded(self.options, self.counts["relocalisations"]))
+        sigma = query.heading_sigma_deg
+        heading = fix.yaw_deg if math.isfinite(fix.yaw_deg) else query.heading_deg
+        if math.isfinite(fix.yaw_sigma_deg):
+            sigma = fix.yaw_sigma_deg
+        self.filter.initialise(np.asarray(fix.position[:2], float), cov, heading, sigma)
+        timings["filter_s"] += time.perf_counter() - t
+        timings["total_s"] += time.perf_counter() - t
+        self.tracking = True
+        self.misses = 0
+        self._last_z = float(fix.position[2]) if len(fix.position) > 2 else None
+        if relocalisation:
+            self.counts["relocalisations"] += 1
+        reason = f"relocalised ({why})" if relocalisation else ""
+        return self._output(query, self.filter.estimate(), "fix", notes, timings=timings, fix=fix, reason=reason,
+                            filter_timed=True)
+
+    def _output(self, query: Query, est: Estimate, state: str, notes: list[str], *, timings: dict,
+                fix: Localisation | None = None, reason: str = "", filter_timed: bool = False) -> Localisation:
+        g = self.graph
+        fixed = state == "fix" and fix is not None
+        z = float(fix.position[2]) if fixed and len(fix.position) > 2 else float(self.peng.store.camera_height_m)
+        lat, lon = g.frame.to_latlon(est.xy)
+        timings = dict(timings)
+        timings.setdefault("filter_s", 0.0)
+        if "total_s" not in timings:
+            timings["total_s"] = timings["filter_s"]
+        yaw, yaw_sigma = est.yaw_deg, est.yaw_sigma_deg
+        if fixed and math.isfinite(fix.yaw_deg):
+            yaw = fix.yaw_deg
+            yaw_sigma = fix.yaw_sigma_deg if math.isfinite(fix.yaw_sigma_deg) else est.yaw_sigma_deg
+        confidence = fix.confidence if fixed else float(est.edge_mass.get(est.edge, 0.0)) * \
+            math.exp(-est.sigma_m / self.options.lost_sigma_m)
+        assumed = tuple(notes) + (fix.assumed if fix is not None else ())
+        return Localisation(query.id, True, reason=reason, position=np.array([est.xy[0], est.xy[1], z]),
+                            lat=float(lat), lon=float(lon), yaw_deg=float(yaw), pose=fix.pose if fixed else None,
+                            confidence=float(confidence), edge=int(est.edge),
+                            candidates=fix.candidates if fix is not None else (),
+                            estimates=fix.estimates if fix is not None else (), timings=timings, assumed=assumed,
+                            covariance_en=np.array(est.cov, float), yaw_sigma_deg=float(yaw_sigma), tracking=state)
+
+    def _announce(self, notes: list[str], note: str) -> None:
+        """Add an assumption to this frame's ``assumed`` the first time it is made in the track."""
+        if note not in self._announced:
+            self._announced.add(note)
+            notes.append(note)
+
+
+def _vision_timings(fix: Localisation, filter_s: float) -> dict:
+    t = {k: float(fix.timings.get(k, 0.0)) for k in ("extract_s", "stage1_s", "stage2_s")}
+    t["filter_s"] = float(filter_s)
+    t["total_s"] = float(fix.timings.get("total_s", sum(t.values()) - filter_s)) + float(filter_s)
+    return t
+
+
+def _reseeded(options: TrackerOptions, k: int) -> TrackerOptions:
+    import dataclasses
+    return options if k == 0 else dataclasses.replace(options, seed=options.seed + 7919 * k)
+
+
+def _replace(obj: Localisation, **changes: Any) -> Localisation:
+    import dataclasses
+    return dataclasses.replace(obj, **changes)
+
+
+__all__ = ["Tracker"]
