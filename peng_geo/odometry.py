@@ -1,9 +1,9 @@
 """Odometry between two consecutive frames of a sequence: the value type the synthetic drives produce and the
 sequential tracker (:mod:`peng_geo.sequential`) consumes."""
-import math
 from dataclasses import dataclass
 
 from peng_geo.errors import QueryError
+from peng_geo.numbers import is_finite_number, is_real_number
 
 
 @dataclass(frozen=True)
@@ -22,15 +22,13 @@ class Odometry:
             value = getattr(self, name)
             if value is None and name in ("distance_sigma_m", "yaw_sigma_deg"):
                 continue
-            try:
-                number = float(value)
-            except (TypeError, ValueError):
-                raise QueryError(f"odometry {name} must be a number, got {value!r}") from None
-            if not math.isfinite(number):
+            if not is_real_number(value):          # a bool or a string is a mistake, not a distance
+                raise QueryError(f"odometry {name} must be a number, got {value!r}")
+            if not is_finite_number(value):
                 raise QueryError(f"odometry {name} must be finite, got {value!r}")
-            if name != "yaw_change_deg" and number < 0:
+            if name != "yaw_change_deg" and value < 0:
                 raise QueryError(f"odometry {name} must be >= 0, got {value!r}")
-            object.__setattr__(self, name, number)
+            object.__setattr__(self, name, float(value))
 
 
 __all__ = ["Odometry"]

@@ -15,6 +15,8 @@ Folder layout::
                             JPEG-in-GeoTIFF), georeferenced in the city's LocalFrame as a projection
                             (``peng_geo.refine.orthophoto.frame_crs``: ellipsoidal orthographic on the frame origin)
     OUT/queries/<qid>.jpg   perspective query images
+    OUT/drives/<did>/<fid>.jpg  with ``n_drives``: the frames of each drive (``peng_geo.synth.drives``), e.g.
+                            ``drives/d000/d000_f0000.jpg``; a frame marked ``corrupt`` is cut short on purpose
 
 Manifest: for every node its true lat/lon, yaw, camera pose in the local frame (``R``, ``t`` world-to-camera with
 ``camera_rotation(yaw)``; ``xyz`` the centre, z = camera height), the stored (noisy) metadata and the satellite tile's
@@ -31,6 +33,16 @@ headings (``phone``) each node entry also says ``heading_flipped`` (true: the st
 
 The manifest's ``orthophoto`` entry records the GeoTIFF's file, size, CRS and transform.
 
+With drives (``n_drives`` > 0, else neither key exists) ``synth.json`` holds ``drive_options`` (count, length) and
+the manifest a ``drives`` list: per drive its ``id``, ``route`` (edge indices in driving order), ``route_forward``,
+``length_m``, ``frame_rate_hz``, ``odometry_model`` (the noise sigmas, :class:`~peng_geo.synth.drives.OdometryModel`),
+``compass_sigma_deg``, ``stop_s`` (when it stood), ``truth`` (the drive's drawn odometry scale error and gyro bias:
+for evaluation, not for a filter) and ``frames``: per frame ``id``, ``image``, ``time_s``, lat/lon, ``yaw_deg``, the
+pose (``xyz``, ``R``, ``t`` as queries), ``camera``, ``edge``, ``along_m``, ``lateral_m``, ``forward``, ``odometry``
+(None for the first frame, else the noisy ``distance_m`` and ``yaw_change_deg`` since the previous frame),
+``true_motion`` (the exact ones), ``compass_deg``, ``compass_sigma_deg``, ``bad`` (None, ``blur``, ``occlusion`` or
+``corrupt``), ``bad_params`` and ``appearance``.
+
 Every file is written atomically (temp file + rename), so a crash never leaves a corrupt image and a rerun skips the
 images that exist (and the orthophoto when it opens and its last block decodes). Images are deterministic functions
 of (config, image id): any worker count gives identical bytes.
@@ -43,20 +55,24 @@ import os
 import re
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Callable
 
 import cv2
 import numpy as np
 
-from peng_geo.errors import OutsidePathError, SolverInputError, SynthError
-from peng_geo.fileio import atomic_write_json, resolve_inside
+from peng_geo.errors import OutsidePathError, QueryError, SolverInputError, SynthError
+from peng_geo.fileio import atomic_write_bytes, atomic_write_json, resolve_inside
 from peng_geo.geo import LocalFrame, wrap_deg
 from peng_geo.graph.camera import NodeCamera
 from peng_geo.graph.io import load_graph, save_graph
 from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import camera_rotation, load_image, save_image
+from peng_geo.odometry import Odometry
 from peng_geo.synth.city import CityModel, TextureOptions, build_city
+from peng_geo.synth.drives import (COMPASS_SIGMA_DEG, DrivePlan, FramePlan, OdometryModel, corrupt_frame_complete,
+                                   drive_entry, frame_file_bytes, plan_drives, render_frame)
 from peng_geo.synth.layout import CAMERA_HEIGHT_M, build_layout
 from peng_geo.synth.noise import heading_flips, metadata_errors, pass_metadata_errors
 from peng_geo.synth.photos import (PhotoOptions, RefPhoto, capture_passes, plan_reference_photos,
@@ -162,12 +178,20 @@ class Plan:
     photos: list[RefPhoto] | None = None          # reference photo mode: one per node (true camera)
     photo_options: PhotoOptions | None = None     # resolved
     heading_flipped: np.ndarray | None = None     # (N,) bool, difficulties that flip headings (phone) only
+    drives: list[DrivePlan] = field(default_factory=list)   # ``n_drives``: the drives, their frames
 
     def tasks(self) -> list[tuple[str, int]]:
+        """Every image to write as (kind, index); a drive frame's index is its place in :attr:`frames`."""
         n = self.graph.num_nodes
         panos = [("pano", i) for i in range(n)] if self.keeps_panoramas else []
         photos = [("photo", i) for i in range(n)] if self.photos is not None else []
-        return panos + photos + [("sat", i) for i in range(n)] + [("query", k) for k in range(len(self.queries))]
+        return panos + photos + [("sat", i) for i in range(n)] + [("query", k) for k in range(len(self.queries))] \
+            + [("frame", k) for k in range(len(self.frames))]
+
+    @cached_property
+    def frames(self) -> list[tuple[DrivePlan, FramePlan]]:
+        """Every drive frame, drive by drive, as (drive, frame): the flat index of the ``("frame", k)`` tasks."""
+        return [(d, f) for d in self.drives for f in d.frames]
 
     @property
     def keeps_panoramas(self) -> bool:
@@ -184,7 +208,16 @@ class Plan:
             return out / self.stored.street_images[i]
         if kind == "sat":
             return out / self.stored.satellite_images[i]
+        if kind == "frame":
+            return out / self.frames[i][1].image
         return out / "queries" / f"{self.queries[i].id}.jpg"
+
+    def complete(self, out: Path, kind: str, i: int) -> bool:
+        """Whether the image of a task is on disk whole (a corrupt drive frame: its planned bytes)."""
+        path = self.path(out, kind, i)
+        if kind == "frame" and self.frames[i][1].bad == "corrupt":
+            return corrupt_frame_complete(path, self.frames[i][1])
+        return _complete_jpeg(path)
 
 
 def _safe(name: str) -> str:
@@ -193,8 +226,12 @@ def _safe(name: str) -> str:
 
 def make_plan(preset_name: str, seed: int, difficulty_name: str = "realistic", fov_deg: float = 90.0,
               data_root: Path | None = None, n_queries: int | None = None,
-              reference_photos: bool | PhotoOptions = False) -> Plan:
+              reference_photos: bool | PhotoOptions = False, n_drives: int = 0,
+              drive_length_m: float = 250.0) -> Plan:
     """Graph, noisy metadata, query placements and appearance for a preset; no rendering.
+
+    ``n_drives``: that many drives of ``drive_length_m`` metres each (:mod:`peng_geo.synth.drives`), frames with
+    truth, odometry and compass; 0 leaves the plan (and every file) as without drives.
 
     ``reference_photos`` (True or :class:`~peng_geo.synth.photos.PhotoOptions`): every node's street image is one
     perspective photo with its own random, seeded camera (heading, pitch, roll, FOV, principal point) instead of its
@@ -209,6 +246,8 @@ def make_plan(preset_name: str, seed: int, difficulty_name: str = "realistic", f
         raise SynthError(f"query FOV must lie in [10, 150] degrees, got {fov_deg}")
     if n_queries is not None and int(n_queries) < 0:
         raise SynthError(f"the number of queries must be >= 0, got {n_queries}")
+    if isinstance(n_drives, bool) or not isinstance(n_drives, (int, np.integer)) or n_drives < 0:
+        raise SynthError(f"the number of drives must be an integer >= 0, got {n_drives!r}")
     preset, spec = PRESETS[preset_name], difficulty(difficulty_name)
     if spec.reference_photos and (reference_photos is False or reference_photos is None):
         reference_photos = True       # phone metadata is a photo city's: its errors follow the capture passes
@@ -251,9 +290,13 @@ def make_plan(preset_name: str, seed: int, difficulty_name: str = "realistic", f
     if options is not None:
         stored.metadata["synthetic"]["reference_photos"] = True
         config["reference_photos"] = options.to_dict()
+    drives = plan_drives(graph, layout, spec, seed, int(n_drives), drive_length_m)
+    if drives:            # only then: a city without drives keeps its synth.json and manifest byte for byte
+        config["drive_options"] = {"count": len(drives), "length_m": float(drive_length_m)}
     return Plan(config=config, graph=graph, stored=stored, spec=spec, preset=preset, queries=queries,
                 appearance=appearance, query_camera=Camera.from_fov(fov_deg, *preset.query_size),
-                errors_xy=dxy, errors_yaw=dyaw, photos=photos, photo_options=options, heading_flipped=flipped)
+                errors_xy=dxy, errors_yaw=dyaw, photos=photos, photo_options=options, heading_flipped=flipped,
+                drives=drives)
 
 
 def _metadata_errors(graph: CityGraph, spec: Difficulty, seed: int) -> tuple[np.ndarray, np.ndarray,
@@ -292,6 +335,10 @@ def render_task(plan: Plan, city: CityModel, kind: str, i: int) -> tuple[np.ndar
             PHOTO_JPEG_QUALITY
     if kind == "sat":
         return render_satellite(city.ortho, plan.stored.xy[i], SAT_SIZE_PX, SAT_M_PER_PX), SAT_JPEG_QUALITY
+    if kind == "frame":
+        drive, frame = plan.frames[i]
+        return render_frame(city.scene_query, plan.query_camera, frame, plan.config["seed"], drive.index,
+                            EXCLUDE_VEHICLES_M), frame.appearance["jpeg_quality"]
     q = plan.queries[i]
     img = render_perspective(city.scene_query, plan.query_camera, q.xy, q.yaw_deg,
                              exclude_vehicles_within_m=EXCLUDE_VEHICLES_M).image
@@ -311,7 +358,10 @@ def _run_task(task: tuple[str, int]) -> tuple[str, float]:
     kind, i = task
     t0 = time.perf_counter()
     img, quality = render_task(plan, city, kind, i)
-    save_image(plan.path(out, kind, i), img, jpeg_quality=quality)
+    if kind == "frame":           # a corrupt frame's bytes are cut short on purpose
+        atomic_write_bytes(plan.path(out, kind, i), frame_file_bytes(img, plan.frames[i][1]))
+    else:
+        save_image(plan.path(out, kind, i), img, jpeg_quality=quality)
     return kind, time.perf_counter() - t0
 
 
@@ -321,7 +371,7 @@ def _claim_folder(out: Path, config: dict) -> None:
     cfg_path = out / "synth.json"
     if not cfg_path.exists():
         if out.exists() and any((out / n).exists() for n in ("panoramas", "photos", "satellite", "queries",
-                                                             "manifest.json", "graph.json")):
+                                                             "drives", "manifest.json", "graph.json")):
             raise SynthError(f"{out} holds data set files but no synth.json, so it cannot be told which city they "
                              "belong to; use another --out folder or delete this one")
         out.mkdir(parents=True, exist_ok=True)
@@ -395,8 +445,13 @@ def orthophoto_entry(out: Path) -> dict | None:
 
 def generate_city(out: str | Path, preset: str = "tiny", seed: int = 0, difficulty_name: str = "realistic",
                   fov_deg: float = 90.0, workers: int = 1, data_root: Path | None = None, progress: bool = True,
-                  n_queries: int | None = None, reference_photos: bool | PhotoOptions = False) -> dict:
+                  n_queries: int | None = None, reference_photos: bool | PhotoOptions = False,
+                  n_drives: int = 0, drive_length_m: float = 250.0) -> dict:
     """Write (or finish writing) a synthetic city into ``out``; returns a summary with timings.
+
+    ``n_drives``: also that many drives of ``drive_length_m`` metres (frames, odometry, compass; see
+    :mod:`peng_geo.synth.drives`); a corrupt frame is written cut short on purpose and counts as done when it has
+    its planned size.
 
     ``reference_photos`` (True or a :class:`~peng_geo.synth.photos.PhotoOptions`): every node's street image is
     one perspective photo instead of its panorama (see :func:`make_plan`).
@@ -406,15 +461,16 @@ def generate_city(out: str | Path, preset: str = "tiny", seed: int = 0, difficul
     remain to be rendered and written last, so its presence means the folder is complete.
     """
     out = Path(out)
-    plan = make_plan(preset, seed, difficulty_name, fov_deg, data_root, n_queries, reference_photos)
+    plan = make_plan(preset, seed, difficulty_name, fov_deg, data_root, n_queries, reference_photos, n_drives,
+                     drive_length_m)
     _claim_folder(out, plan.config)
-    pending = [t for t in plan.tasks() if not _complete_jpeg(plan.path(out, *t))]
+    pending = [t for t in plan.tasks() if not plan.complete(out, *t)]
     ortho_path = out / ORTHOPHOTO_FILE
     ortho_pending = not _complete_orthophoto(ortho_path)
     summary = {"out": str(out), "images": len(plan.tasks()), "skipped": len(plan.tasks()) - len(pending),
                "orthophoto": "written" if ortho_pending else "already there"}
     t0 = time.perf_counter()
-    seconds: dict[str, list[float]] = {"pano": [], "photo": [], "sat": [], "query": []}
+    seconds: dict[str, list[float]] = {"pano": [], "photo": [], "sat": [], "query": [], "frame": []}
     if pending or ortho_pending:
         (out / "manifest.json").unlink(missing_ok=True)
         city = build_city_for(plan)
@@ -519,8 +575,26 @@ def manifest(plan: Plan, orthophoto: dict | None = None) -> dict:
         panorama["convention"] = "StreetLearn: centre column faces pano_yaw_deg, columns clockwise"
         panorama["files"] = plan.keeps_panoramas
     extra = {"orthophoto": orthophoto} if orthophoto is not None else {}
+    drives = {"drives": [_drive_entry(plan, d) for d in plan.drives]} if plan.drives else {}
     return {**plan.config, "frame": g.frame.to_dict(), "difficulty_spec": plan.spec.to_dict(),
-            "panorama": panorama, **extra, "nodes": nodes, "queries": queries}
+            "panorama": panorama, **extra, "nodes": nodes, "queries": queries, **drives}
+
+
+def _drive_entry(plan: Plan, drive: DrivePlan) -> dict:
+    """A drive's manifest entry: the drive (``drives.drive_entry``) and the truth of each frame."""
+    frames = []
+    for f in drive.frames:
+        lat, lon = plan.graph.frame.to_latlon(f.xy)
+        odo = None if f.odometry is None else {"distance_m": f.odometry.distance_m,
+                                              "yaw_change_deg": f.odometry.yaw_change_deg}
+        true = None if f.index == 0 else {"distance_m": f.true_distance_m, "yaw_change_deg": f.true_yaw_change_deg}
+        frames.append({"id": f.id, "image": f.image, "time_s": f.time_s, "lat": float(lat), "lon": float(lon),
+                       "yaw_deg": f.yaw_deg, **_pose_dict(f.yaw_deg, f.xy), "camera": plan.query_camera.to_dict(),
+                       "edge": f.edge, "along_m": f.along_m, "lateral_m": f.lateral_m, "forward": f.forward,
+                       "odometry": odo, "true_motion": true, "compass_deg": f.compass_deg,
+                       "compass_sigma_deg": COMPASS_SIGMA_DEG, "bad": f.bad, "bad_params": f.bad_params,
+                       "appearance": f.appearance})
+    return drive_entry(drive, frames)
 
 
 # ---------------------------------------------------------------------------------------------------- loading
@@ -580,15 +654,65 @@ class QueryTruth:
     appearance: dict
 
 
+@dataclass(frozen=True)
+class FrameTruth:
+    """One frame of a drive and its exact ground truth: ``pose`` (world-to-camera, local frame, centre at the camera
+    height), intrinsics, heading ``yaw_deg``, the edge it is on (``along_m`` from u, ``lateral_m`` left of the u -> v
+    centreline, ``forward``: driving u -> v), its time; the sensor readings a tracker gets: ``odometry`` since the
+    previous frame (None for the first; its sigmas from the drive's odometry model) and ``compass_deg`` (1-sigma
+    ``compass_sigma_deg``); ``true_motion`` the exact (distance_m, yaw_change_deg) since the previous frame (None
+    for the first); ``bad`` None or what is wrong with the image (``blur``, ``occlusion``, ``corrupt``: the file
+    does not decode), ``bad_params`` its parameters."""
+
+    id: str
+    image: Path
+    time_s: float
+    lat: float
+    lon: float
+    yaw_deg: float
+    pose: Pose
+    camera: Camera
+    edge: int
+    along_m: float
+    lateral_m: float
+    forward: bool
+    odometry: Odometry | None
+    true_motion: tuple[float, float] | None
+    compass_deg: float
+    compass_sigma_deg: float
+    bad: str | None
+    bad_params: dict | None
+    appearance: dict
+
+
+@dataclass(frozen=True)
+class DriveTruth:
+    """A drive: ``route`` the edges driven in order (``route_forward``: u -> v), its length along the camera path,
+    frame rate, the odometry noise model (``OdometryModel``), the frames; ``truth`` the odometry errors drawn for
+    it (``distance_scale_error``, ``gyro_bias_deg_per_s``: for evaluation only)."""
+
+    id: str
+    route: list[int]
+    route_forward: list[bool]
+    length_m: float
+    frame_rate_hz: float
+    odometry_model: OdometryModel
+    frames: list[FrameTruth]
+    stop_s: tuple[float, float]
+    truth: dict
+
+
 @dataclass
 class SynthCity:
-    """A loaded synthetic city: the graph as a user receives it, ground truth for every node and query."""
+    """A loaded synthetic city: the graph as a user receives it, ground truth for every node and query, and the
+    drives (an empty list for a city generated without)."""
 
     root: Path
     config: dict
     graph: CityGraph
     nodes: list[NodeTruth]
     queries: list[QueryTruth]
+    drives: list[DriveTruth] = field(default_factory=list)
 
     @property
     def orthophoto(self) -> Path | None:
@@ -656,8 +780,42 @@ def load_synth_city(root: str | Path) -> SynthCity:
                          "synth` command to rewrite it") from None
     if len(nodes) != graph.num_nodes:
         raise SynthError(f"{root}: manifest has {len(nodes)} nodes but graph.json {graph.num_nodes}")
-    return SynthCity(root=root, config={k: man[k] for k in man if k not in ("nodes", "queries")}, graph=graph,
-                     nodes=nodes, queries=queries)
+    try:
+        drives = [_drive_truth(root, d) for d in man.get("drives", [])]
+    except OutsidePathError:
+        raise
+    except (KeyError, TypeError, ValueError, IndexError, SolverInputError, QueryError) as exc:
+        raise SynthError(f"{man_path}: malformed drive entry ({type(exc).__name__}: {exc}); rerun the same "
+                         "`peng-geo synth` command to rewrite it") from None
+    return SynthCity(root=root, config={k: man[k] for k in man if k not in ("nodes", "queries", "drives")},
+                     graph=graph, nodes=nodes, queries=queries, drives=drives)
+
+
+def _frame_truth(root: Path, f: dict, model: OdometryModel, previous_time_s: float | None) -> FrameTruth:
+    odo = None
+    if f["odometry"] is not None:
+        d_sigma, y_sigma = model.frame_sigmas(f["odometry"]["distance_m"], f["time_s"] - previous_time_s)
+        odo = Odometry(distance_m=f["odometry"]["distance_m"], yaw_change_deg=f["odometry"]["yaw_change_deg"],
+                       distance_sigma_m=d_sigma, yaw_sigma_deg=y_sigma)
+    true = f["true_motion"]
+    return FrameTruth(id=f["id"], image=_in_city(root, f["image"], f"frame {f['id']!r} image"), time_s=f["time_s"],
+                      lat=f["lat"], lon=f["lon"], yaw_deg=f["yaw_deg"], pose=Pose(np.array(f["R"]), np.array(f["t"])),
+                      camera=Camera.from_dict(f["camera"]), edge=f["edge"], along_m=f["along_m"],
+                      lateral_m=f["lateral_m"], forward=f["forward"], odometry=odo,
+                      true_motion=None if true is None else (true["distance_m"], true["yaw_change_deg"]),
+                      compass_deg=f["compass_deg"], compass_sigma_deg=f["compass_sigma_deg"], bad=f["bad"],
+                      bad_params=f["bad_params"], appearance=f["appearance"])
+
+
+def _drive_truth(root: Path, d: dict) -> DriveTruth:
+    model = OdometryModel(**d["odometry_model"])
+    frames, previous = [], None
+    for f in d["frames"]:
+        frames.append(_frame_truth(root, f, model, previous))
+        previous = f["time_s"]
+    return DriveTruth(id=d["id"], route=list(d["route"]), route_forward=list(d["route_forward"]),
+                      length_m=d["length_m"], frame_rate_hz=d["frame_rate_hz"], odometry_model=model, frames=frames,
+                      stop_s=tuple(d["stop_s"]), truth=d["truth"])
 
 
 _NODE_IMAGE_KEYS = ("panorama", "satellite", "image")   # a photo city's nodes name their photo and may have no panorama
@@ -665,9 +823,11 @@ _NODE_IMAGE_KEYS = ("panorama", "satellite", "image")   # a photo city's nodes n
 
 def manifest_image_paths(man: dict) -> list[str]:
     """Every image path a city's manifest names: each node's panorama, satellite tile and photo, each query's image,
-    the orthophoto (for a derived city that must reach them all, :func:`peng_geo.fileio.link_source_images`)."""
+    each drive frame's image, the orthophoto (for a derived city that must reach them all,
+    :func:`peng_geo.fileio.link_source_images`)."""
     refs = [n[k] for n in man.get("nodes", []) for k in _NODE_IMAGE_KEYS if n.get(k)]
     refs += [q["image"] for q in man.get("queries", [])]
+    refs += [f["image"] for d in man.get("drives", []) for f in d["frames"]]
     ortho = man.get("orthophoto")
     if isinstance(ortho, dict) and ortho.get("file"):
         refs.append(ortho["file"])
@@ -682,6 +842,9 @@ def rename_manifest_images(man: dict, renamed: dict[str, str]) -> None:
                 n[key] = renamed[n[key]]
     for q in man.get("queries", []):
         q["image"] = renamed[q["image"]]
+    for d in man.get("drives", []):
+        for f in d["frames"]:
+            f["image"] = renamed[f["image"]]
     ortho = man.get("orthophoto")
     if isinstance(ortho, dict) and ortho.get("file"):
         ortho["file"] = renamed[ortho["file"]]
