@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from peng_geo.evaluate import (RUN_COLUMNS, crossview_settings, evaluate_runs, markdown_table, plot_cdf, reference_position_errors,
-                               synth_queries)
+from peng_geo.evaluate import (RUN_COLUMNS, crossview_settings, evaluate_runs, markdown_table, plot_cdf,
+                               plot_reliability, reference_position_errors, synth_queries)
 from peng_geo.fileio import atomic_write_json
 from peng_geo.references.store import PriorOptions, StoreConfig
 
@@ -94,17 +94,19 @@ def run_demo(out: str | Path, difficulty: str = "realistic", n_queries: int | No
                "gnss_sigma_m": gnss_sigma_m, "heading_sigma_deg": heading_sigma_deg,
                "runs": [{k: r[k] for k in ("backend", "metadata", "n_queries", "median_m", "p90_m", "top1m", "top5m",
                                            "top25m", "median_rot_deg", "median_query_s", "median_extract_s",
-                                           "median_stage1_s", "median_stage2_s", "failures")} for r in rows],
+                                           "median_stage1_s", "median_stage2_s", "failures", "calibration")} for r in rows],
                "timings": timings}
     atomic_write_json(out / "metrics.json", metrics, indent=1)
     kind = "reference photos" if reference_photos else "panoramas"
     plot_cdf(curves, out / "cdf.png", title=f"demo city ({kind}), {difficulty}, {len(queries)} queries, 90 deg FOV\n"
              f"references' own median error {metrics['reference_position_error_median_m']:.2f} m"
              + ("" if refined_err is None else f" (refined {refined_err:.2f} m)"))
+    plot_reliability(curves, out / "calibration.png",
+                     title=f"calibration of the fixes' covariances: demo city ({kind}), {difficulty}")
     log(markdown_table(rows, RUN_COLUMNS))
     refined = "" if refined_err is None else f" (refined: {refined_err:.2f} m)"
     log(f"references' own position error: median {metrics['reference_position_error_median_m']:.2f} m{refined}; "
-        f"wrote {out / 'metrics.json'} and {out / 'cdf.png'}; time: "
+        f"wrote {out / 'metrics.json'}, {out / 'cdf.png'} and {out / 'calibration.png'}; time: "
         + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in timings.items()))
     return metrics
 

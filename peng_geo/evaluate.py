@@ -19,6 +19,7 @@ import numpy as np
 
 from peng_geo.geo import angle_diff_deg
 from peng_geo.localisation import GnssFix, Localisation, Query, Truth
+from peng_geo.localise.uncertainty import SIGMA_LEVELS, mahalanobis_distance, mahalanobis_radius
 from solvers import rotation_error_deg
 
 TOP_K_M = (1.0, 5.0, 25.0)
@@ -75,8 +76,16 @@ def record(result: Localisation, query: Query) -> dict[str, Any]:
                            "timings": dict(result.timings)}
     if result.error_traceback:       # a bug, not a hard query: keep what is needed to find it
         rec["error_traceback"] = result.error_traceback
+    rec["covariance_en"] = None if result.covariance_en is None else np.asarray(result.covariance_en).tolist()
+    rec["yaw_sigma_deg"] = None if math.isnan(result.yaw_sigma_deg) else float(result.yaw_sigma_deg)
+    rec["mahalanobis"] = None
+    if result.tracking:
+        rec["tracking"] = result.tracking
     if result.success and query.truth is not None:
         rec["error_m"] = float(np.linalg.norm(result.position[:2] - query.truth.position[:2]))
+        if result.covariance_en is not None:
+            rec["mahalanobis"] = mahalanobis_distance(result.position[:2] - query.truth.position[:2],
+                                                      result.covariance_en)
         if result.pose is not None and query.truth.pose is not None:
             rec["rotation_error_deg"] = rotation_error_deg(result.pose.R, query.truth.pose.R)
         if not math.isnan(result.yaw_deg) and query.truth.pose is not None:
@@ -147,18 +156,40 @@ def summarise(records: Iterable[dict[str, Any]]) -> dict[str, Any]:
         vals = [r["timings"].get(stage) for r in recs if r["timings"].get(stage) is not None]
         out[f"median_{stage}"] = float(np.median(vals)) if vals else None
     out["median_query_s"] = out.pop("median_total_s")
+    out["calibration"] = calibration(recs)
+    return out
+
+
+def calibration(records: Iterable[dict[str, Any]]) -> dict[str, Any]:
+    """How honest the fixes' covariances are: the percentage of truths inside each fix's 1-, 2- and 3-sigma regions
+    (the 2-D regions holding 68.27 / 95.45 / 99.73 %: :data:`peng_geo.localise.uncertainty.SIGMA_LEVELS`; a
+    calibrated covariance gives those figures), over the successful fixes with a covariance (``n``), and their
+    median 1-sigma semi-major axis (m). Failures are not in it: they have no fix to be inside or outside of."""
+    d = np.array([r["mahalanobis"] for r in records if r.get("mahalanobis") is not None], float)
+    out: dict[str, Any] = {"n": int(len(d))}
+    for k, p in SIGMA_LEVELS.items():
+        out[f"within_{k}sigma_pct"] = float(100.0 * np.mean(d <= mahalanobis_radius(p))) if len(d) else None
+    sig = [math.sqrt(max(float(np.linalg.eigvalsh(np.asarray(r["covariance_en"]))[-1]), 0.0)) for r in records
+           if r.get("mahalanobis") is not None]
+    out["median_sigma_m"] = float(np.median(sig)) if sig else None
     return out
 
 
 def markdown_table(rows: list[dict[str, Any]], columns: list[tuple[str, str, str]]) -> str:
-    """A Markdown table; ``columns`` are (header, key, format) with format like ``{:.2f}`` ('-' for None)."""
+    """A Markdown table; ``columns`` are (header, key, format) with format like ``{:.2f}`` ('-' for None); a key
+    with dots names a nested field."""
+    def get(row: dict[str, Any], key: str) -> Any:
+        for part in key.split("."):            # "calibration.within_2sigma_pct": a nested summary field
+            row = row.get(part) if isinstance(row, dict) else None
+        return row
+
     def cell(value: Any, fmt: str) -> str:
         if value is None:
             return "-"
         return fmt.format(value) if fmt else str(value)
     lines = ["| " + " | ".join(h for h, _, _ in columns) + " |", "|" + "---|" * len(columns)]
     for r in rows:
-        lines.append("| " + " | ".join(cell(r.get(k), f) for _, k, f in columns) + " |")
+        lines.append("| " + " | ".join(cell(get(r, k), f) for _, k, f in columns) + " |")
     return "\n".join(lines)
 
 
@@ -166,6 +197,7 @@ RUN_COLUMNS = [("back end", "backend", ""), ("mode", "label", ""), ("n", "n_quer
                ("median m", "median_m", "{:.2f}"), ("p90 m", "p90_m", "{:.2f}"), ("Top-1m %", "top1m", "{:.1f}"),
                ("Top-5m %", "top5m", "{:.1f}"), ("Top-25m %", "top25m", "{:.1f}"),
                ("rot deg", "median_rot_deg", "{:.2f}"), ("fails", "failures", ""),
+               ("in 2 sigma %", "calibration.within_2sigma_pct", "{:.1f}"),
                ("s/query", "median_query_s", "{:.3f}")]
 
 
@@ -196,6 +228,45 @@ def plot_cdf(curves: dict[str, list[dict[str, Any]]], out: Path, title: str = ""
     ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()
     import io
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return atomic_write_bytes(out, buf.getvalue())
+
+
+def plot_reliability(curves: dict[str, list[dict[str, Any]]], out: Path, title: str = "") -> Path:
+    """Reliability diagram of the fixes' covariances, written as PNG atomically: per run, the fraction of truths
+    inside the region of each stated probability (2-D Gaussian regions, 1 to 99.9 %) against that probability; a
+    calibrated covariance lies on the diagonal, an over-confident one below it. The 1-, 2- and 3-sigma levels are
+    marked."""
+    import io
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from peng_geo.fileio import atomic_write_bytes
+
+    levels = np.concatenate([np.linspace(0.01, 0.99, 99), [0.995, 0.999]])
+    fig, ax = plt.subplots(figsize=(5.2, 5.0), dpi=120)
+    ax.plot([0, 100], [0, 100], color="0.6", lw=1, ls="--", label="calibrated")
+    for label, recs in curves.items():
+        d = np.array([r["mahalanobis"] for r in recs if r.get("mahalanobis") is not None], float)
+        if not len(d):
+            continue
+        observed = [100.0 * np.mean(d <= mahalanobis_radius(p)) for p in levels]
+        ax.plot(100 * levels, observed, lw=1.4, label=f"{label} (n={len(d)})")
+    for k, p in SIGMA_LEVELS.items():
+        ax.axvline(100 * p, color="0.85", lw=0.8, zorder=0)
+        ax.text(100 * p, 2, f"{k} sigma", fontsize=7, rotation=90, ha="right", color="0.4")
+    ax.set_xlim(0, 100)
+    ax.set_ylim(0, 100)
+    ax.set_xlabel("stated probability of the region (%)")
+    ax.set_ylabel("truths inside the region (%)")
+    ax.set_title(title or "calibration of the fixes' covariances", fontsize=9)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     plt.close(fig)

@@ -105,6 +105,10 @@ class EdgeEstimate:
     ``references`` names the reference views used for the refinement; ``coarse_node`` the best-ranked reference node
     of the coarse step; ``rotation_error_deg`` the paper's weighted rotational score against the expected rotation;
     ``confidence`` the stage-2 confidence in [0, 1] and ``fused_confidence`` its fusion with stage 1.
+    ``covariance_en`` (2, 2; m^2, east/north) and ``yaw_sigma_deg``: the estimate's uncertainty
+    (:mod:`peng_geo.localise.uncertainty`); None / NaN where the path has no pose information to give one (the
+    paper's relative variant); ``reference_covariance_en`` the part of it that comes from the references (shared by
+    every fix on the same references, so not averaged away by repeating them).
     """
 
     edge: int
@@ -119,6 +123,9 @@ class EdgeEstimate:
     coarse_position: np.ndarray | None = None
     references: tuple[str, ...] = ()
     timings: dict[str, float] = field(default_factory=dict)
+    covariance_en: np.ndarray | None = None
+    yaw_sigma_deg: float = math.nan
+    reference_covariance_en: np.ndarray | None = None
 
     @property
     def position(self) -> np.ndarray | None:
@@ -146,6 +153,8 @@ class Localisation:
         covariance_en: the fix's 2 x 2 horizontal covariance (east, north; m^2): the pose solver's own uncertainty
             plus that of the references it stands on (:mod:`peng_geo.localise.uncertainty`); None without a fix.
         yaw_sigma_deg: 1-sigma of ``yaw_deg`` (degrees), NaN without a fix.
+        reference_covariance_en: the part of ``covariance_en`` that comes from the references the fix stands on
+            (shared by consecutive fixes on the same references: a sequence must not average it away); None without.
         tracking: "" for a single-image localisation; in a sequence (:mod:`peng_geo.sequential`) "fix" (a frame
             whose own image was localised and fused with the track), "predicted" (bridged by the prediction alone:
             the frame's image gave no accepted fix) or "lost" (no track: the frame is a failure).
@@ -169,6 +178,7 @@ class Localisation:
     covariance_en: np.ndarray | None = None
     yaw_sigma_deg: float = math.nan
     tracking: str = ""
+    reference_covariance_en: np.ndarray | None = None
 
     @property
     def horizontal_sigma_m(self) -> float:

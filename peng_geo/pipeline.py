@@ -39,8 +39,9 @@ from peng_geo.geo import angle_diff_deg
 from peng_geo.localisation import (Candidate, EdgeEstimate, GnssFix, Localisation, Query, Truth, failed)
 from peng_geo.localise.compass import CandidateEdge, candidate_edges
 from peng_geo.localise.config import PipelineConfig
-from peng_geo.localise.edge import (QueryContext, direction_for, lift_to_3d, localise_on_edge, solve_pnp,
-                                    stop_threshold_deg, triangulate_views)
+from peng_geo.localise.edge import (QueryContext, direction_for, lift_to_3d, localise_on_edge, metadata_uncertainty,
+                                    solve_pnp_inliers, stop_threshold_deg, triangulate_views)
+from peng_geo.localise.uncertainty import fix_uncertainty
 from peng_geo.references.store import ReferenceStore
 from peng_geo.retrieval import QueryFeatures, get_backend, select_candidates
 from solvers import Camera, Pose
@@ -298,8 +299,10 @@ class PEnG:
 
     def _fix(self, query: Query, candidates: tuple[Candidate, ...], estimates: tuple[EdgeEstimate, ...],
              chosen: EdgeEstimate | None, position: np.ndarray, confidence: float, yaw: float | None,
-             timings: dict, pose: Pose | None = None) -> Localisation:
+             timings: dict, pose: Pose | None = None, uncertainty: EdgeEstimate | None = None) -> Localisation:
+        """The fix; its covariance and yaw sigma are those of ``uncertainty`` (default: ``chosen``), when given."""
         g = self.store.graph
+        source = uncertainty if uncertainty is not None else chosen
         xy = np.asarray(position, float)
         lat, lon = g.frame.to_latlon(xy[:2])
         if pose is not None:
@@ -309,7 +312,9 @@ class PEnG:
         return Localisation(query.id, True, position=pos3, lat=float(lat), lon=float(lon),
                             yaw_deg=math.nan if yaw is None else float(yaw), pose=pose, confidence=float(confidence),
                             edge=None if chosen is None else chosen.edge, candidates=candidates, estimates=estimates,
-                            timings=timings)
+                            timings=timings, covariance_en=None if source is None else source.covariance_en,
+                            yaw_sigma_deg=math.nan if source is None else source.yaw_sigma_deg,
+                            reference_covariance_en=None if source is None else source.reference_covariance_en)
 
     # ------------------------------------------------------------------ hloc-style mode (the peer)
     def _hloc(self, ctx: QueryContext) -> Localisation:
@@ -333,14 +338,19 @@ class PEnG:
         X, idx_best, idx_partner = triangulate_views(ctx, best, best.pose, partner, partner.pose)
         sources = [(ctx.match(best)[0].indices, idx_best, X), (ctx.match(partner)[0].indices, idx_partner, X)]
         p2d, p3d = lift_to_3d(sources, ctx.features.features.keypoints)
-        pose, n_in, reason = solve_pnp(p2d, p3d, ctx.camera, cfg)
-        timings["stage2_s"] = time.perf_counter() - t2
+        pose, n_in, reason, inliers = solve_pnp_inliers(p2d, p3d, ctx.camera, cfg)
         if pose is None:
+            timings["stage2_s"] = time.perf_counter() - t2
             return failed(query.id, f"hloc: {reason}", timings=timings)
+        ref = metadata_uncertainty(store)         # the peer places its references by their raw metadata
+        u = fix_uncertainty(pose, p2d[inliers], p3d[inliers], ctx.camera, [ref, ref],
+                            np.array([best.pose.center[:2], partner.pose.center[:2]]))
+        timings["stage2_s"] = time.perf_counter() - t2
         conf = n_in / (n_in + cfg.accept_inliers)
         est = EdgeEstimate(-1, True, pose=pose, num_inliers=n_in, confidence=conf, fused_confidence=conf,
-                           references=(best.name, partner.name))
-        return self._fix(query, (), (est,), None, pose.center, conf, None, timings, pose=pose)
+                           references=(best.name, partner.name), covariance_en=u.covariance_en,
+                           yaw_sigma_deg=u.yaw_sigma_deg, reference_covariance_en=u.reference_covariance_en)
+        return self._fix(query, (), (est,), None, pose.center, conf, None, timings, pose=pose, uncertainty=est)
 
     def _hloc_partner(self, ctx: QueryContext, best: Any, views: list, verified: list) -> Any:
         """The best-verified other retrieved view within ``hloc_neighbour_m`` of the best, else the nearest view of

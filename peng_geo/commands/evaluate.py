@@ -156,7 +156,8 @@ def _stage1_rows(city_dir: Path, runs: list, queries: list, store: Path | None, 
 
 
 def _run_photo(args: argparse.Namespace) -> int:
-    from peng_geo.evaluate import RUN_COLUMNS, evaluate_runs, markdown_table, photo_queries, plot_cdf
+    from peng_geo.evaluate import (RUN_COLUMNS, evaluate_runs, markdown_table, photo_queries, plot_cdf,
+                                   plot_reliability)
     from peng_geo.fileio import atomic_write_json
     from peng_geo.pipeline import SharedCache
 
@@ -181,13 +182,14 @@ def _run_photo(args: argparse.Namespace) -> int:
         print(_stage1_table(metrics["stage1"]))
     atomic_write_json(args.out / "metrics.json", metrics, indent=1)
     plot_cdf(curves, args.out / "cdf.png", title=f"position error, {city_dir.name}")
-    print(f"\nwrote {args.out / 'metrics.json'} and {args.out / 'cdf.png'}")
+    plot_reliability(curves, args.out / "calibration.png", title=f"calibration of the covariances, {city_dir.name}")
+    print(f"\nwrote {args.out / 'metrics.json'}, {args.out / 'cdf.png'} and {args.out / 'calibration.png'}")
     return 0
 
 
 def _run_synth(args: argparse.Namespace) -> int:
-    from peng_geo.evaluate import (RUN_COLUMNS, evaluate_runs, markdown_table, plot_cdf, reference_position_errors,
-                                   synth_queries)
+    from peng_geo.evaluate import (RUN_COLUMNS, evaluate_runs, markdown_table, plot_cdf, plot_reliability,
+                                   reference_position_errors, synth_queries)
     import numpy as np
 
     from peng_geo.fileio import atomic_write_json
@@ -231,7 +233,8 @@ def _run_synth(args: argparse.Namespace) -> int:
         print(markdown_table(sweep, [("run", "run", ""), ("FOV", "fov_deg", "{:g}")] + RUN_COLUMNS[2:]))
     atomic_write_json(args.out / "metrics.json", metrics, indent=1)
     plot_cdf(curves_all, args.out / "cdf.png", title="position error")
-    print(f"\nwrote {args.out / 'metrics.json'} and {args.out / 'cdf.png'}")
+    plot_reliability(curves_all, args.out / "calibration.png")
+    print(f"\nwrote {args.out / 'metrics.json'}, {args.out / 'cdf.png'} and {args.out / 'calibration.png'}")
     return 0
 
 

@@ -164,6 +164,9 @@ def _feature(fix, image: Path, truth_xyz) -> dict:
     props = {"image": str(image), "success": fix.success, "reason": fix.reason, "confidence": fix.confidence,
              "yaw_deg": None if math.isnan(fix.yaw_deg) else fix.yaw_deg, "edge": fix.edge,
              "assumed": list(fix.assumed),
+             "sigma_m": None if fix.covariance_en is None else fix.horizontal_sigma_m,
+             "covariance_en": None if fix.covariance_en is None else [[float(v) for v in r] for r in fix.covariance_en],
+             "yaw_sigma_deg": None if math.isnan(fix.yaw_sigma_deg) else fix.yaw_sigma_deg,
              "timings": fix.timings}
     if fix.error_traceback:          # a bug, not a hard query: what is needed to find it
         props["error_traceback"] = fix.error_traceback
@@ -177,8 +180,9 @@ def _feature(fix, image: Path, truth_xyz) -> dict:
 def _line(fix, image: Path) -> str:
     if not fix.success:
         return f"{image}: failed: {fix.reason}"
-    return (f"{image}: {fix.lat:.7f}, {fix.lon:.7f}, yaw {fix.yaw_deg:.1f} deg, confidence {fix.confidence:.2f}, "
-            f"{fix.timings.get('total_s', 0.0):.2f} s")
+    sigma = "" if fix.covariance_en is None else f" +- {fix.horizontal_sigma_m:.2f} m (1 sigma)"
+    return (f"{image}: {fix.lat:.7f}, {fix.lon:.7f}{sigma}, yaw {fix.yaw_deg:.1f} deg, confidence "
+            f"{fix.confidence:.2f}, {fix.timings.get('total_s', 0.0):.2f} s")
 
 
 def _run_sequence(args: argparse.Namespace) -> int:

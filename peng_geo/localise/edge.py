@@ -30,6 +30,8 @@ import numpy as np
 from matchers import Features
 from peng_geo.localisation import EdgeEstimate, Query
 from peng_geo.localise.config import PipelineConfig
+from peng_geo.localise.uncertainty import fix_uncertainty
+from peng_geo.references.priors import metadata_covariance
 from peng_geo.references.store import EdgeCloud, EdgePrior, ReferenceStore
 from peng_geo.references.views import View
 from peng_geo.retrieval.base import QueryFeatures
@@ -137,13 +139,15 @@ def _localise_on_edge(ctx: QueryContext, edge: int, direction: str, t0: float) -
     if cfg.stage2 == "coarse":
         heading = ctx.query.heading_deg if ctx.query.heading_deg is not None else views[best].heading_deg
         pose = Pose.from_center(camera_rotation(heading), coarse_c)
+        base.update(_coarse_uncertainty(ctx, prior, views, poses, best, heading))
         return _scored(ctx, edge, direction, prior, pose, inliers[best], (names[best],), base, t0)
     neighbours = [k for k in (best - 1, best + 1) if 0 <= k < len(views)]
     nb = max(neighbours, key=lambda k: (inliers.get(k, -1), sims[k]))
     a, b = min(best, nb), max(best, nb)
     t1 = time.perf_counter()
     if cfg.refine == "pnp":
-        pose, n_in, reason = _refine_pnp(ctx, views, poses, a, b)
+        pose, n_in, reason, uncertainty = _refine_pnp(ctx, views, poses, a, b)
+        base.update(uncertainty)
     else:
         pose, n_in, reason = _refine_relative(ctx, edge, views, poses, a, b, coarse_c)
     base["timings"]["refine_s"] = time.perf_counter() - t1
@@ -191,6 +195,11 @@ def _pnp_search(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, 
     if pose is not None and (cfg.joint_refinement == "always" or (cfg.joint_refinement == "photos" and photos)):
         pose = joint_refinement(ctx, cloud, prior, [views[j] for j in window], links, inliers, pose)
     base["timings"]["refine_s"] = time.perf_counter() - t0
+    if pose is not None:
+        used = [views[j] for j in window]
+        base.update(_uncertainty(ctx, pose, links.pixels[inliers], links.points[inliers],
+                                 [prior.node_covariance[v.node] for v in used],
+                                 [prior.poses[v.name].center[:2] for v in used]))
     if pose is None:
         return EdgeEstimate(edge, False, reason=f"no pose on edge {edge} from {len(refs)} reference view(s): {reason}",
                             num_inliers=n_in, references=refs, **base)
@@ -205,6 +214,36 @@ def _nearest_views(views: list[View], cloud: EdgeCloud, prior: EdgePrior, center
     usable = [j for j, v in enumerate(views) if v.name in cloud.keypoints]
     dist = [float(np.linalg.norm(prior.poses[views[j].name].center - center)) for j in usable]
     return sorted(usable[i] for i in np.argsort(dist, kind="stable")[:k])
+
+
+def _uncertainty(ctx: QueryContext, pose: Pose, pixels: np.ndarray, points: np.ndarray,
+                 node_covariances: list[np.ndarray], reference_xy: list[np.ndarray]) -> dict[str, Any]:
+    """An estimate's ``covariance_en`` and ``yaw_sigma_deg`` (:func:`peng_geo.localise.uncertainty.fix_uncertainty`)
+    from its PnP inliers and the covariances of the references it stands on."""
+    u = fix_uncertainty(pose, pixels, points, ctx.camera, node_covariances, np.asarray(reference_xy))
+    return {"covariance_en": u.covariance_en, "yaw_sigma_deg": u.yaw_sigma_deg,
+            "reference_covariance_en": u.reference_covariance_en}
+
+
+def _coarse_uncertainty(ctx: QueryContext, prior: EdgePrior, views: list[View], poses: dict[str, Pose], best: int,
+                        heading: float) -> dict[str, Any]:
+    """The paper's "1 Pose" answers with the best reference's position: the query lies anywhere within half the
+    spacing to its chain neighbours (a uniform spread, variance (spacing / 2)^2 / 3 per axis) of a reference whose
+    own covariance it inherits; the yaw is the compass's (or the reference's)."""
+    c = poses[views[best].name].center[:2]
+    gaps = [float(np.linalg.norm(poses[views[k].name].center[:2] - c)) for k in (best - 1, best + 1)
+            if 0 <= k < len(views)]
+    half = 0.5 * (max(gaps) if gaps else 10.0)
+    node = prior.node_covariance[views[best].node] if ctx.config.use_priors else metadata_uncertainty(ctx.store)
+    yaw_sigma = ctx.query.heading_sigma_deg if ctx.query.heading_deg is not None else math.sqrt(node[2, 2])
+    return {"covariance_en": node[:2, :2] + np.eye(2) * half ** 2 / 3.0, "yaw_sigma_deg": float(yaw_sigma),
+            "reference_covariance_en": node[:2, :2]}
+
+
+def metadata_uncertainty(store: ReferenceStore) -> np.ndarray:
+    """The covariance (3, 3) of a reference placed by its raw metadata (the online geometry of "2 Pose" and of the
+    hloc-style mode, which use no adjusted priors)."""
+    return metadata_covariance(store.config.priors.accuracy(store.graph))
 
 
 @dataclass(frozen=True)
@@ -295,14 +334,10 @@ def lift_to_3d(sources: list[tuple[np.ndarray, np.ndarray, np.ndarray]], query_k
     return pixels.reshape(-1, 2).astype(float), lifted.points
 
 
-def solve_pnp(p2d: np.ndarray, p3d: np.ndarray, camera: Camera, cfg: PipelineConfig) -> tuple[Pose | None, int, str]:
-    """PnP with the configured absolute solver: (pose or None, inliers, reason)."""
-    return solve_pnp_inliers(p2d, p3d, camera, cfg)[:3]
-
-
 def solve_pnp_inliers(p2d: np.ndarray, p3d: np.ndarray, camera: Camera, cfg: PipelineConfig) -> \
         tuple[Pose | None, int, str, np.ndarray]:
-    """:func:`solve_pnp` and the inlier mask (N,) of the correspondences."""
+    """PnP with the configured absolute solver: (pose or None, inliers, reason, the inlier mask (N,) of the
+    correspondences)."""
     if len(p2d) < cfg.min_inliers:
         return None, len(p2d), f"{len(p2d)} 2D-3D correspondences ({cfg.min_inliers} needed)", np.zeros(len(p2d), bool)
     res = estimate_absolute_pose(p2d, p3d, camera, method=cfg.absolute_method, max_error_px=cfg.pnp_max_error_px,
@@ -361,14 +396,18 @@ def triangulate_views(ctx: QueryContext, va: View, pose_a: Pose, vb: View, pose_
 
 
 def _refine_pnp(ctx: QueryContext, views: list[View], poses: dict[str, Pose], a: int, b: int) -> \
-        tuple[Pose | None, int, str]:
+        tuple[Pose | None, int, str, dict[str, Any]]:
     """PnP against points triangulated now between views a and b (``use_priors`` False; with the priors,
-    :func:`_pnp_search` uses the precomputed points)."""
+    :func:`_pnp_search` uses the precomputed points): (pose or None, inliers, reason, its uncertainty fields)."""
     X, idx_a, idx_b = triangulate_views(ctx, views[a], poses[views[a].name], views[b], poses[views[b].name])
     sources = [(ctx.match(views[k])[0].indices, idx, X) for k, idx in ((a, idx_a), (b, idx_b))]
     p2d, p3d = lift_to_3d(sources, ctx.features.features.keypoints)
-    pose, n, reason = solve_pnp(p2d, p3d, ctx.camera, ctx.config)
-    return pose, n, (f"{reason} (references {views[a].name}, {views[b].name})" if pose is None else "")
+    pose, n, reason, inliers = solve_pnp_inliers(p2d, p3d, ctx.camera, ctx.config)
+    if pose is None:
+        return None, n, f"{reason} (references {views[a].name}, {views[b].name})", {}
+    ref = metadata_uncertainty(ctx.store)
+    return pose, n, "", _uncertainty(ctx, pose, p2d[inliers], p3d[inliers], [ref, ref],
+                                     [poses[views[k].name].center[:2] for k in (a, b)])
 
 
 def _refine_relative(ctx: QueryContext, edge: int, views: list[View], poses: dict[str, Pose], a: int, b: int,

@@ -106,13 +106,15 @@ class AdjustOptions:
 class Solution:
     """Per unknown node (N, in the problem's ``nodes`` order): corrections ``dxy`` (N, 2) metres and ``dyaw`` (N,)
     degrees, standard deviations ``sigma_xy`` (N,) metres (the larger semi-axis of the 2 x 2 covariance) and
-    ``sigma_yaw`` (N,) degrees; per observation the robust weight in [0, 1] (``satellite_weight`` (N,), NaN where
+    ``sigma_yaw`` (N,) degrees, and the full marginal covariance of each node's (dx, dy, dyaw) ``covariance``
+    (N, 3, 3; m^2, m deg, deg^2); per observation the robust weight in [0, 1] (``satellite_weight`` (N,), NaN where
     none was used; ``relative_weight`` (K,); ``scale_weight`` (S,)); and solver information."""
 
     dxy: np.ndarray
     dyaw: np.ndarray
     sigma_xy: np.ndarray
     sigma_yaw: np.ndarray
+    covariance: np.ndarray
     satellite_weight: np.ndarray
     relative_weight: np.ndarray
     scale_weight: np.ndarray
@@ -330,7 +332,8 @@ class Problem:
         c = sol.x.reshape(-1, 3)
         r = self.residuals(sol.x)
         weight = self.loss(r ** 2)[1]
-        sigma_xy, sigma_yaw = marginal_sigmas(sparse.csr_matrix(sol.jac), self.n)
+        covariance = marginal_covariances(sparse.csr_matrix(sol.jac), self.n)
+        sigma_xy, sigma_yaw = sigmas_of(covariance)
         sat_w = np.full(self.n, np.nan)
         k0 = self.n_prior
         if len(self.sat_nodes):
@@ -348,18 +351,19 @@ class Problem:
         if sol.status < 0:
             raise RefineError(f"the joint adjustment did not converge ({sol.message}); rerun with --no-relative or "
                               "check the inputs")
-        return Solution(c[:, :2].copy(), c[:, 2].copy(), sigma_xy, sigma_yaw, sat_w, rel_w, scale_w, info)
+        return Solution(c[:, :2].copy(), c[:, 2].copy(), sigma_xy, sigma_yaw, covariance, sat_w, rel_w, scale_w, info)
 
 
-def marginal_sigmas(J: sparse.csr_matrix, n: int, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """Per node the position sigma (larger semi-axis, metres) and yaw sigma (degrees) from (J^T J)^-1, whose
-    diagonal 3 x 3 blocks are found by sparse LU solves in batches of columns. J: (M, 3 n)."""
+def marginal_covariances(J: sparse.csr_matrix, n: int, batch: int = 256) -> np.ndarray:
+    """Per node the marginal covariance (n, 3, 3) of its (dx, dy, dyaw) from (J^T J)^-1 (J: (M, 3 n), rows whitened,
+    so the inverse is the covariance itself), its diagonal 3 x 3 blocks found by sparse LU solves in batches of
+    columns. With a robust loss, ``least_squares``' ``jac`` carries the loss's weights (its Gauss-Newton Hessian)."""
     from scipy.sparse.linalg import splu
 
     H = (J.T @ J).tocsc()
     H = H + sparse.identity(H.shape[0], format="csc") * 1e-12 * max(float(H.diagonal().max()), 1.0)
     lu = splu(H)
-    s_xy, s_yaw = np.empty(n), np.empty(n)
+    out = np.empty((n, 3, 3))
     for start in range(0, n, batch):
         nodes = np.arange(start, min(start + batch, n))
         cols = (3 * nodes[:, None] + np.arange(3)).ravel()
@@ -368,6 +372,14 @@ def marginal_sigmas(J: sparse.csr_matrix, n: int, batch: int = 256) -> tuple[np.
         sol = lu.solve(rhs)
         for k, node in enumerate(nodes):
             block = sol[3 * node: 3 * node + 3, 3 * k: 3 * k + 3]
-            s_xy[node] = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (block[:2, :2] + block[:2, :2].T))[-1]), 0.0))
-            s_yaw[node] = math.sqrt(max(float(block[2, 2]), 0.0))
+            out[node] = 0.5 * (block + block.T)
+    return out
+
+
+def sigmas_of(covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per node the position sigma (larger semi-axis, metres) and yaw sigma (degrees) of marginal covariances
+    (n, 3, 3)."""
+    s_xy = np.sqrt(np.maximum(np.linalg.eigvalsh(covariance[:, :2, :2])[:, -1], 0.0))
+    s_yaw = np.sqrt(np.maximum(covariance[:, 2, 2], 0.0))
     return s_xy, s_yaw
+

@@ -55,7 +55,9 @@ class EdgeCloud:
 class EdgePrior:
     """The pose priors of one edge: per direction, the views along it in chain order (u to v), their adjusted poses,
     the pairs of consecutive views (relative poses, for refinement), the edge's consistent point cloud (what stage 2
-    localises against) and the median rotation (the paper's zeta_r^E)."""
+    localises against), the median rotation (the paper's zeta_r^E) and, per node of the edge, the covariance (3, 3)
+    of its adjusted (x, y metres, yaw degrees): how far the references a fix stands on may be off
+    (:mod:`peng_geo.localise.uncertainty`)."""
 
     edge: int
     chain_views: dict[str, list[str]]
@@ -64,6 +66,7 @@ class EdgePrior:
     median_rotation: dict[str, np.ndarray | None]
     adjustment: dict[str, Any]
     clouds: dict[str, EdgeCloud | None] = field(default_factory=dict)
+    node_covariance: dict[int, np.ndarray] = field(default_factory=dict)
 
 
 def write_edge_prior(path: Path, prior: EdgePrior) -> None:
@@ -96,6 +99,11 @@ def write_edge_prior(path: Path, prior: EdgePrior) -> None:
                 cloud = prior.clouds.get(d)
                 if cloud is not None:
                     _write_cloud(gd.create_group("cloud"), cloud)
+            nodes = sorted(prior.node_covariance)
+            gu = h.create_group("uncertainty")
+            gu.create_dataset("nodes", data=np.array(nodes, dtype=np.int64))
+            gu.create_dataset("covariance", data=np.array([prior.node_covariance[n] for n in nodes],
+                                                          float).reshape(-1, 3, 3))
 
 
 def read_edge_prior(path: Path, edge: int) -> EdgePrior | None:
@@ -123,10 +131,12 @@ def read_edge_prior(path: Path, edge: int) -> EdgePrior | None:
                                               np.asarray(gp["index_a"][()]), np.asarray(gp["index_b"][()])))
                 clouds[d] = _read_cloud(gd["cloud"]) if "cloud" in gd else None
             adjustment = json.loads(h.attrs["adjustment"])
+            gu = h["uncertainty"]
+            node_cov = {int(n): np.asarray(c, float) for n, c in zip(gu["nodes"][()], gu["covariance"][()])}
     except (OSError, KeyError, ValueError, SolverInputError) as exc:   # h5py's, json's; a pose of the wrong shape
         raise ReferenceStoreError(f"edge prior file {path} is unreadable ({type(exc).__name__}: {exc}); delete it and "
                                   "rerun the precompute to rebuild it") from None
-    return EdgePrior(edge, chain, poses, pairs, median, adjustment, clouds)
+    return EdgePrior(edge, chain, poses, pairs, median, adjustment, clouds, node_cov)
 
 
 def _write_cloud(g: Any, cloud: EdgeCloud) -> None:

@@ -234,20 +234,23 @@ def edge_adjust_options(accuracy: MetadataAccuracy) -> AdjustOptions:
                          use_satellite=False, use_scale=False, graduate_relative=True)
 
 
-def adjust_edge(store: ReferenceStore, views: list[View], measured: list[_Measured]) -> tuple[dict[int, np.ndarray],
-                                                                                             dict[str, Any]]:
+def adjust_edge(store: ReferenceStore, views: list[View], measured: list[_Measured]) -> \
+        tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[str, Any]]:
     """Per node of the edge, the correction (3,) = (dx, dy metres, dyaw degrees) that best explains the relative
     poses with at least ``adjust_min_inliers`` inliers and the metadata priors: refine's adjustment
-    (:class:`~peng_geo.references.adjustment.Problem`) on the edge's nodes, with :func:`edge_adjust_options`. Every
-    view is level (the problem's cameras are). Exact metadata (a zero sigma) is not adjusted."""
+    (:class:`~peng_geo.references.adjustment.Problem`) on the edge's nodes, with :func:`edge_adjust_options`; and
+    the covariance (3, 3) of each node's adjusted (x, y, yaw) (the solution's marginal; the metadata's own,
+    :func:`metadata_covariance`, where nothing was adjusted). Every view is level (the problem's cameras are). Exact
+    metadata (a zero sigma) is not adjusted."""
     opts = store.config.priors
     accuracy = opts.accuracy(store.graph)
     nodes = sorted({v.node for v in views})
     usable = [m.observation for m in measured if m.observation is not None and m.inliers >= opts.adjust_min_inliers]
     info: dict[str, Any] = {"nodes": len(nodes), "relative_poses": len(usable), "adjusted": False}
     zero = {n: np.zeros(3) for n in nodes}
+    unadjusted = {n: metadata_covariance(accuracy) for n in nodes}
     if not opts.adjust or not usable or accuracy.exact:
-        return zero, info
+        return zero, unadjusted, info
     height = {v.node: float(v.pose.center[2]) for v in views}     # a node's views share its camera centre
     problem = Problem(store.graph, None, {}, usable, np.array([height[n] for n in nodes]),
                       edge_adjust_options(accuracy), nodes=nodes)
@@ -257,8 +260,14 @@ def adjust_edge(store: ReferenceStore, views: list[View], measured: list[_Measur
                 cost_after=sol.info["cost_after"], max_shift_m=float(shift.max()),
                 max_yaw_deg=float(np.abs(sol.dyaw).max()))
     if not sol.info["success"]:
-        return zero, info
-    return {n: np.array([*sol.dxy[k], sol.dyaw[k]]) for k, n in enumerate(nodes)}, info
+        return zero, unadjusted, info
+    return ({n: np.array([*sol.dxy[k], sol.dyaw[k]]) for k, n in enumerate(nodes)},
+            {n: sol.covariance[k] for k, n in enumerate(nodes)}, info)
+
+
+def metadata_covariance(accuracy: MetadataAccuracy) -> np.ndarray:
+    """The covariance (3, 3) of a reference's (x, y, yaw) as its metadata states it (zero for exact metadata)."""
+    return np.diag([accuracy.position_sigma_m ** 2, accuracy.position_sigma_m ** 2, accuracy.yaw_sigma_deg ** 2])
 
 
 def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePrior:
@@ -269,10 +278,12 @@ def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePr
     all_views = {v.name: v for vs in views_by_dir.values() for v in vs}
     level = all(v.is_level for v in all_views.values())
     if level:
-        corrections, info = adjust_edge(store, list(all_views.values()), measured)
+        corrections, covariances, info = adjust_edge(store, list(all_views.values()), measured)
         poses = {name: _adjusted_pose(v, corrections.get(v.node, np.zeros(3))) for name, v in all_views.items()}
     else:   # tilted photos: the level-camera model does not apply; bundle adjustment with priors below
+        # ... and their uncertainty is the metadata's: the photo bundle adjustment's own is not propagated
         corrections, info = {}, {"nodes": len({v.node for v in all_views.values()}), "adjusted": False}
+        covariances = {v.node: metadata_covariance(opts.accuracy(store.graph)) for v in all_views.values()}
         poses = {name: v.pose for name, v in all_views.items()}
     if by_images:   # photos only (never all level)
         # Metres-off GNSS: a cloud triangulated from it keeps only the matches its errors happen to explain, and the
@@ -317,7 +328,7 @@ def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePr
         ref = headings[0]
         median[d] = camera_rotation(float(ref + np.median(angle_diff_signed(headings, ref))))
     return EdgePrior(edge, {d: [v.name for v in views_by_dir[d]] for d in DIRECTIONS}, poses, pairs, median, info,
-                     clouds)
+                     clouds, covariances)
 
 
 def _chained_from_images(store: ReferenceStore, edge: int) -> bool:

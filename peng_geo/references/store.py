@@ -46,8 +46,9 @@ from peng_geo.references.views import View, ViewOptions, parse_view_name
 from solvers import Camera, Observations, Pose
 
 FORMAT = "peng-geo/refstore"
-VERSION = 3   # 2: edge files hold one consistent point cloud per direction (EdgeCloud); 3: the per-edge adjustment is
-              # refine's (references.adjustment), so version-2 edge files hold other adjusted poses
+VERSION = 4   # 2: edge files hold one consistent point cloud per direction (EdgeCloud); 3: the per-edge adjustment is
+              # refine's (references.adjustment), so version-2 edge files hold other adjusted poses; 4: edge files
+              # hold each node's adjusted covariance (the references' uncertainty every fix inherits)
 
 
 @dataclass(frozen=True)
