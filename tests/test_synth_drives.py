@@ -251,6 +251,28 @@ def test_bad_frames_on_disk(drive_dir, tiny_model):
     assert width / len(covered) >= 0.5 and abs(width / len(covered) - fraction) < 0.02
 
 
+def test_a_drive_folder_is_a_sequence_with_its_odometry_csv(drive_dir):
+    """drives/<id>/odometry.csv holds the readings of the manifest, one row per frame, in the sequence reader's
+    format (so the folder is a sequence as a user brings one)."""
+    import csv
+    d = load_synth_city(drive_dir).drives[0]
+    path = drive_dir / "drives" / d.id / "odometry.csv"
+    with open(path, newline="", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["image"] for r in rows] == [f.image.name for f in d.frames]
+    assert float(rows[0]["distance_m"]) == 0.0 and float(rows[0]["yaw_change_deg"]) == 0.0
+    for r, f in zip(rows[1:], d.frames[1:]):
+        assert float(r["time_s"]) == f.time_s and float(r["heading"]) == f.compass_deg
+        assert (float(r["distance_m"]), float(r["yaw_change_deg"])) == (f.odometry.distance_m,
+                                                                          f.odometry.yaw_change_deg)
+        assert (float(r["distance_sigma_m"]), float(r["yaw_sigma_deg"])) == (f.odometry.distance_sigma_m,
+                                                                              f.odometry.yaw_sigma_deg)
+    frames_mod = pytest.importorskip("peng_geo.sequential.frames")
+    seq = frames_mod.read_sequence(drive_dir / "drives" / d.id, path)
+    assert [fr.query.id for fr in seq.frames] == [f.image.name for f in d.frames]
+    assert seq.frames[5].odometry == d.frames[5].odometry
+
+
 def test_cli_drives_resume_byte_identical_with_two_workers(drive_dir, tmp_path, capsys):
     """A finished city with drives is left alone (the corrupt frame is done, not re-rendered); after losing frames
     (the corrupt one among them) and its manifest, `peng-geo synth --drives 1 ...` on two workers writes exactly

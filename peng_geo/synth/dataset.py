@@ -17,6 +17,7 @@ Folder layout::
     OUT/queries/<qid>.jpg   perspective query images
     OUT/drives/<did>/<fid>.jpg  with ``n_drives``: the frames of each drive (``peng_geo.synth.drives``), e.g.
                             ``drives/d000/d000_f0000.jpg``; a frame marked ``corrupt`` is cut short on purpose
+    OUT/drives/<did>/odometry.csv  its readings (odometry, compass) as ``peng_geo.sequential.read_sequence`` reads them
 
 Manifest: for every node its true lat/lon, yaw, camera pose in the local frame (``R``, ``t`` world-to-camera with
 ``camera_rotation(yaw)``; ``xyz`` the centre, z = camera height), the stored (noisy) metadata and the satellite tile's
@@ -36,12 +37,12 @@ The manifest's ``orthophoto`` entry records the GeoTIFF's file, size, CRS and tr
 With drives (``n_drives`` > 0, else neither key exists) ``synth.json`` holds ``drive_options`` (count, length) and
 the manifest a ``drives`` list: per drive its ``id``, ``route`` (edge indices in driving order), ``route_forward``,
 ``length_m``, ``frame_rate_hz``, ``odometry_model`` (the noise sigmas, :class:`~peng_geo.synth.drives.OdometryModel`),
-``compass_sigma_deg``, ``stop_s`` (when it stood), ``truth`` (the drive's drawn odometry scale error and gyro bias:
-for evaluation, not for a filter) and ``frames``: per frame ``id``, ``image``, ``time_s``, lat/lon, ``yaw_deg``, the
-pose (``xyz``, ``R``, ``t`` as queries), ``camera``, ``edge``, ``along_m``, ``lateral_m``, ``forward``, ``odometry``
-(None for the first frame, else the noisy ``distance_m`` and ``yaw_change_deg`` since the previous frame),
-``true_motion`` (the exact ones), ``compass_deg``, ``compass_sigma_deg``, ``bad`` (None, ``blur``, ``occlusion`` or
-``corrupt``), ``bad_params`` and ``appearance``.
+``compass_sigma_deg``, ``odometry_csv`` (the readings' CSV), ``stop_s`` (when it stood), ``truth`` (the drive's drawn
+odometry scale error and gyro bias: for evaluation, not for a filter) and ``frames``: per frame ``id``, ``image``,
+``time_s``, lat/lon, ``yaw_deg``, the pose (``xyz``, ``R``, ``t`` as queries), ``camera``, ``edge``, ``along_m``,
+``lateral_m``, ``forward``, ``odometry`` (None for the first frame, else the noisy ``distance_m`` and
+``yaw_change_deg`` since the previous frame), ``true_motion`` (the exact ones), ``compass_deg``,
+``compass_sigma_deg``, ``bad`` (None, ``blur``, ``occlusion`` or ``corrupt``), ``bad_params`` and ``appearance``.
 
 Every file is written atomically (temp file + rename), so a crash never leaves a corrupt image and a rerun skips the
 images that exist (and the orthophoto when it opens and its last block decodes). Images are deterministic functions
@@ -71,8 +72,9 @@ from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import camera_rotation, load_image, save_image
 from peng_geo.odometry import Odometry
 from peng_geo.synth.city import CityModel, TextureOptions, build_city
-from peng_geo.synth.drives import (COMPASS_SIGMA_DEG, DrivePlan, FramePlan, OdometryModel, corrupt_frame_complete,
-                                   drive_entry, frame_file_bytes, plan_drives, render_frame)
+from peng_geo.synth.drives import (COMPASS_SIGMA_DEG, ODOMETRY_CSV, DrivePlan, FramePlan, OdometryModel,
+                                   corrupt_frame_complete, drive_entry, frame_file_bytes, odometry_csv, plan_drives,
+                                   render_frame)
 from peng_geo.synth.layout import CAMERA_HEIGHT_M, build_layout
 from peng_geo.synth.noise import heading_flips, metadata_errors, pass_metadata_errors
 from peng_geo.synth.photos import (PhotoOptions, RefPhoto, capture_passes, plan_reference_photos,
@@ -489,6 +491,9 @@ def generate_city(out: str | Path, preset: str = "tiny", seed: int = 0, difficul
     summary["render_s"] = time.perf_counter() - t0 - summary.get("build_s", 0.0)
     summary["mean_s"] = {k: float(np.mean(v)) for k, v in seconds.items() if v}
     save_graph(plan.stored, out / "graph.json")
+    for d in plan.drives:         # cheap, from the plan: rewritten with the manifest
+        atomic_write_bytes(out / "drives" / d.id / ODOMETRY_CSV,
+                           odometry_csv(d, float(plan.config["fov_deg"])).encode("utf-8"))
     atomic_write_json(out / "manifest.json", manifest(plan, orthophoto_entry(out)), indent=1)
     summary["total_s"] = time.perf_counter() - t0
     return summary

@@ -575,12 +575,33 @@ def corrupt_frame_complete(path, frame: FramePlan) -> bool:
         return False
 
 
+# ---------------------------------------------------------------------------------------------------- files
+ODOMETRY_CSV = "odometry.csv"
+
+
+def odometry_csv(drive: DrivePlan, hfov_deg: float, model: OdometryModel = ODOMETRY_MODEL) -> str:
+    """The drive's readings as the odometry CSV of ``peng_geo.sequential.read_sequence`` (one row per frame:
+    ``image`` (file name in the drive's folder), ``time_s``, ``distance_m``, ``yaw_change_deg``, their sigmas from
+    ``model``, the compass as ``heading`` / ``heading_sigma_deg``, ``fov``), so that ``drives/<id>/`` is a sequence
+    folder as a user would bring one. The first frame has no previous one: its distance and yaw change are 0."""
+    rows = ["image,time_s,distance_m,yaw_change_deg,distance_sigma_m,yaw_sigma_deg,heading,heading_sigma_deg,fov"]
+    previous = None
+    for f in drive.frames:
+        d, y = (0.0, 0.0) if f.odometry is None else (f.odometry.distance_m, f.odometry.yaw_change_deg)
+        ds, ys = model.frame_sigmas(d, 0.0 if previous is None else f.time_s - previous)
+        rows.append(f"{f.id}.jpg,{f.time_s!r},{d!r},{y!r},{ds!r},{ys!r},{f.compass_deg!r},{COMPASS_SIGMA_DEG!r},"
+                    f"{hfov_deg!r}")
+        previous = f.time_s
+    return "\n".join(rows) + "\n"
+
+
 # ---------------------------------------------------------------------------------------------------- manifest
 def drive_entry(drive: DrivePlan, frames: list[dict], model: OdometryModel = ODOMETRY_MODEL) -> dict:
     """A drive's manifest entry around its frames' entries (built by the data set, which knows the poses)."""
     return {"id": drive.id, "route": list(drive.route), "route_forward": list(drive.route_forward),
             "length_m": drive.length_m, "frame_rate_hz": drive.frame_rate_hz,
             "odometry_model": model.to_dict(), "compass_sigma_deg": COMPASS_SIGMA_DEG,
+            "odometry_csv": f"drives/{drive.id}/{ODOMETRY_CSV}",
             "stop_s": list(drive.stop_time_s),
             "truth": {"distance_scale_error": drive.distance_scale_error,
                       "gyro_bias_deg_per_s": drive.gyro_bias_deg_per_s},
