@@ -6,11 +6,12 @@ A drive is planned without rendering (cheap, deterministic in ``(seed, drive ind
 - **Route.** It starts at a random point of a random edge longer than 30 m, in a random direction, and follows the
   graph: at each junction the next edge is drawn (straight on with probability 1/2 when an edge leaves within 30 deg
   of straight ahead, else one of the others; a U-turn only at a dead end) until the route is long enough.
-- **Path.** The camera path is the route's centreline, smoothed (a Gaussian of ``SMOOTH_SIGMA_M`` over the path, so
-  that corners become curves of 7-9 m radius, enough for the right-hand camera to stay on the road in a right turn)
-  plus a lateral offset on the right-hand side of the road: the kerb-side or the inner track of the right half
-  (:func:`lane_tracks`), with 1-2 lane changes, each a smooth shift over ``LANE_CHANGE_M``. The offset is smoothed
-  with the same Gaussian, so a change of road width at a junction is a smooth shift too.
+- **Path.** The route's centreline offset to a track on the right-hand side of the road (the kerb-side or the inner
+  track of the right half, :func:`lane_tracks`, within ``width_m / 2 - 2.4`` of the centreline as the queries), with
+  1-2 lane changes, each a smooth shift over ``LANE_CHANGE_M``; on the inside of a corner the two offset legs are
+  joined where they cross (a smoothed centreline offset by 2-5 m would fold over itself in a right turn), then the
+  whole camera path is smoothed by a Gaussian of ``SMOOTH_SIGMA_M`` (6 m) along it: corners become curves of ~5 m
+  radius whichever way they turn, and a change of road width at a junction becomes a smooth shift.
 - **Speed.** A cruise speed of 7-10 m/s, limited in curves to a lateral acceleration of 2 m/s^2 (never below
   2.5 m/s), accelerating at <= 2 m/s^2 and braking at <= 2.5 m/s^2, and one stop per drive (6 m before a junction
   when one lies in the middle of the drive) where the car stands for 3-6 frames. Frames are taken at a fixed
@@ -34,6 +35,11 @@ A drive is planned without rendering (cheap, deterministic in ``(seed, drive ind
 
 Appearance (the difficulty's exposure, white balance, noise, blur, JPEG quality) is drawn per frame, as for the
 single-image queries.
+
+Left out: the query-time vehicles (parked and moving traffic) stand still for the whole drive, and one standing in
+the drive's lane is driven through (it disappears once within ``EXCLUDE_VEHICLES_M`` of the camera, as vehicles do
+for the single queries); the truck of an ``occlusion`` frame is drawn into the image, not placed in the scene, so it
+has no depth and appears in that one frame only.
 """
 from __future__ import annotations
 
