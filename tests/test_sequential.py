@@ -303,16 +303,26 @@ def edge_sequence(tiny_store, tmp_path_factory):
     city_dir, store, _ = tiny_store
     city = load_synth_city(city_dir)
     queries = synth_queries(city)
-    edges = [q.truth.edge for q in queries]
-    edge = max(set(edges), key=edges.count)
     g = city.graph
-    on = sorted((q for q in queries if q.truth.edge == edge),
-                key=lambda q: g.project_on_edge(edge, q.truth.position[:2])[1])
-    # the queries face either way; keep those facing the majority's way (a car's forward camera)
-    bearing = g.edge_direction_deg(edge, g.edges[edge].length_m / 2)
-    fwd = [q for q in on if abs((q.heading_deg - bearing + 180) % 360 - 180) < 90]
-    bwd = [q for q in on if q not in fwd]
-    on = fwd if len(fwd) >= len(bwd) else bwd[::-1]
+
+    def forward(q, edge):
+        bearing = g.edge_direction_deg(edge, g.project_on_edge(edge, q.truth.position[:2])[1])
+        return abs((q.heading_deg - bearing + 180) % 360 - 180) < 90
+
+    # the tiny city has two queries on an edge at most: an edge whose first query (in the order travelled) faces
+    # the way of travel, each query twice (the car stands for a frame), the corrupt frame between them
+    on = []
+    for edge in sorted({q.truth.edge for q in queries}):
+        here = sorted((q for q in queries if q.truth.edge == edge),
+                      key=lambda q: g.project_on_edge(edge, q.truth.position[:2])[1])
+        if len(here) >= 2 and forward(here[0], edge):
+            on = here
+        elif len(here) >= 2 and not forward(here[-1], edge):
+            on = here[::-1]
+        if on:
+            break
+    assert len(on) >= 2
+    on = [q for q in on for _ in range(2)]
     folder = tmp_path_factory.mktemp("sequence")
     rows = ["image,time_s,distance_m,yaw_change_deg,heading,heading_sigma_deg,fov"]
     frames, names = [], []
@@ -325,13 +335,14 @@ def edge_sequence(tiny_store, tmp_path_factory):
             (folder / name).write_bytes(b"\x00garbage" * 64)
             a, b = on[corrupt_at - 1], on[corrupt_at]
             xy, heading, camera = (a.truth.position + b.truth.position) / 2, a.heading_deg, a.camera
+            truth = None
         else:
             (folder / name).symlink_to(Path(q.image).resolve())
-            xy, heading, camera = q.truth.position, q.heading_deg, q.camera
+            xy, heading, camera, truth = q.truth.position, q.heading_deg, q.camera, q.truth
         dist = 0.0 if prev is None else float(np.linalg.norm(xy[:2] - prev[0][:2]))
         yaw = 0.0 if prev is None else (heading - prev[1] + 180) % 360 - 180
         from peng_geo.localisation import Query
-        query = Query(str(folder / name), camera=camera, heading_deg=heading, id=name)
+        query = Query(str(folder / name), camera=camera, heading_deg=heading, id=name, truth=truth)
         frames.append(Frame(query, None if prev is None else Odometry(dist, yaw, 0.3, 3.0), float(k)))
         hfov = math.degrees(2 * math.atan(camera.width / (2 * camera.fx)))
         rows.append(f"{name},{k},{dist},{yaw},{heading},5,{hfov}")
@@ -346,12 +357,12 @@ def test_a_real_tracked_sequence_bridges_a_corrupt_frame_and_keeps_the_track(edg
     from peng_geo.localise.config import PipelineConfig
     from peng_geo.pipeline import PEnG
     city_dir, store, folder, frames, names, corrupt_at = edge_sequence
-    peng = PEnG(city_dir, PipelineConfig(retrieval="oracle"), store_dir=store)
+    peng = PEnG(city_dir, PipelineConfig(retrieval="sameview"), store_dir=store)
     tracker = peng.track  # the public entry point
     from peng_geo.sequential import Tracker
     t = Tracker(peng, TrackerOptions())
     fixes = list(t.track(frames))
-    assert len(fixes) == len(frames) >= 4
+    assert len(fixes) == len(frames) >= 5
     assert fixes[0].tracking == "fix"
     bad = fixes[corrupt_at]
     assert bad.tracking == "predicted" and bad.success and "bridged by the prediction" in bad.reason
@@ -370,7 +381,7 @@ def test_cli_sequence_writes_a_geojson_track_with_ellipses_and_a_png(edge_sequen
     city_dir, store, folder, frames, names, corrupt_at = edge_sequence
     out = tmp_path / "track.geojson"
     r = _cli("localise", city_dir, "--store", store, "--sequence", folder, "--odometry", folder / "odometry.csv",
-             "--backend", "oracle", "--out", out, "--plots", tmp_path / "plots")
+             "--backend", "sameview", "--out", out, "--plots", tmp_path / "plots")
     assert r.returncode == 0, r.stderr
     assert "ordered by odometry time_s" in r.stdout and "first fix: frame 0" in r.stdout
     assert f"{corrupt_at} f{corrupt_at + 1}.jpg: predicted" in r.stdout

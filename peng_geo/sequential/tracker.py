@@ -93,8 +93,9 @@ class Tracker:
     # ------------------------------------------------------------------ one frame
     def _frame(self, index: int, frame: Frame) -> Localisation:
         query = frame.query
-        if not self.tracking:
-            return self._relocalise(query, [], relocalisation=False)
+        if not self.tracking:        # the first frame, or the track was lost: from scratch
+            again = self.first_fix is not None
+            return self._relocalise(query, [], relocalisation=again, why="the track was lost" if again else "")
         o = self.options
         notes: list[str] = []
         t = time.perf_counter()
@@ -131,7 +132,7 @@ class Tracker:
         if self.misses >= o.max_rejections:
             return self._relocalise(query, notes, relocalisation=True, filter_s=timings["filter_s"],
                                     why=f"{self.misses} frames without an accepted fix (last: {why})",
-                                    spent=timings)
+                                    spent=timings, bridge=est)
         return self._output(query, est, "predicted", notes, timings=timings, fix=fix,
                             reason=f"{why}; bridged by the prediction")
 
@@ -163,14 +164,20 @@ class Tracker:
         return np.asarray(cov, float)
 
     def _relocalise(self, query: Query, notes: list[str], *, relocalisation: bool, filter_s: float = 0.0,
-                    why: str = "", spent: dict | None = None) -> Localisation:
-        """The full pipeline on this frame; a fix (re)initialises the filter, a failure loses the track."""
+                    why: str = "", spent: dict | None = None, bridge: Estimate | None = None) -> Localisation:
+        """The full pipeline on this frame; a fix (re)initialises the filter. A failure loses the track, unless
+        ``bridge`` (the prediction, still within ``lost_sigma_m``) is given: the frame is then bridged by it and the
+        next frame tries again."""
         fix = self.peng.localise_query(query)
         timings = _vision_timings(fix, filter_s)
         if spent:
             for key in ("extract_s", "stage1_s", "stage2_s"):
                 timings[key] = timings.get(key, 0.0) + spent.get(key, 0.0)
             timings["total_s"] = timings["total_s"] + spent.get("total_s", 0.0) - spent.get("filter_s", 0.0)
+        if (not fix.success or fix.position is None) and bridge is not None:
+            return self._output(query, bridge, "predicted", notes, timings=timings, fix=fix,
+                                reason=f"{why}; full relocalisation failed too: {fix.reason}; bridged by the "
+                                       "prediction")
         if not fix.success or fix.position is None:
             self.tracking = False
             self.misses = 0
