@@ -60,7 +60,8 @@ def drive(seed: int, n: int = 45, fix_every: int = 1, fix_sigma: float = 0.2, od
         step = us[k] - us[k - 1] if k else 0.0
         frames.append(SimpleNamespace(
             xy=xy, bearing=bearing, edge=0 if u <= 200.0 else 2,
-            distance=step + rng.normal(0.0, odo_sigma), yaw=(bearing - prev + 180) % 360 - 180 + rng.normal(0, yaw_sigma),
+            distance=step + rng.normal(0.0, odo_sigma),
+            yaw=(bearing - prev + 180) % 360 - 180 + rng.normal(0.0, yaw_sigma),
             compass=(bearing + rng.normal(0.0, compass_sigma)) % 360.0,
             fix=xy + rng.normal(0.0, fix_sigma, 2) if k % fix_every == 0 else None))
     return frames
@@ -358,7 +359,6 @@ def test_a_real_tracked_sequence_bridges_a_corrupt_frame_and_keeps_the_track(edg
     from peng_geo.pipeline import PEnG
     city_dir, store, folder, frames, names, corrupt_at = edge_sequence
     peng = PEnG(city_dir, PipelineConfig(retrieval="sameview"), store_dir=store)
-    tracker = peng.track  # the public entry point
     from peng_geo.sequential import Tracker
     t = Tracker(peng, TrackerOptions())
     fixes = list(t.track(frames))
@@ -373,7 +373,9 @@ def test_a_real_tracked_sequence_bridges_a_corrupt_frame_and_keeps_the_track(edg
             assert np.linalg.norm(f.position[:2] - truth[:2]) < 5.0
     s = t.summary()
     assert s["frames"] == len(frames) and s["first_fix_frame"] == 0 and s["lost"] == 0 and s["predicted"] >= 1
-    assert callable(tracker)
+    public = list(peng.track(frames, TrackerOptions()))          # PEnG.track: the same tracker, the same track
+    assert [f.tracking for f in public] == [f.tracking for f in fixes]
+    assert np.allclose([f.position for f in public], [f.position for f in fixes])
 
 
 @pytest.mark.slow
@@ -393,3 +395,28 @@ def test_cli_sequence_writes_a_geojson_track_with_ellipses_and_a_png(edge_sequen
     ring = next(f for f in doc["features"] if f["properties"]["kind"] == "ellipse")["geometry"]["coordinates"][0]
     assert ring[0] == ring[-1] and -180 <= ring[0][0] <= 180
     assert (tmp_path / "plots" / "track.png").stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_a_real_tracker_skips_vision_within_localise_sigma_and_relocalises_when_lost(edge_sequence):
+    """``localise_sigma_m``: a tracked frame whose predicted sigma is within it is reported from the prediction with
+    no vision (no stage-2 time). ``lost_sigma_m``: a frame without odometry (zero motion, 10 m sigma) is beyond a
+    5 m lost sigma: the same frame is relocalised from scratch by the full pipeline (stage 1 ran)."""
+    import dataclasses
+
+    from peng_geo.localise.config import PipelineConfig
+    from peng_geo.pipeline import PEnG
+    from peng_geo.sequential import Tracker
+    city_dir, store, folder, frames, names, corrupt_at = edge_sequence
+    peng = PEnG(city_dir, PipelineConfig(retrieval="sameview"), store_dir=store)
+    lazy = Tracker(peng, TrackerOptions(localise_sigma_m=50.0))
+    out = list(lazy.track(frames))
+    assert out[0].tracking == "fix"
+    assert all(f.tracking == "predicted" and f.timings.get("stage2_s", 0.0) == 0.0 and "no vision" in f.reason
+               for f in out[1:])
+    blind = [frames[0], dataclasses.replace(frames[1], odometry=None), *frames[2:]]
+    strict = Tracker(peng, TrackerOptions(lost_sigma_m=5.0))
+    out = list(strict.track(blind))
+    assert out[1].tracking == "fix" and out[1].reason.startswith("relocalised") and out[1].timings["stage1_s"] > 0
+    assert any("odometry: none for a tracked frame" in a for a in out[1].assumed)
+    assert strict.summary()["relocalisations"] == 1 and strict.summary()["lost"] == 0
