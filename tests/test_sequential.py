@@ -92,13 +92,20 @@ def run(graph, frames, options=None, fix_sigma=0.2, odo_sigma=0.1, yaw_sigma=1.0
 
 # ---------------------------------------------------------------------------------------------------- the filter
 def test_exact_fixes_every_frame_keep_the_estimate_within_the_fix_sigma_through_the_turn():
+    """5 cm fixes every frame (10 drives): every estimate within 4 fix sigmas, the edge always the car's, and the
+    median error no worse than the fixes' own, within 5 % (the odometry, 10 cm per frame, adds little to 5 cm fixes,
+    and the filter's 5 cm model noise on each fix costs a little: measured 0.98x the fixes' median over 20 drives)."""
     g = plus_graph()
-    for seed in range(3):
+    errors, raw = [], []
+    for seed in range(10):
         frames = drive(seed, fix_sigma=0.05)
         res = run(g, frames, fix_sigma=0.05)
         assert all(r.update is None or r.update.accepted for r in res)
         assert max(r.err for r in res) < 4 * 0.05, [round(r.err, 3) for r in res]
         assert [r.edge for r in res] == [fr.edge for fr in frames]
+        errors += [r.err for r in res]
+        raw += [float(np.linalg.norm(fr.fix - fr.xy)) for fr in frames]
+    assert np.median(errors) <= 1.05 * np.median(raw), (np.median(errors), np.median(raw))
 
 
 def test_fixes_every_fifth_frame_bounded_prediction_and_the_turn_is_followed():
@@ -420,3 +427,27 @@ def test_a_real_tracker_skips_vision_within_localise_sigma_and_relocalises_when_
     assert out[1].tracking == "fix" and out[1].reason.startswith("relocalised") and out[1].timings["stage1_s"] > 0
     assert any("odometry: none for a tracked frame" in a for a in out[1].assumed)
     assert strict.summary()["relocalisations"] == 1 and strict.summary()["lost"] == 0
+
+
+@pytest.mark.slow
+def test_a_real_fix_far_from_a_wrong_prediction_is_gated_out_then_relocalised(edge_sequence):
+    """Odometry that claims 40 m instead of ~4 m puts the prediction far from the frame's (right) fix: the gate
+    rejects the fix and the frame is bridged by the prediction; with ``max_rejections=1`` that one rejection sends
+    the same frame to the full pipeline instead, which relocalises it."""
+    import dataclasses
+
+    from peng_geo.localise.config import PipelineConfig
+    from peng_geo.pipeline import PEnG
+    from peng_geo.sequential import Tracker
+    city_dir, store, folder, frames, names, corrupt_at = edge_sequence
+    k = corrupt_at + 1                                       # the first frame after the corrupt one: a good image
+    wrong = [*frames[:k], dataclasses.replace(frames[k], odometry=Odometry(40.0, 0.0, 0.3, 1.0)), *frames[k + 1:]]
+    peng = PEnG(city_dir, PipelineConfig(retrieval="sameview"), store_dir=store)
+    out = list(Tracker(peng, TrackerOptions()).track(wrong[:k + 1]))
+    assert out[k].tracking == "predicted" and "rejected by the gate" in out[k].reason, out[k].reason
+    tracker = Tracker(peng, TrackerOptions(max_rejections=1))
+    out = list(tracker.track(wrong[:k + 1]))
+    assert out[k].tracking == "fix" and out[k].reason.startswith("relocalised") and "gate" in out[k].reason
+    assert tracker.summary()["relocalisations"] == 1
+    truth = names[k][1]
+    assert np.linalg.norm(out[k].position[:2] - truth[:2]) < 5.0
