@@ -75,8 +75,8 @@ class TrackerOptions:
             (0: every frame).
         near_mass: an edge holding at least this particle mass is tried by stage 2 (most mass first).
         max_edges: at most this many edges are tried by stage 2 on a tracked frame.
-        snap_radius_m: a drawn position may be projected onto any edge within this distance besides the edges
-            holding particles.
+        snap_radius_m: a first fix's draws are projected onto the nearest edge within this distance of it (else
+            onto the nearest edge).
     """
 
     particles: int = 500
@@ -224,8 +224,8 @@ class GraphParticleFilter:
     def initialise(self, xy: np.ndarray, cov: np.ndarray | None, heading_deg: float | None,
                    heading_sigma_deg: float = 5.0) -> None:
         """Start the particle set from a first fix: positions drawn from N(``xy``, ``cov`` + model noise) (``cov``
-        None: ``default_fix_sigma_m``), projected onto the nearest edge within ``snap_radius_m`` (else the nearest
-        edge); the travel direction along the edge is the one nearer to ``heading_deg`` (the camera is taken to face
+        None: ``default_fix_sigma_m``), each projected onto the nearest of the edges within ``snap_radius_m`` of the
+        fix (else the nearest edge); the travel direction along the edge is the one nearer to ``heading_deg`` (the camera is taken to face
         roughly the way it travels; without a heading, either way at random) and the heading offset is drawn so that
         the camera yaw is N(``heading_deg``, ``heading_sigma_deg``)."""
         o = self.options
@@ -437,13 +437,15 @@ class GraphParticleFilter:
         the fix's covariances, beyond the chi2(2) quantile of ``fix_gate_probability``: the fix is then most likely
         on the wrong edge, and the particles are left as they were).
 
-        An accepted fix first weighs each particle by its Gaussian likelihood (which edge, which branch); then comes
-        a *sensor-resetting* step: a fix is often centimetre-precise while the particles are metres apart, so
-        weighting alone would leave a handful of particles, each a metre off. Instead the whole set is redrawn from
-        the Kalman product of the (reweighted-by-edge, Gaussian-approximated) prediction with the fix, and each draw
-        projected onto the nearest edge among those still holding particles (or any edge within ``snap_radius_m``)
-        with its ``s`` and lateral offset; its travel direction and heading offset are those of the nearest old
-        particle (with the fix's yaw, the heading offset is redrawn to agree with it).
+        An accepted fix first weighs each particle by its Gaussian likelihood, with the particles' own spacing
+        (``lateral_sigma_m`` / 2) as slack, so that the weights say which edge and which branch the fix supports;
+        then comes a *sensor-resetting* step: a fix is often centimetre-precise while the particles are metres
+        apart, so weighting alone would leave a handful of particles, each a metre off. Instead the whole set is
+        redrawn from the Kalman product of the prediction's moments (its weighted mean and covariance) with the
+        fix, each draw placed on the edge of an ancestor drawn by the new weights (:meth:`_reset`), keeping the
+        ancestor's travel direction and heading offset (with the fix's yaw, the heading offset is redrawn to agree
+        with it). The gate compares the fix with the prediction's mean and covariance: a bimodal prediction (two
+        branches) has a wide covariance, so it gates loosely until the branches are told apart.
         """
         o = self.options
         fix = np.asarray(xy, float)[:2]
