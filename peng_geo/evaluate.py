@@ -378,3 +378,108 @@ def exact_metadata_city(city_dir: str | Path, out_dir: str | Path | None = None)
     save_graph(graph, out / "graph.json")
     atomic_write_json(out / "manifest.json", man)
     return out
+
+
+# ---------------------------------------------------------------------------------------------------- drives
+def drive_frames(city: Any, drive: Any, gnss_sigma_m: float = 30.0, seed: int = 0) -> list[Any]:
+    """The frames (:class:`peng_geo.sequential.Frame`) of one drive of a synthetic city: each frame's image, camera,
+    the drive's own compass reading and odometry, and a degraded GNSS fix (Gaussian per axis, ``gnss_sigma_m``,
+    deterministic in ``seed``, the drive and the frame), with its exact truth."""
+    from peng_geo.sequential import Frame
+
+    out = []
+    for k, f in enumerate(drive.frames):
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed), 71, int(drive.id.lstrip("d") or 0), k]))
+        xy = f.pose.center[:2] + rng.normal(0.0, gnss_sigma_m, 2)
+        lat, lon = city.graph.frame.to_latlon(xy)
+        query = Query(image=f.image, camera=f.camera, heading_deg=f.compass_deg, heading_sigma_deg=f.compass_sigma_deg,
+                      gnss=GnssFix(float(lat), float(lon), gnss_sigma_m), id=f.id,
+                      truth=Truth(position=f.pose.center, pose=f.pose, edge=f.edge))
+        out.append(Frame(query, f.odometry, f.time_s))
+    return out
+
+
+def evaluate_drives(city_dir: Path, runs: list[tuple[str, str, dict[str, Any]]], drives: list[tuple[Any, list]],
+                    out: Path, store_dir: Path | None = None, options: Any = None, cache: Any = None,
+                    progress: bool = False) -> tuple[list, dict]:
+    """Every frame of ``drives`` ((DriveTruth, frames) pairs) localised twice per run: as single images
+    (``mode`` "single", resumable records ``out/<run>-single.jsonl``) and tracked along each drive (``mode``
+    "sequential": :meth:`peng_geo.pipeline.PEnG.track` with ``options``; ``out/<run>-sequential-<drive>.jsonl``,
+    written whole once the drive is done). The hloc-style mode has no graph to track on: single rows only.
+
+    Each row: :func:`summarise` of its frames plus ``mode``, ``median_frame_s`` and ``mean_frame_s`` (compute per
+    frame: a tracked frame that needed no vision costs only the filter), ``bad_frames`` and how many of them were
+    fixed / bridged; sequential rows also ``lost_after_first_fix``, ``predicted``, ``relocalisations`` and per
+    drive the first fix (frame index, cumulative compute seconds). Returns (rows, {run name: records})."""
+    from peng_geo.locks import exclusive_lock
+
+    with exclusive_lock(out, "the evaluation results", flag="--out"):
+        return _evaluate_drives(city_dir, runs, drives, Path(out), store_dir, options, cache, progress)
+
+
+def _evaluate_drives(city_dir: Path, runs: list, drives: list, out: Path, store_dir: Path | None, options: Any,
+                     cache: Any, progress: bool) -> tuple[list, dict]:
+    from peng_geo.localise.config import PipelineConfig
+    from peng_geo.pipeline import PEnG, SharedCache
+
+    cache = cache if cache is not None else SharedCache()
+    bad = {f.id: f.bad for drive, _ in drives for f in drive.frames if f.bad}
+    queries = [fr.query for _, frames in drives for fr in frames]
+    rows, curves = [], {}
+    for name, label, settings in runs:
+        cfg = PipelineConfig(**settings)
+        peng = PEnG(city_dir, cfg, store_dir=store_dir, cache=cache)
+        single = evaluate_queries(peng, queries, out / f"{file_name(name)}-single.jsonl", progress=progress,
+                                  desc=f"{name} single")
+        backend = "hloc" if cfg.mode == "hloc" else cfg.retrieval
+        rows.append({"run": name, "label": label, "backend": backend, "mode": "single",
+                     **_frame_summary(single, bad)})
+        curves[f"{name} single"] = single
+        if cfg.mode == "hloc":
+            continue
+        tracked, firsts, counts = [], [], {"relocalisations": 0, "lost_after_first_fix": 0}
+        for drive, frames in drives:
+            recs, summary = _tracked_drive(peng, drive, frames, out / f"{file_name(name)}-sequential-{drive.id}.jsonl",
+                                           options)
+            tracked += recs
+            firsts.append({"drive": drive.id, "first_fix_frame": summary["first_fix_frame"],
+                           "first_fix_s": summary["first_fix_s"]})
+            counts["relocalisations"] += summary["relocalisations"]
+            counts["lost_after_first_fix"] += summary["lost_after_first_fix"]
+        rows.append({"run": name, "label": label, "backend": backend, "mode": "sequential",
+                     **_frame_summary(tracked, bad), **counts,
+                     "predicted": sum(r.get("tracking") == "predicted" for r in tracked), "first_fix": firsts})
+        curves[f"{name} sequential"] = tracked
+    return rows, curves
+
+
+def _tracked_drive(peng: Any, drive: Any, frames: list, path: Path, options: Any) -> tuple[list, dict]:
+    """The records of one drive tracked by ``peng`` (read back when its file is complete) and its summary."""
+    from peng_geo.fileio import atomic_write_bytes
+    from peng_geo.sequential import Tracker
+
+    done = read_records(path)
+    summary_path = path.with_suffix(".summary.json")
+    if len(done) == len(frames) and summary_path.is_file():
+        return done, json.loads(summary_path.read_text(encoding="utf-8"))
+    tracker = Tracker(peng, options)
+    recs = [record(loc, fr.query) for loc, fr in zip(tracker.track(frames), frames)]
+    first = tracker.first_fix
+    summary = {**tracker.summary(), "lost_after_first_fix": 0 if first is None else
+               sum(r.get("tracking") == "lost" for r in recs[first[0]:])}
+    atomic_write_bytes(path, "".join(json.dumps(r) + "\n" for r in recs).encode("utf-8"))
+    atomic_write_bytes(summary_path, json.dumps(summary).encode("utf-8"))
+    return recs, summary
+
+
+def _frame_summary(records: list[dict[str, Any]], bad: dict[str, str]) -> dict[str, Any]:
+    """:func:`summarise` plus compute per frame (median and mean total seconds) and what became of the bad frames."""
+    out = summarise(records)
+    total = [r["timings"].get("total_s", 0.0) for r in records]
+    out["median_frame_s"] = float(np.median(total)) if total else None
+    out["mean_frame_s"] = float(np.mean(total)) if total else None
+    mine = [r for r in records if r["query_id"] in bad]
+    out["bad_frames"] = len(mine)
+    out["bad_frames_fixed"] = sum(bool(r["success"]) and r.get("tracking", "fix") == "fix" for r in mine)
+    out["bad_frames_bridged"] = sum(r.get("tracking") == "predicted" for r in mine)
+    return out

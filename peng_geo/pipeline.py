@@ -342,8 +342,8 @@ class PEnG:
         if pose is None:
             timings["stage2_s"] = time.perf_counter() - t2
             return failed(query.id, f"hloc: {reason}", timings=timings)
-        ref = metadata_uncertainty(store)         # the peer places its references by their raw metadata
-        u = fix_uncertainty(pose, p2d[inliers], p3d[inliers], ctx.camera, [ref, ref],
+        u = fix_uncertainty(pose, p2d[inliers], p3d[inliers], ctx.camera,   # references by their raw metadata
+                            [metadata_uncertainty(store, v.node) for v in (best, partner)],
                             np.array([best.pose.center[:2], partner.pose.center[:2]]))
         timings["stage2_s"] = time.perf_counter() - t2
         conf = n_in / (n_in + cfg.accept_inliers)

@@ -11,7 +11,7 @@ from hypothesis import settings
 # The cities and stores every module shares, made once per session (read only). They are imported here and nowhere
 # else: a session fixture imported into several test modules is registered once per module, and made again in each.
 from pipeline_fixtures import easy_store, tiny_store  # noqa: F401
-from synth_fixtures import photo_dir, tiny_dir, tiny_model, tiny_plan  # noqa: F401
+from synth_fixtures import drive_dir, photo_dir, tiny_dir, tiny_model, tiny_plan  # noqa: F401
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 

@@ -44,6 +44,21 @@ def photo_dir(tmp_path_factory):
     return out
 
 
+#: The tiny city with one query and one 60 m drive (the graph, and so a store of :func:`tiny_dir`, is the same).
+DRIVE_ARGS = dict(preset="tiny", seed=0, difficulty_name="realistic", n_queries=1, n_drives=1, drive_length_m=60.0)
+
+
+@pytest.fixture(scope="session")
+def drive_dir(tmp_path_factory):
+    """The tiny city with one query and one 60 m drive (``DRIVE_ARGS``), rendered with one worker (tests compare
+    it with a two-worker render)."""
+    from peng_geo.synth import generate_city
+    out = tmp_path_factory.mktemp("synth-drive") / "tiny-drive"
+    summary = generate_city(out, workers=1, progress=False, **DRIVE_ARGS)
+    assert summary["skipped"] == 0
+    return out
+
+
 def city_part(src: Path, out: Path, edges: Sequence[int]) -> Path:
     """A city of its own in ``out`` made of the edges ``edges`` of the (synthetic) city ``src``: graph.json with
     those edges' nodes and every node column (images, tiles, cameras, yaws), the image folders linked in, and when

@@ -21,7 +21,7 @@ from peng_geo.synth.layout import build_layout
 from peng_geo.synth.queries import degrade
 from peng_geo.synth.render import render_perspective
 
-DRIVE_ARGS = dict(preset="tiny", seed=0, difficulty_name="realistic", n_queries=1, n_drives=1, drive_length_m=60.0)
+from synth_fixtures import DRIVE_ARGS  # noqa: E402  (the session fixture drive_dir's arguments)
 
 
 @pytest.fixture(scope="module")
@@ -29,15 +29,6 @@ def many():
     """Six 250 m drives on the tiny city, planned (not rendered): enough frames for noise statistics."""
     plan = make_plan("tiny", 0, "realistic", n_queries=0, n_drives=6, drive_length_m=250.0)
     return plan, build_layout(plan.graph, 0)
-
-
-@pytest.fixture(scope="module")
-def drive_dir(tmp_path_factory):
-    """The tiny city with one query and one 60 m drive, rendered in this process with one worker."""
-    out = tmp_path_factory.mktemp("synth-drive") / "tiny-drive"
-    summary = generate_city(out, workers=1, progress=False, **DRIVE_ARGS)
-    assert summary["skipped"] == 0
-    return out
 
 
 def _standing(frames) -> np.ndarray:

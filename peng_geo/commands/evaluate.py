@@ -13,7 +13,7 @@ from peng_geo.fileio import add_allow_outside_paths_flag
 
 #: Options of the simulated sensors of synthetic cities (a photo city's query file gives its own).
 _SYNTH_ONLY = {"gnss_sigma": "--gnss-sigma", "heading_sigma": "--heading-sigma", "seed": "--seed",
-               "exact_metadata": "--exact-metadata"}
+               "exact_metadata": "--exact-metadata", "drives": "--drives"}
 
 
 def _queries_type(text: str) -> int | Path:
@@ -60,6 +60,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--heading-sigma", type=float_type(0.0), default=None,
                    help="synthetic: simulated compass sigma (deg, default 5)")
     p.add_argument("--seed", type=int_type(minimum=0), default=None, help="synthetic: simulated-sensor seed (0)")
+    p.add_argument("--drives", action="store_true",
+                   help="synthetic: localise the frames of the city's drives (`peng-geo synth --drives N`) instead of "
+                        "its queries, each frame as a single image and tracked along its drive (peng_geo.sequential): "
+                        "rows with mode single / sequential, compute per frame, bad frames bridged, first fix")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_run)
     add_allow_outside_paths_flag(p)   # after set_defaults: it wraps _run
@@ -92,6 +96,8 @@ def _run(args: argparse.Namespace) -> int:
     from peng_geo.locks import exclusive_lock
     # One writer per --out: two evaluations appending to the same results files would record every query twice.
     with exclusive_lock(args.out, "the evaluation output", flag="--out"):
+        if args.drives:
+            return _run_drives(args)
         return _run_photo(args) if photo else _run_synth(args)
 
 
@@ -104,7 +110,10 @@ def _check_cities(args: argparse.Namespace, photo: bool) -> None:
 
     for city_dir in args.cities:
         if not photo:
-            load_synth_city(city_dir)
+            city = load_synth_city(city_dir)
+            if args.drives and not city.drives:
+                raise UsageError(f"{{name}}: the city {city_dir} has no drives; generate one with `peng-geo synth "
+                                 "... --drives N`", flag="--drives", argument="drives")
         if not args.exact_metadata:
             ReferenceStore.open(city_dir, args.store)
 
@@ -233,6 +242,53 @@ def _run_synth(args: argparse.Namespace) -> int:
         print(markdown_table(sweep, [("run", "run", ""), ("FOV", "fov_deg", "{:g}")] + RUN_COLUMNS[2:]))
     atomic_write_json(args.out / "metrics.json", metrics, indent=1)
     plot_cdf(curves_all, args.out / "cdf.png", title="position error")
+    plot_reliability(curves_all, args.out / "calibration.png")
+    print(f"\nwrote {args.out / 'metrics.json'}, {args.out / 'cdf.png'} and {args.out / 'calibration.png'}")
+    return 0
+
+
+#: The columns of the drive tables: RUN_COLUMNS' with the mode, compute per frame and the bad frames.
+DRIVE_COLUMNS = [("run", "run", ""), ("mode", "mode", ""), ("frames", "n_queries", ""), ("median m", "median_m", "{:.2f}"),
+                 ("p90 m", "p90_m", "{:.2f}"), ("Top-1m %", "top1m", "{:.1f}"), ("Top-5m %", "top5m", "{:.1f}"),
+                 ("fails", "failures", ""), ("in 2 sigma %", "calibration.within_2sigma_pct", "{:.1f}"),
+                 ("s/frame (mean)", "mean_frame_s", "{:.3f}"), ("s/frame (median)", "median_frame_s", "{:.3f}"),
+                 ("bad frames", "bad_frames", ""), ("bridged", "bad_frames_bridged", ""),
+                 ("lost after 1st fix", "lost_after_first_fix", "")]
+
+
+def _run_drives(args: argparse.Namespace) -> int:
+    from peng_geo.evaluate import evaluate_drives, drive_frames, markdown_table, plot_cdf, plot_reliability
+    from peng_geo.fileio import atomic_write_json
+    from peng_geo.pipeline import SharedCache
+    from peng_geo.synth import load_synth_city
+
+    gnss_sigma = 30.0 if args.gnss_sigma is None else args.gnss_sigma
+    seed = 0 if args.seed is None else args.seed
+    metrics: dict = {"cities": [], "runs": []}
+    curves_all = {}
+    for city_dir in args.cities:
+        metadata = "stored"
+        if args.exact_metadata:
+            city_dir, metadata = _exact_copy(city_dir, args.store, args.workers, not args.quiet), "exact"
+        city = load_synth_city(city_dir)
+        drives = [(d, drive_frames(city, d, gnss_sigma, seed)[:args.limit]) for d in city.drives]
+        rows, curves = evaluate_drives(city_dir, _runs(args), drives, args.out / _slug(city_dir), args.store,
+                                       cache=SharedCache(), progress=not args.quiet)
+        for r in rows:
+            r.update(city=str(city_dir), metadata=metadata)
+        n = sum(len(f) for _, f in drives)
+        metrics["cities"].append({"city": str(city_dir), "difficulty": city.config.get("difficulty"),
+                                  "drives": len(drives), "frames": n})
+        metrics["runs"] += rows
+        curves_all.update({f"{name} [{city_dir.name}]": recs for name, recs in curves.items()})
+        print(f"\n### {city_dir.name}: {len(drives)} drives, {n} frames ({city.config.get('difficulty')})\n")
+        print(markdown_table(rows, DRIVE_COLUMNS))
+        for r in rows:
+            for f in r.get("first_fix", []):
+                print(f"{r['run']} {f['drive']}: first fix at frame {f['first_fix_frame']} after "
+                      f"{f['first_fix_s'] if f['first_fix_s'] is None else round(f['first_fix_s'], 2)} s")
+    atomic_write_json(args.out / "metrics.json", metrics, indent=1)
+    plot_cdf(curves_all, args.out / "cdf.png", title="position error per frame, single image vs tracked")
     plot_reliability(curves_all, args.out / "calibration.png")
     print(f"\nwrote {args.out / 'metrics.json'}, {args.out / 'cdf.png'} and {args.out / 'calibration.png'}")
     return 0

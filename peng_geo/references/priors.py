@@ -45,7 +45,9 @@ from typing import Any
 
 import numpy as np
 
+from peng_geo.errors import ReferenceStoreError
 from peng_geo.geo import horizontal_similarity, wrap_deg
+from peng_geo.graph.model import CityGraph
 from peng_geo.imagery import camera_rotation
 from peng_geo.references.adjustment import AdjustOptions, Problem
 from peng_geo.references.covisibility import frustum_overlap
@@ -248,7 +250,7 @@ def adjust_edge(store: ReferenceStore, views: list[View], measured: list[_Measur
     usable = [m.observation for m in measured if m.observation is not None and m.inliers >= opts.adjust_min_inliers]
     info: dict[str, Any] = {"nodes": len(nodes), "relative_poses": len(usable), "adjusted": False}
     zero = {n: np.zeros(3) for n in nodes}
-    unadjusted = {n: metadata_covariance(accuracy) for n in nodes}
+    unadjusted = {n: node_metadata_covariance(store.graph, n, accuracy) for n in nodes}
     if not opts.adjust or not usable or accuracy.exact:
         return zero, unadjusted, info
     height = {v.node: float(v.pose.center[2]) for v in views}     # a node's views share its camera centre
@@ -261,13 +263,51 @@ def adjust_edge(store: ReferenceStore, views: list[View], measured: list[_Measur
                 max_yaw_deg=float(np.abs(sol.dyaw).max()))
     if not sol.info["success"]:
         return zero, unadjusted, info
-    return ({n: np.array([*sol.dxy[k], sol.dyaw[k]]) for k, n in enumerate(nodes)},
-            {n: sol.covariance[k] for k, n in enumerate(nodes)}, info)
+    corrections = {n: np.array([*sol.dxy[k], sol.dyaw[k]]) for k, n in enumerate(nodes)}
+    if declared_node_covariances(store.graph) is not None:
+        # A refined city's per-node sigmas already hold the relative evidence this adjustment uses again (refine
+        # adjusted every node with it), and this problem's prior is their median: its marginal would count that
+        # evidence twice and lose what refine knows per node (mid-block nodes far from a good tile are 3-4x less
+        # certain than junctions). Measured on the refined demo: truths inside 2.486 x refine's sigma, 97.9 %.
+        return corrections, unadjusted, info
+    return corrections, {n: sol.covariance[k] for k, n in enumerate(nodes)}, info
 
 
 def metadata_covariance(accuracy: MetadataAccuracy) -> np.ndarray:
     """The covariance (3, 3) of a reference's (x, y, yaw) as its metadata states it (zero for exact metadata)."""
     return np.diag([accuracy.position_sigma_m ** 2, accuracy.position_sigma_m ** 2, accuracy.yaw_sigma_deg ** 2])
+
+
+def declared_node_covariances(graph: CityGraph) -> np.ndarray | None:
+    """Per node the covariance (N, 3, 3) of its (x, y m, yaw deg) where the graph declares it (a refined city:
+    refine's marginals, ``metadata["refine"]["covariance"]``; a refined city older than that declares only
+    ``sigma_xy_m`` / ``sigma_yaw_deg``, the larger semi-axis, read as an isotropic covariance: the cautious reading),
+    else None."""
+    refined = graph.metadata.get("refine")
+    if not isinstance(refined, dict) or "sigma_xy_m" not in refined:
+        return None
+    n = graph.num_nodes
+    if "covariance" in refined:
+        cov = np.asarray(refined["covariance"], float)
+        if cov.shape != (n, 3, 3) or not np.all(np.isfinite(cov)):
+            raise ReferenceStoreError(f"graph metadata refine.covariance holds {cov.shape} values for {n} nodes "
+                                      "(or non-finite ones); rerun `peng-geo refine`")
+        return cov
+    s_xy, s_yaw = np.asarray(refined["sigma_xy_m"], float), np.asarray(refined["sigma_yaw_deg"], float)
+    if s_xy.shape != (n,) or s_yaw.shape != (n,):
+        raise ReferenceStoreError(f"graph metadata refine.sigma_xy_m / sigma_yaw_deg hold {s_xy.shape} / "
+                                  f"{s_yaw.shape} values for {n} nodes")
+    cov = np.zeros((n, 3, 3))
+    cov[:, 0, 0] = cov[:, 1, 1] = s_xy ** 2
+    cov[:, 2, 2] = s_yaw ** 2
+    return cov
+
+
+def node_metadata_covariance(graph: CityGraph, node: int, accuracy: MetadataAccuracy) -> np.ndarray:
+    """The covariance (3, 3) of one reference's (x, y, yaw) as the metadata states it: its own where the graph
+    declares per-node covariances (:func:`declared_node_covariances`), else :func:`metadata_covariance`."""
+    declared = declared_node_covariances(graph)
+    return metadata_covariance(accuracy) if declared is None else declared[node]
 
 
 def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePrior:
@@ -283,7 +323,8 @@ def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePr
     else:   # tilted photos: the level-camera model does not apply; bundle adjustment with priors below
         # ... and their uncertainty is the metadata's: the photo bundle adjustment's own is not propagated
         corrections, info = {}, {"nodes": len({v.node for v in all_views.values()}), "adjusted": False}
-        covariances = {v.node: metadata_covariance(opts.accuracy(store.graph)) for v in all_views.values()}
+        covariances = {v.node: node_metadata_covariance(store.graph, v.node, opts.accuracy(store.graph))
+                       for v in all_views.values()}
         poses = {name: v.pose for name, v in all_views.items()}
     if by_images:   # photos only (never all level)
         # Metres-off GNSS: a cloud triangulated from it keeps only the matches its errors happen to explain, and the

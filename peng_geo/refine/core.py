@@ -16,7 +16,7 @@ The output folder is a complete city::
 
     OUT/graph.json          the refined graph (same schema; positions and yaws replaced; image paths source/...,
                             inside OUT like any city's); metadata["refine"] holds per node sigma_xy_m,
-                            sigma_yaw_deg and the tile centres (tiles stay centred on the original positions);
+                            sigma_yaw_deg, covariance (3 x 3 of x, y m and yaw deg) and the tile centres (tiles stay centred on the original positions);
                             metadata gnss_sigma_m / yaw_sigma_deg become the refined medians
     OUT/manifest.json       (synthetic cities only) the ground truth, image paths source/... as graph.json's, "stored"
                             values replaced by the refined ones, so ``load_synth_city(OUT)`` works
@@ -390,6 +390,7 @@ def refined_graph(graph: CityGraph, sol: Solution, tiles: np.ndarray, city: Path
     meta.update(gnss_sigma_m=max(round(s_xy, 4), 0.02), yaw_sigma_deg=max(round(s_yaw, 4), 0.02),
                 refine={"sigma_xy_m": np.round(sol.sigma_xy, 4).tolist(),
                         "sigma_yaw_deg": np.round(sol.sigma_yaw, 4).tolist(),
+                        "covariance": [[[float(f"{v:.6g}") for v in row] for row in c] for c in sol.covariance],
                         "tile_centre_lat": np.asarray(tlat).tolist(), "tile_centre_lon": np.asarray(tlon).tolist(),
                         "prior_gnss_sigma_m": graph.metadata.get("gnss_sigma_m"),
                         "prior_yaw_sigma_deg": graph.metadata.get("yaw_sigma_deg")})

@@ -77,6 +77,11 @@ class TrackerOptions:
         max_edges: at most this many edges are tried by stage 2 on a tracked frame.
         snap_radius_m: a first fix's draws are projected onto the nearest edge within this distance of it (else
             onto the nearest edge).
+        reference_correlation_m: correlation length (metres along the road) of the references' error that every fix
+            inherits (``Localisation.reference_covariance_en``): fixes on the same references share that error, so
+            the filter tracks the fixes' frame (truth + that error) and adds it to what it reports; the error
+            changes as the camera moves on, a Gauss-Markov process of this correlation (announced; 60 m is the
+            GNSS correlation the references' adjustment assumes, ``AdjustOptions.gnss_correlation_m``).
     """
 
     particles: int = 500
@@ -98,6 +103,7 @@ class TrackerOptions:
     near_mass: float = 0.05
     max_edges: int = 3
     snap_radius_m: float = 10.0
+    reference_correlation_m: float = 60.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -122,7 +128,8 @@ class TrackerOptions:
                               f"{self.fix_gate_probability}")
         if not 0.0 < self.near_mass <= 1.0:
             raise ConfigError(f"TrackerOptions.near_mass must lie in (0, 1], got {self.near_mass}")
-        for name in ("lateral_sigma_m", "default_fix_sigma_m", "no_odometry_sigma_m", "lost_sigma_m"):
+        for name in ("lateral_sigma_m", "default_fix_sigma_m", "no_odometry_sigma_m", "lost_sigma_m",
+                     "reference_correlation_m"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"TrackerOptions.{name} must be > 0, got {getattr(self, name)}")
 
@@ -384,6 +391,17 @@ class GraphParticleFilter:
             self._compass = (float(compass_deg), math.hypot(compass_sigma_deg, o.turn_allowance_deg))
         self._normalise()
         self._maybe_resample()
+
+    def diffuse(self, sigma_m: float) -> None:
+        """Spread every particle by ``sigma_m`` (1 sigma, metres) along and across its edge: process noise that is
+        not the vehicle's motion (the tracker's model of the references' error changing along the road)."""
+        if sigma_m <= 0:
+            return
+        n = self.options.particles
+        self._fused = None
+        self.s = np.clip(self.s + self.rng.normal(0.0, sigma_m, n), 0.0, self._length[self.edge])
+        bound = 3.0 * self.options.lateral_sigma_m
+        self.d = np.clip(self.d + self.rng.normal(0.0, sigma_m, n), -bound, bound)
 
     def _weigh_compass(self, compass_deg: float, compass_sigma_deg: float, travel: np.ndarray) -> None:
         sig = math.hypot(compass_sigma_deg, self.options.turn_allowance_deg)

@@ -13,6 +13,14 @@ Per frame (:meth:`Tracker.track`):
   ``lost_sigma_m``, the same frame is relocalised by the full pipeline; a fix re-initialises the filter (a
   relocalisation), a failure loses the track (``"lost"``) and the next frame starts from scratch.
 
+**What fixes share.** A fix's covariance has two parts (:mod:`peng_geo.localise.uncertainty`): the pose solver's,
+independent from frame to frame, and the references' (``reference_covariance_en``), which consecutive fixes on the
+same references share: averaging ten fixes does not average their references' error away. So the filter fuses each
+fix with its pose part only, tracking the fixes' own frame (the truth plus the references' error, which moves
+with the camera like a Gauss-Markov process of ``reference_correlation_m``: process noise as it drives, all of it
+again when a fix comes from another edge's references), and every frame reports the filter's covariance *plus* the
+references' covariance of the last fix. Without that, a sequence on metre-off references would claim centimetres.
+
 The tracker uses only the pipeline's interface (``localise_query``, ``localise_on_edges``, ``store.graph``,
 ``store.camera_height_m``, ``strict``), never imports :mod:`peng_geo.pipeline` (which imports this package).
 """
@@ -50,6 +58,8 @@ class Tracker:
         self._announced: set[str] = set()
         self._elapsed = 0.0
         self._last_z: float | None = None
+        self._bias: np.ndarray = np.zeros((2, 2))      # the references' covariance of the last accepted fix
+        self._bias_edge: int | None = None
 
     # ------------------------------------------------------------------ public
     def track(self, frames: Iterable[Frame | Query]) -> Iterator[Localisation]:
@@ -117,12 +127,16 @@ class Tracker:
         if fix.success and fix.position is not None:
             t = time.perf_counter()
             cov = self._fix_cov(fix, notes)
+            if fix.edge != self._bias_edge and self._bias_edge is not None:
+                # another edge's references: their error is not the last fix's (both variances, independent)
+                self.filter.diffuse(math.sqrt(0.5 * float(np.trace(self._bias + _reference_cov(fix)))))
             update = self.filter.update_fix(np.asarray(fix.position[:2], float), cov, fix.yaw_deg,
                                             fix.yaw_sigma_deg)
             timings["filter_s"] += time.perf_counter() - t
             if update.accepted:
                 self.misses = 0
                 self._last_z = float(fix.position[2]) if len(fix.position) > 2 else None
+                self._bias, self._bias_edge = _reference_cov(fix), fix.edge
                 return self._output(query, self.filter.estimate(), "fix", notes, timings=timings, fix=fix)
             why = (f"fix rejected by the gate: squared Mahalanobis distance {update.mahalanobis2:.1f} to the "
                    f"prediction > {update.gate:.1f} (edge {fix.edge}: most likely the wrong edge)")
@@ -154,14 +168,29 @@ class Tracker:
         self.filter.predict(odo.distance_m, odo.yaw_change_deg, distance_sigma_m=odo.distance_sigma_m,
                             yaw_sigma_deg=odo.yaw_sigma_deg, compass_deg=compass,
                             compass_sigma_deg=q.heading_sigma_deg)
+        self._drift_references(odo.distance_m, notes)
+
+    def _drift_references(self, distance_m: float, notes: list[str]) -> None:
+        """Process noise of the references' error changing over ``distance_m`` metres driven: the variance of a
+        Gauss-Markov difference, 2 var (1 - exp(-d / L)), per axis (see the module docstring)."""
+        var = 0.5 * float(np.trace(self._bias))
+        if var <= 0 or distance_m <= 0:
+            return
+        L = self.options.reference_correlation_m
+        self._announce(notes, f"reference error correlation along the road: {L:g} m "
+                              "(TrackerOptions.reference_correlation_m)")
+        self.filter.diffuse(math.sqrt(2.0 * var * (1.0 - math.exp(-abs(distance_m) / L))))
 
     def _fix_cov(self, fix: Localisation, notes: list[str]) -> np.ndarray | None:
+        """What the filter fuses a fix with: the part of its covariance that is its own (the pose solver's; the
+        references' part is shared with the neighbouring fixes: the module docstring); None when it has none."""
         cov = fix.covariance_en
         if cov is None or not np.all(np.isfinite(np.asarray(cov, float))):
             self._announce(notes, f"fix covariance: none given; {self.options.default_fix_sigma_m:g} m per axis "
                                   "(TrackerOptions.default_fix_sigma_m)")
             return None
-        return np.asarray(cov, float)
+        own = np.asarray(cov, float) - _reference_cov(fix)
+        return 0.5 * (own + own.T)
 
     def _relocalise(self, query: Query, notes: list[str], *, relocalisation: bool, filter_s: float = 0.0,
                     why: str = "", spent: dict | None = None, bridge: Estimate | None = None) -> Localisation:
@@ -192,6 +221,7 @@ class Tracker:
         if math.isfinite(fix.yaw_sigma_deg):
             sigma = fix.yaw_sigma_deg
         self.filter.initialise(np.asarray(fix.position[:2], float), cov, heading, sigma)
+        self._bias, self._bias_edge = _reference_cov(fix), fix.edge
         timings["filter_s"] += time.perf_counter() - t
         timings["total_s"] += time.perf_counter() - t
         self.tracking = True
@@ -225,13 +255,20 @@ class Tracker:
                             confidence=float(confidence), edge=int(est.edge),
                             candidates=fix.candidates if fix is not None else (),
                             estimates=fix.estimates if fix is not None else (), timings=timings, assumed=assumed,
-                            covariance_en=np.array(est.cov, float), yaw_sigma_deg=float(yaw_sigma), tracking=state)
+                            covariance_en=np.array(est.cov, float) + self._bias, yaw_sigma_deg=float(yaw_sigma),
+                            tracking=state, reference_covariance_en=self._bias.copy())
 
     def _announce(self, notes: list[str], note: str) -> None:
         """Add an assumption to this frame's ``assumed`` the first time it is made in the track."""
         if note not in self._announced:
             self._announced.add(note)
             notes.append(note)
+
+
+def _reference_cov(fix: Localisation) -> np.ndarray:
+    """The references' part (2, 2) of a fix's covariance (zeros when the fix does not give it)."""
+    ref = fix.reference_covariance_en
+    return np.zeros((2, 2)) if ref is None else np.asarray(ref, float)
 
 
 def _vision_timings(fix: Localisation, filter_s: float) -> dict:
