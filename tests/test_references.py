@@ -318,8 +318,13 @@ def test_the_edge_adjustment_recovers_a_hand_made_edges_relative_geometry(wrong_
     rng = np.random.default_rng(3)
     store, views, measured, nodes, true_xy, true_yaw = _hand_made_edge(rng.normal(0.0, 2.0, 7),
                                                                        rng.normal(0.0, 0.8, (7, 2)), wrong_pair)
-    corrections, info = adjust_edge(store, views, measured)
+    corrections, covariances, info = adjust_edge(store, views, measured)
     assert sorted(corrections) == nodes.tolist() and info["adjusted"] and info["relative_poses"] == 12
+    # each node's marginal covariance: positive definite, and tighter than its metadata prior alone along x and y
+    prior = store.config.priors.accuracy(store.graph)
+    for n in nodes:
+        c = covariances[n]
+        assert np.all(np.linalg.eigvalsh(c) > 0) and max(c[0, 0], c[1, 1]) <= prior.position_sigma_m ** 2 + 1e-9
     d = np.array([corrections[i] for i in nodes])
     xy, yaw = store.graph.xy[nodes], store.graph.yaw_deg[nodes]
     yaw_before, bearing_before = _pose_errors_deg(xy, yaw, true_xy, true_yaw)
@@ -399,8 +404,9 @@ def test_exact_metadata_is_not_adjusted():
 
     store, views, measured, _, _, _ = _hand_made_edge(np.ones(7), np.ones((7, 2)))
     store.graph.metadata["gnss_sigma_m"] = 0.0
-    corrections, info = adjust_edge(store, views, measured)
+    corrections, covariances, info = adjust_edge(store, views, measured)
     assert not info["adjusted"] and all(not c.any() for c in corrections.values())
+    assert all(not c[:2, :2].any() for c in covariances.values())   # exact positions: none to inherit
     store.graph.metadata["gnss_sigma_m"] = 1.0
     store.config.priors = replace(store.config.priors, adjust=False)
-    assert not adjust_edge(store, views, measured)[1]["adjusted"]
+    assert not adjust_edge(store, views, measured)[2]["adjusted"]

@@ -225,6 +225,10 @@ def _adjusted_pose(view: View, correction: np.ndarray) -> Pose:
     return Pose.from_center(camera_rotation(view.heading_deg + correction[2]), C)
 
 
+#: Function evaluations per pass of an edge's adjustment (see :func:`adjust_edge`).
+EDGE_MAX_EVALUATIONS = 1000
+
+
 def edge_adjust_options(accuracy: MetadataAccuracy) -> AdjustOptions:
     """The options of the per-edge adjustment: refine's (the same relative-pose accuracy, robust loss and GNSS
     correlation along a drive) with the edge's metadata accuracy, and without what an edge does not have: satellite
@@ -256,12 +260,18 @@ def adjust_edge(store: ReferenceStore, views: list[View], measured: list[_Measur
     height = {v.node: float(v.pose.center[2]) for v in views}     # a node's views share its camera centre
     problem = Problem(store.graph, None, {}, usable, np.array([height[n] for n in nodes]),
                       edge_adjust_options(accuracy), nodes=nodes)
+    # An edge's problem is small (3 unknowns per node); metres-off metadata (the hard city's 3 m) can need several
+    # hundred evaluations in the last pass, and refine's 100 left 4 of the hard demo's 49 edges at their metadata
+    # poses (their clouds then metres off, and refine's spacing ratios from them wrong: 13 nodes 3-7 m off).
+    problem.max_nfev = EDGE_MAX_EVALUATIONS
     sol = problem.solve()
     shift = np.hypot(sol.dxy[:, 0], sol.dxy[:, 1])
-    info.update(adjusted=sol.info["success"], evaluations=sol.info["nfev"], cost_before=sol.info["cost_before"],
-                cost_after=sol.info["cost_after"], max_shift_m=float(shift.max()),
+    # A pass that stops at its evaluation limit with a lower cost than the metadata's is still the better fit.
+    better = sol.info["success"] or sol.info["cost_after"] < sol.info["cost_before"]
+    info.update(adjusted=bool(better), converged=sol.info["success"], evaluations=sol.info["nfev"],
+                cost_before=sol.info["cost_before"], cost_after=sol.info["cost_after"], max_shift_m=float(shift.max()),
                 max_yaw_deg=float(np.abs(sol.dyaw).max()))
-    if not sol.info["success"]:
+    if not better:
         return zero, unadjusted, info
     corrections = {n: np.array([*sol.dxy[k], sol.dyaw[k]]) for k, n in enumerate(nodes)}
     if declared_node_covariances(store.graph) is not None:
