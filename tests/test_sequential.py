@@ -94,18 +94,22 @@ def run(graph, frames, options=None, fix_sigma=0.2, odo_sigma=0.1, yaw_sigma=1.0
 def test_exact_fixes_every_frame_keep_the_estimate_within_the_fix_sigma_through_the_turn():
     """5 cm fixes every frame (10 drives): every estimate within 4 fix sigmas, the edge always the car's, and the
     median error no worse than the fixes' own, within 5 % (the odometry, 10 cm per frame, adds little to 5 cm fixes,
-    and the filter's 5 cm model noise on each fix costs a little: measured 0.98x the fixes' median over 20 drives)."""
+    and the filter's 1 cm model noise on each fix costs a little)."""
     g = plus_graph()
-    errors, raw = [], []
+    errors, raw, rejected, updates = [], [], 0, 0
     for seed in range(10):
         frames = drive(seed, fix_sigma=0.05)
         res = run(g, frames, fix_sigma=0.05)
-        assert all(r.update is None or r.update.accepted for r in res)
-        assert max(r.err for r in res) < 4 * 0.05, [round(r.err, 3) for r in res]
+        # the gate (chi2 0.999) rejects ~0.1 % of right fixes by chance: at most 1 of the ~400 here
+        updates += sum(r.update is not None for r in res)
+        rejected += sum(r.update is not None and not r.update.accepted for r in res)
+        accepted = [r for r in res if r.update is None or r.update.accepted]
+        assert max(r.err for r in accepted) < 4 * 0.05, [round(r.err, 3) for r in res]
         assert [r.edge for r in res] == [fr.edge for fr in frames]
         errors += [r.err for r in res]
         raw += [float(np.linalg.norm(fr.fix - fr.xy)) for fr in frames]
     assert np.median(errors) <= 1.05 * np.median(raw), (np.median(errors), np.median(raw))
+    assert rejected <= 1 and updates > 300, (rejected, updates)
 
 
 def test_fixes_every_fifth_frame_bounded_prediction_and_the_turn_is_followed():

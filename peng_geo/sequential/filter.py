@@ -62,8 +62,9 @@ class TrackerOptions:
         heading_walk_deg: random walk of a particle's heading offset per frame (1 sigma).
         fix_gate_probability: a fix whose squared Mahalanobis distance to the prediction exceeds the chi2(2)
             quantile of this probability is rejected as an outlier (the wrong edge, a repeated facade).
-        fix_model_sigma_m: model noise (1 sigma per axis) added to every fix's covariance (the road is not a line,
-            the camera is not the particle's point).
+        fix_model_sigma_m: model noise (1 sigma per axis) added to every fix's covariance (1 cm: a fix's own
+            covariance is honest, :mod:`peng_geo.localise.uncertainty`; 5 cm made KITTI's 1 cm fixes count for
+            less than the odometry's prediction: 1.91 cm tracked against 1.12 cm single).
         default_fix_sigma_m: 1-sigma per axis of a fix that has no ``covariance_en`` (announced).
         no_odometry_sigma_m: 1-sigma of the motion of a tracked frame without odometry (zero motion assumed;
             announced).
@@ -94,7 +95,7 @@ class TrackerOptions:
     turn_allowance_deg: float = 20.0
     heading_walk_deg: float = 1.0
     fix_gate_probability: float = 0.999
-    fix_model_sigma_m: float = 0.05
+    fix_model_sigma_m: float = 0.01
     default_fix_sigma_m: float = 1.0
     no_odometry_sigma_m: float = 10.0
     lost_sigma_m: float = 30.0
@@ -196,7 +197,8 @@ class GraphParticleFilter:
 
     # ------------------------------------------------------------------ geometry
     def _centre_and_bearing(self, edge: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Centreline points (N, 2) at ``s`` along each particle's edge and the edge bearing there (towards v)."""
+        """Centreline points (N, 2) at ``s`` along each particle's edge and the edge bearing there (towards v).
+        ``s`` beyond an end (only past a dead end: :meth:`_move`) continues the end segment straight on."""
         xy = np.zeros((len(edge), 2))
         bearing = np.zeros(len(edge))
         for k in np.unique(edge):
@@ -208,6 +210,10 @@ class GraphParticleFilter:
             seg = np.clip(np.searchsorted(cum, sk, side="right") - 1, 0, len(cum) - 2)
             step = shape[seg + 1] - shape[seg]
             bearing[m] = np.degrees(np.arctan2(step[:, 0], step[:, 1])) % 360.0
+            beyond = s[m] - sk                                  # metres past an end (0 on the edge)
+            if np.any(beyond != 0):
+                unit = step / np.maximum(np.linalg.norm(step, axis=1, keepdims=True), 1e-12)
+                xy[m] += beyond[:, None] * unit
         return xy, bearing
 
     def _travel(self) -> tuple[np.ndarray, np.ndarray]:
@@ -331,7 +337,8 @@ class GraphParticleFilter:
             node = e.u if s[i] <= 1e-9 else e.v
             ahead = (node == e.v) == (direction[i] > 0)
             others = [x for x in self.graph.edges_at(node) if x.index != e.index]
-            if not others:
+            if not others:         # past a dead end: the point's place beyond it (see _move)
+                s[i] = L[i] + along[i] if node == e.v else -along[i]
                 continue
             # which branch: the lateral likelihood of the point on each, times the agreement of the camera yaw
             # (travel bearing + the ancestor's heading offset) with the compass of this frame when there is one
@@ -399,7 +406,10 @@ class GraphParticleFilter:
             return
         n = self.options.particles
         self._fused = None
-        self.s = np.clip(self.s + self.rng.normal(0.0, sigma_m, n), 0.0, self._length[self.edge])
+        L = self._length[self.edge]
+        on_edge = (self.s >= 0) & (self.s <= L)                # past a dead end, a particle stays off the graph
+        moved = self.s + self.rng.normal(0.0, sigma_m, n)
+        self.s = np.where(on_edge, np.clip(moved, 0.0, L), moved)
         bound = 3.0 * self.options.lateral_sigma_m
         self.d = np.clip(self.d + self.rng.normal(0.0, sigma_m, n), -bound, bound)
 
@@ -410,15 +420,18 @@ class GraphParticleFilter:
 
     def _move(self, step: np.ndarray) -> None:
         """Move each particle ``step`` metres along its travel direction (backwards for a negative step), through
-        junctions: at an edge's end a particle continues on another edge there, chosen at random; it turns back
-        only at a dead end."""
+        junctions: at an edge's end a particle continues on another edge there, chosen at random. At a dead end
+        it drives on, straight past the end (``s`` beyond the edge): a graph ends where its references end, not
+        where the road does (KITTI's last frames lie past its last reference), and turning the particles back
+        would move the prediction away from a camera that goes on."""
         backwards = step < 0
         self.dir[backwards] *= -1
         remaining = np.abs(step)
         for _ in range(1000):
             target = self.s + self.dir * remaining
             L = self._length[self.edge]
-            over = (target > L) | (target < 0)
+            # leaving through the end it travels towards (a particle past a dead end may travel back onto it)
+            over = (((self.dir > 0) & (target > L)) | ((self.dir < 0) & (target < 0))) & (remaining > 0)
             inside = ~over
             self.s[inside] = target[inside]
             remaining[inside] = 0.0
@@ -431,9 +444,9 @@ class GraphParticleFilter:
                 remaining[i] = max(remaining[i], 0.0)
                 node = e.v if at_v else e.u
                 options = [x for x in self.graph.edges_at(node) if x.index != e.index or x.u == x.v]
-                if not options:                         # a dead end: turn back
-                    self.s[i] = L[i] if at_v else 0.0
-                    self.dir[i] = -self.dir[i]
+                if not options:                         # a dead end: straight on past it, off the graph
+                    self.s[i] = L[i] + remaining[i] if at_v else -remaining[i]
+                    remaining[i] = 0.0
                     continue
                 nxt = options[int(self.rng.integers(len(options)))]
                 if nxt.u == nxt.v:                      # a loop: leave it by either end
@@ -443,8 +456,6 @@ class GraphParticleFilter:
                 self.edge[i] = nxt.index
                 self.dir[i] = 1 if forward else -1
                 self.s[i] = 0.0 if forward else self._length[nxt.index]
-        else:
-            self.s = np.clip(self.s, 0.0, self._length[self.edge])
         self.dir[backwards] *= -1
 
     # ------------------------------------------------------------------ updates
