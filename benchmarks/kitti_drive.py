@@ -1,6 +1,6 @@
 """The KITTI snippet as a drive: every frame localised as a single image and tracked (issue 21), same frames.
 
-    python -m benchmarks.kitti_drive [--data-root PATH] --out DIR [--localise-sigma M]
+    python -m benchmarks.kitti_drive [--data-root PATH] --out DIR [--localise-growth G]
 
 The 51 frames of ``kitti-seq1`` in order; the references are every 8th frame (``benchmarks.real.datasets``: 9.6 m
 apart, exact metadata, the photo city of ``benchmarks.real_city`` built through the CLI: ``graph build --from
@@ -32,6 +32,7 @@ from peng_geo.evaluate import calibration, record, summarise
 from peng_geo.geo import wrap_deg
 from peng_geo.localisation import GnssFix, Query, Truth
 from peng_geo.odometry import Odometry
+from solvers import Pose
 
 SCALE_SIGMA, DISTANCE_SIGMA_M, YAW_SIGMA_DEG = 0.01, 0.02, 0.2
 GNSS_OFFSET_M, GNSS_SIGMA_M, HEADING_OFFSET_DEG, HEADING_SIGMA_DEG = 20.0, 20.0, 5.0, 5.0
@@ -43,8 +44,9 @@ def yaw_of(pose) -> float:
     return math.degrees(math.atan2(f[0], f[1])) % 360.0
 
 
-def drive(ds, seed: int = 0) -> list:
-    """Every view of ``ds`` in order as a :class:`peng_geo.sequential.Frame` (sensors: the module docstring)."""
+def drive(ds, city_frame, seed: int = 0) -> list:
+    """Every view of ``ds`` in order as a :class:`peng_geo.sequential.Frame` (sensors: the module docstring), its
+    truth in ``city_frame`` (the city graph's local frame, which ``graph build`` centres on its own origin)."""
     from peng_geo.sequential import Frame
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, 21]))
@@ -54,9 +56,12 @@ def drive(ds, seed: int = 0) -> list:
         pose = v.true_pose
         a = rng.uniform(0.0, 2.0 * math.pi)
         lat, lon = ds.frame.to_latlon(pose.center[:2] + GNSS_OFFSET_M * np.array([math.sin(a), math.cos(a)]))
+        tlat, tlon = ds.frame.to_latlon(pose.center[:2])
+        xy = np.asarray(city_frame.to_xy(tlat, tlon), float).ravel()[:2]
+        centre = np.array([xy[0], xy[1], pose.center[2]])     # the frames share the up axis and north
         query = Query(image=v.image, camera=v.camera, heading_deg=(yaw_of(pose) + HEADING_OFFSET_DEG) % 360.0,
                       heading_sigma_deg=HEADING_SIGMA_DEG, gnss=GnssFix(float(lat), float(lon), GNSS_SIGMA_M),
-                      id=f"f{k:04d}", truth=Truth(position=pose.center, pose=pose))
+                      id=f"f{k:04d}", truth=Truth(position=centre, pose=Pose.from_center(pose.R, centre)))
         odo = None
         if prev is not None:
             d = float(np.linalg.norm((pose.center - prev.center)[:2]))
@@ -84,8 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data-root", type=Path, default=None, help="folder holding kitti-seq1 (default ../shared/data)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--localise-sigma", type=float, default=None,
-                   help="TrackerOptions.localise_sigma_m (default: the tracker's)")
+    p.add_argument("--localise-growth", type=float, default=None,
+                   help="TrackerOptions.localise_growth (default: the tracker's)")
     args = p.parse_args(argv)
     from peng_geo.localise.config import PipelineConfig
     from peng_geo.pipeline import PEnG, SharedCache
@@ -108,13 +113,14 @@ def main(argv: list[str] | None = None) -> int:
         log(f"{step}: {'ok' if ok else error} ({seconds:.1f} s)")
         if not ok:
             return 1
-    frames = drive(ds)
+    from peng_geo.graph.io import load_graph
+    frames = drive(ds, load_graph(files.city / "graph.json").frame)
     refs = {f"f{i:04d}" for i in ds.refs}
     peng = PEnG(files.city, PipelineConfig(retrieval="gnss"), cache=SharedCache())
     t = time.perf_counter()
     single = [record(peng.localise_query(fr.query), fr.query) for fr in frames]
     log(f"single images: {time.perf_counter() - t:.1f} s")
-    opts = TrackerOptions() if args.localise_sigma is None else TrackerOptions(localise_sigma_m=args.localise_sigma)
+    opts = TrackerOptions() if args.localise_growth is None else TrackerOptions(localise_growth=args.localise_growth)
     peng_tracked = PEnG(files.city, PipelineConfig(retrieval="gnss"), cache=SharedCache())   # nothing shared
     t = time.perf_counter()
     from peng_geo.sequential import Tracker

@@ -201,7 +201,10 @@ class PEnG:
             ctx._matches = self.cache.contexts.setdefault((key, str(self.store.root), verify), {})
         return ctx, extract_s
 
-    def _estimate(self, ctx: QueryContext, edge: int, direction: str) -> EdgeEstimate:
+    def _estimate(self, ctx: QueryContext, edge: int, direction: str, near_xy: np.ndarray | None = None) -> \
+            EdgeEstimate:
+        if near_xy is not None:        # a tracker's hint: another estimate than the search's (not shared)
+            return localise_on_edge(ctx, edge, direction, near_xy)
         key = (_query_key(ctx.query), edge, direction, self._stage2_key)
         if self.cache is not None and key in self.cache.estimates:
             return self.cache.estimates[key]
@@ -236,9 +239,10 @@ class PEnG:
         return self._stage2(ctx, candidates, edges, timings)
 
     def _stage2(self, ctx: QueryContext, candidates: tuple[Candidate, ...], edges: list[CandidateEdge],
-                timings: dict) -> Localisation:
+                timings: dict, near_xy: np.ndarray | None = None) -> Localisation:
         """Stage 2 on ``edges`` in order (each facing the way(s) the compass allows): stop at the first accepted
-        estimate, else keep the successful one with the best fused confidence."""
+        estimate, else keep the successful one with the best fused confidence. ``near_xy``: see
+        :func:`peng_geo.localise.edge.localise_on_edge`."""
         cfg, query = self.config, ctx.query
         t2 = time.perf_counter()
         tried: list[EdgeEstimate] = []
@@ -246,7 +250,7 @@ class PEnG:
         chosen = None
         for ce in edges:
             for direction in self._directions(ce.edge, query):
-                est = _fused(self._estimate(ctx, ce.edge, direction), ce)
+                est = _fused(self._estimate(ctx, ce.edge, direction, near_xy), ce)
                 measured_s += est.timings["stage2_s"]
                 tried.append(est)
                 if _accepted(est, cfg, query):
@@ -265,10 +269,12 @@ class PEnG:
         return self._fix(query, candidates, tuple(tried), chosen, chosen.pose.center, chosen.fused_confidence,
                          None, timings, pose=chosen.pose)
 
-    def localise_on_edges(self, query: Query, edges: Iterable[CandidateEdge]) -> Localisation:
+    def localise_on_edges(self, query: Query, edges: Iterable[CandidateEdge],
+                          near_xy: np.ndarray | None = None) -> Localisation:
         """Stage 2 alone on ``edges`` (in the order given; each edge's ``confidence`` stands in for stage 1's), for
         a caller that already knows where the query is likely to be (a tracker's prediction: :mod:`peng_geo
-        .sequential`). Features, the compass's choice of direction, acceptance and failures as in
+        .sequential`); with ``near_xy`` (2,), the predicted position, each edge's PnP goes straight to the
+        references nearest it. Features, the compass's choice of direction, acceptance and failures as in
         :meth:`localise_query`; ``timings`` has no ``stage1_s``."""
         start = time.perf_counter()
         edges = list(edges)
@@ -279,7 +285,7 @@ class PEnG:
                 return failed(query.id, f"query image: {exc}", timings={"total_s": time.perf_counter() - start})
             if not edges:
                 return failed(query.id, "no edge to try", timings={"extract_s": extract_s, "total_s": extract_s})
-            result = self._stage2(ctx, (), edges, {})
+            result = self._stage2(ctx, (), edges, {}, near_xy)
             timings = {"extract_s": extract_s, **result.timings}
             timings["total_s"] = extract_s + timings.get("stage2_s", 0.0)
             return _with(result, timings=timings)

@@ -409,9 +409,9 @@ def test_cli_sequence_writes_a_geojson_track_with_ellipses_and_a_png(edge_sequen
 
 
 @pytest.mark.slow
-def test_a_real_tracker_skips_vision_within_localise_sigma_and_relocalises_when_lost(edge_sequence):
-    """``localise_sigma_m``: a tracked frame whose predicted sigma is within it is reported from the prediction with
-    no vision (no stage-2 time). ``lost_sigma_m``: a frame without odometry (zero motion, 10 m sigma) is beyond a
+def test_a_real_tracker_skips_vision_within_localise_growth_and_relocalises_when_lost(edge_sequence):
+    """``localise_growth``: a tracked frame whose predicted sigma has grown by at most that fraction since the last
+    fix is reported from the prediction with no vision (no stage-2 time). ``lost_sigma_m``: a frame without odometry (zero motion, 10 m sigma) is beyond a
     5 m lost sigma: the same frame is relocalised from scratch by the full pipeline (stage 1 ran)."""
     import dataclasses
 
@@ -420,7 +420,7 @@ def test_a_real_tracker_skips_vision_within_localise_sigma_and_relocalises_when_
     from peng_geo.sequential import Tracker
     city_dir, store, folder, frames, names, corrupt_at = edge_sequence
     peng = PEnG(city_dir, PipelineConfig(retrieval="sameview"), store_dir=store)
-    lazy = Tracker(peng, TrackerOptions(localise_sigma_m=50.0))
+    lazy = Tracker(peng, TrackerOptions(localise_growth=1000.0))
     out = list(lazy.track(frames))
     assert out[0].tracking == "fix"
     assert all(f.tracking == "predicted" and f.timings.get("stage2_s", 0.0) == 0.0 and "no vision" in f.reason

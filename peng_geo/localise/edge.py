@@ -104,15 +104,20 @@ def expected_rotation(prior: EdgePrior, direction: str, heading_deg: float | Non
     return prior.median_rotation.get(direction)
 
 
-def localise_on_edge(ctx: QueryContext, edge: int, direction: str) -> EdgeEstimate:
+def localise_on_edge(ctx: QueryContext, edge: int, direction: str, near_xy: np.ndarray | None = None) -> EdgeEstimate:
     """Stage 2 on ``edge`` for a query facing ``direction`` (see the module docstring). Never raises for a bad
-    match: a failure is an estimate with ``success`` False and its reason. ``timings["stage2_s"]`` is its cost."""
+    match: a failure is an estimate with ``success`` False and its reason. ``timings["stage2_s"]`` is its cost.
+
+    ``near_xy`` (2,): where the query is already known to be (a tracker's prediction): the PnP goes straight to the
+    references nearest it, skipping the search among the views most similar in appearance (one PnP instead of
+    two)."""
     t0 = time.perf_counter()
-    est = _localise_on_edge(ctx, edge, direction, t0)
+    est = _localise_on_edge(ctx, edge, direction, t0, near_xy)
     return dataclasses.replace(est, timings={**est.timings, "stage2_s": time.perf_counter() - t0})
 
 
-def _localise_on_edge(ctx: QueryContext, edge: int, direction: str, t0: float) -> EdgeEstimate:
+def _localise_on_edge(ctx: QueryContext, edge: int, direction: str, t0: float,
+                      near_xy: np.ndarray | None = None) -> EdgeEstimate:
     cfg, store = ctx.config, ctx.store
     prior = store.edge_prior(edge)
     names = [] if prior is None else prior.chain_views[direction]
@@ -123,7 +128,7 @@ def _localise_on_edge(ctx: QueryContext, edge: int, direction: str, t0: float) -
     sims = store.index.similarity(ctx.features.vlad, names)
     sims = np.nan_to_num(sims, nan=-1.0)
     if cfg.stage2 == "refine" and cfg.refine == "pnp" and cfg.use_priors:
-        return _pnp_search(ctx, edge, direction, prior, views, sims, t0)
+        return _pnp_search(ctx, edge, direction, prior, views, sims, t0, near_xy)
     ranked = list(np.argsort(-sims, kind="stable")[:cfg.coarse_verify])
     inliers = {int(k): ctx.match(views[k])[1] for k in ranked}
     best = int(max(ranked, key=lambda k: (inliers[int(k)], sims[k])))
@@ -160,7 +165,7 @@ def _localise_on_edge(ctx: QueryContext, edge: int, direction: str, t0: float) -
 
 
 def _pnp_search(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, views: list[View], sims: np.ndarray,
-                t0: float) -> EdgeEstimate:
+                t0: float, near_xy: np.ndarray | None = None) -> EdgeEstimate:
     """Coarse and refined at once, on the edge's consistent cloud: the ``coarse_verify`` views most similar to the
     query and their ``pnp_window`` neighbours along the chain each match the query against only their keypoints that
     observe a cloud point; a query keypoint takes the point most of its matches vote for (a point one query keypoint
@@ -175,12 +180,15 @@ def _pnp_search(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, 
     if cloud is None or len(cloud.points3D) < cfg.min_inliers:
         return EdgeEstimate(edge, False, reason=f"edge {edge} has no usable point cloud facing {direction} "
                             f"({0 if cloud is None else len(cloud.points3D)} points)", **base)
-    window = sorted({j for k in ranked for j in range(k - cfg.pnp_window, k + cfg.pnp_window + 1)
-                     if 0 <= j < len(views) and views[j].name in cloud.keypoints})
+    if near_xy is not None:     # the position is known: the references nearest it, at once
+        window = _nearest_views(views, cloud, prior, np.asarray(near_xy, float)[:2], max(cfg.refine_nearest, 2))
+    else:
+        window = sorted({j for k in ranked for j in range(k - cfg.pnp_window, k + cfg.pnp_window + 1)
+                         if 0 <= j < len(views) and views[j].name in cloud.keypoints})
     links = cloud_correspondences(ctx, cloud, [views[j] for j in window])
     pose, n_in, reason, inliers = solve_pnp_inliers(links.pixels, links.points, ctx.camera, cfg)
     refs = tuple(views[j].name for j in window)
-    if pose is not None and cfg.refine_nearest > 0:
+    if pose is not None and cfg.refine_nearest > 0 and near_xy is None:
         # Refinement against the references nearest the first estimate (the paper's "two adjacent references"):
         # the views ranked by appearance may all lie ahead of the query, and points seen only from far ahead pin
         # its position along the road poorly.
@@ -210,9 +218,10 @@ def _pnp_search(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, 
 
 
 def _nearest_views(views: list[View], cloud: EdgeCloud, prior: EdgePrior, center: np.ndarray, k: int) -> list[int]:
-    """Chain indices of the ``k`` views with cloud points whose (adjusted) centres are nearest ``center``."""
+    """Chain indices of the ``k`` views with cloud points whose (adjusted) centres are nearest ``center`` ((2,) or
+    (3,): horizontally)."""
     usable = [j for j, v in enumerate(views) if v.name in cloud.keypoints]
-    dist = [float(np.linalg.norm(prior.poses[views[j].name].center - center)) for j in usable]
+    dist = [float(np.linalg.norm(prior.poses[views[j].name].center[:2] - center[:2])) for j in usable]
     return sorted(usable[i] for i in np.argsort(dist, kind="stable")[:k])
 
 

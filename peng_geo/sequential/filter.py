@@ -72,12 +72,20 @@ class TrackerOptions:
             frame relocalises from scratch.
         max_rejections: consecutive frames without an accepted fix (rejected, failed or unreadable) after which a
             full relocalisation is tried; if it fails the track is lost.
-        localise_sigma_m: vision runs on a tracked frame only when the predicted horizontal 1-sigma exceeds this
-            (0: every frame).
+        localise_growth: vision runs on a tracked frame only when its predicted horizontal 1-sigma (the
+            references' part included) exceeds (1 + this) x the 1-sigma of the last fix; until then the frame is
+            reported from the prediction (0: vision on every frame). The prediction of a frame costs the filter's
+            milliseconds, its vision a feature extraction and stage 2; where the references' error dominates a fix
+            (metre-off metadata), the prediction is as good as a new fix for many metres.
         near_mass: an edge holding at least this particle mass is tried by stage 2 (most mass first).
         max_edges: at most this many edges are tried by stage 2 on a tracked frame.
         snap_radius_m: a first fix's draws are projected onto the nearest edge within this distance of it (else
             onto the nearest edge).
+        junction_sigma_m: how far a turning vehicle strays from the graph's corner (1 sigma for a U-turn, x
+            sin(theta / 2) for a turn by theta: :meth:`GraphParticleFilter._corner_noise`).
+        near_hint_sigma_m: a tracked frame whose prediction's 1-sigma (the filter's own, without the references')
+            is within this is localised against the references nearest the prediction
+            (``PEnG.localise_on_edges(near_xy=...)``: one PnP, no search by appearance); else by appearance.
         reference_correlation_m: correlation length (metres along the road) of the references' error that every fix
             inherits (``Localisation.reference_covariance_en``): fixes on the same references share that error, so
             the filter tracks the fixes' frame (truth + that error) and adds it to what it reports; the error
@@ -100,11 +108,13 @@ class TrackerOptions:
     no_odometry_sigma_m: float = 10.0
     lost_sigma_m: float = 30.0
     max_rejections: int = 5
-    localise_sigma_m: float = 0.0
+    localise_growth: float = 0.0
     near_mass: float = 0.05
     max_edges: int = 3
     snap_radius_m: float = 10.0
     reference_correlation_m: float = 60.0
+    junction_sigma_m: float = 3.0
+    near_hint_sigma_m: float = 5.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -242,7 +252,7 @@ class GraphParticleFilter:
         roughly the way it travels; without a heading, either way at random) and the heading offset is drawn so that
         the camera yaw is N(``heading_deg``, ``heading_sigma_deg``)."""
         o = self.options
-        cov = self._fix_cov(cov)
+        cov = self.fix_covariance(cov)
         pts = self.rng.multivariate_normal(np.asarray(xy, float)[:2], cov, size=o.particles)
         near = self._near_edges(np.asarray(xy, float)[:2], ())
         self._snap(pts, near, heading_deg, heading_sigma_deg)
@@ -250,7 +260,8 @@ class GraphParticleFilter:
         self.initialised = True
         self._fused = (np.asarray(xy, float)[:2].copy(), cov)
 
-    def _fix_cov(self, cov: np.ndarray | None) -> np.ndarray:
+    def fix_covariance(self, cov: np.ndarray | None) -> np.ndarray:
+        """What a fix's covariance (2, 2; None: ``default_fix_sigma_m``) is fused with: it plus the model noise."""
         o = self.options
         if cov is None:
             base = np.eye(2) * o.default_fix_sigma_m ** 2
@@ -427,6 +438,7 @@ class GraphParticleFilter:
         backwards = step < 0
         self.dir[backwards] *= -1
         remaining = np.abs(step)
+        turn = np.zeros(len(step))                      # degrees turned at a junction passed on this step
         for _ in range(1000):
             target = self.s + self.dir * remaining
             L = self._length[self.edge]
@@ -453,10 +465,33 @@ class GraphParticleFilter:
                     forward = bool(self.rng.random() < 0.5)
                 else:
                     forward = nxt.u == node
+                _, b_in = self._travel_bearing(i)
                 self.edge[i] = nxt.index
                 self.dir[i] = 1 if forward else -1
                 self.s[i] = 0.0 if forward else self._length[nxt.index]
+                _, b_out = self._travel_bearing(i)
+                turn[i] = max(turn[i], abs(float(_wrap180(b_out - b_in))))
         self.dir[backwards] *= -1
+        self._corner_noise(turn)
+
+    def _travel_bearing(self, i: int) -> tuple[np.ndarray, float]:
+        """Particle ``i``'s centreline point and travel bearing."""
+        c, b = self._centre_and_bearing(self.edge[i:i + 1], self.s[i:i + 1])
+        return c[0], float(b[0] + (0.0 if self.dir[i] > 0 else 180.0)) % 360.0
+
+    def _corner_noise(self, turn_deg: np.ndarray) -> None:
+        """A vehicle turning at a junction does not follow the graph's corner (it cuts it, or swings wide from the
+        outer lane): particles that turned by theta are spread by ``junction_sigma_m`` x sin(theta / 2) along and
+        across their new edge (0 straight on, 0.71 x for a right angle). Without it a turn leaves the prediction
+        metres off with a covariance that claims decimetres (the demo drives: p90 6.3 m when vision waited)."""
+        sig = self.options.junction_sigma_m * np.sin(np.radians(turn_deg) / 2.0)
+        m = sig > 0
+        if not m.any():
+            return
+        L = self._length[self.edge[m]]
+        self.s[m] = np.clip(self.s[m] + self.rng.normal(0.0, 1.0, m.sum()) * sig[m], 0.0, L)
+        bound = 3.0 * self.options.lateral_sigma_m
+        self.d[m] = np.clip(self.d[m] + self.rng.normal(0.0, 1.0, m.sum()) * sig[m], -bound, bound)
 
     # ------------------------------------------------------------------ updates
     def update_fix(self, xy: np.ndarray, cov: np.ndarray | None, yaw_deg: float | None = None,
@@ -478,7 +513,7 @@ class GraphParticleFilter:
         """
         o = self.options
         fix = np.asarray(xy, float)[:2]
-        R = self._fix_cov(cov)
+        R = self.fix_covariance(cov)
         pos, travel = self._travel()
         w = self.weights
         mu = w @ pos

@@ -4,8 +4,9 @@ Per frame (:meth:`Tracker.track`):
 
 * **no track** (the first frame, or after the track was lost): the full pipeline (``localise_query``: stage 1 +
   stage 2). A fix initialises the filter (``tracking="fix"``); a failure is a failed frame (``tracking="lost"``).
-* **tracking**: predict with the frame's odometry and compass. If the predicted horizontal 1-sigma is within
-  ``localise_sigma_m``, the frame is reported from the prediction alone (``"predicted"``, no vision). Otherwise
+* **tracking**: predict with the frame's odometry and compass. If the predicted horizontal 1-sigma has grown by at
+  most ``localise_growth`` since the last fix, the frame is reported from the prediction alone (``"predicted"``,
+  no vision). Otherwise
   stage 2 runs only on the edges holding most particle mass (``localise_on_edges``); an accepted fix inside the gate
   updates the filter (``"fix"``); a failed, unreadable or gated-out frame is *bridged* by the prediction
   (``"predicted"``, ``success`` True, ``reason`` says why the image was not used).
@@ -36,7 +37,8 @@ import numpy as np
 from peng_geo.errors import EXPECTED_ERRORS
 from peng_geo.localisation import Localisation, Query, failed
 from peng_geo.localise.compass import CandidateEdge
-from peng_geo.sequential.filter import Estimate, GraphParticleFilter, TrackerOptions
+from peng_geo.sequential.dead_reckoning import DeadReckoning
+from peng_geo.sequential.filter import Estimate, GraphParticleFilter, TrackerOptions, chi2_2_quantile
 from peng_geo.sequential.frames import Frame
 
 
@@ -50,6 +52,7 @@ class Tracker:
         self.options = options or TrackerOptions()
         self.graph = peng.store.graph
         self.filter = GraphParticleFilter(self.graph, self.options)
+        self.motion = DeadReckoning()
         self.tracking = False
         self.misses = 0
         self.first_fix: tuple[int, float] | None = None
@@ -60,6 +63,7 @@ class Tracker:
         self._last_z: float | None = None
         self._bias: np.ndarray = np.zeros((2, 2))      # the references' covariance of the last accepted fix
         self._bias_edge: int | None = None
+        self._fix_sigma = 0.0                          # the reported 1-sigma (m) of the last fixed frame
 
     # ------------------------------------------------------------------ public
     def track(self, frames: Iterable[Frame | Query]) -> Iterator[Localisation]:
@@ -112,34 +116,50 @@ class Tracker:
         self._predict(frame, notes)
         est = self.filter.estimate()
         filter_s = time.perf_counter() - t
-        if est.sigma_m > o.lost_sigma_m:
+        sigma = _sigma_m(self.motion.cov_xy + self._bias)
+        if sigma > o.lost_sigma_m:
             return self._relocalise(query, notes, relocalisation=True, filter_s=filter_s,
-                                    why=f"predicted sigma {est.sigma_m:.1f} m > lost_sigma_m {o.lost_sigma_m:g}")
-        if o.localise_sigma_m > 0 and est.sigma_m <= o.localise_sigma_m:
+                                    why=f"predicted sigma {sigma:.1f} m > lost_sigma_m {o.lost_sigma_m:g}")
+        if o.localise_growth > 0 and sigma <= (1.0 + o.localise_growth) * self._fix_sigma:
             return self._output(query, est, "predicted", notes, timings={"filter_s": filter_s},
-                                reason=f"predicted sigma {est.sigma_m:.2f} m <= localise_sigma_m "
-                                       f"{o.localise_sigma_m:g}: no vision needed")
+                                reason=f"predicted sigma {sigma:.3f} m within (1 + localise_growth {o.localise_growth:g})"
+                                       f" x the last fix's {self._fix_sigma:.3f} m: no vision needed")
         edges = [CandidateEdge(k, m, m) for k, m in list(est.edge_mass.items())[:o.max_edges] if m >= o.near_mass]
         if not edges:
             edges = [CandidateEdge(est.edge, est.edge_mass.get(est.edge, 1.0), est.edge_mass.get(est.edge, 1.0))]
-        fix = self.peng.localise_on_edges(query, edges)
+        # a prediction within near_hint_sigma_m names the references to use; a vaguer one leaves it to appearance
+        near = self.motion.xy if _sigma_m(self.motion.cov_xy) <= o.near_hint_sigma_m else None
+        fix = self.peng.localise_on_edges(query, edges, near_xy=near)
         timings = _vision_timings(fix, filter_s)
         if fix.success and fix.position is not None:
             t = time.perf_counter()
             cov = self._fix_cov(fix, notes)
+            xy = np.asarray(fix.position[:2], float)
             if fix.edge != self._bias_edge and self._bias_edge is not None:
                 # another edge's references: their error is not the last fix's (both variances, independent)
-                self.filter.diffuse(math.sqrt(0.5 * float(np.trace(self._bias + _reference_cov(fix)))))
-            update = self.filter.update_fix(np.asarray(fix.position[:2], float), cov, fix.yaw_deg,
-                                            fix.yaw_sigma_deg)
+                jump = math.sqrt(0.5 * float(np.trace(self._bias + _reference_cov(fix))))
+                self.filter.diffuse(jump)
+                self.motion.P[:2, :2] += np.eye(2) * jump ** 2
+            m2 = self.motion.mahalanobis2(xy, self.filter.fix_covariance(cov))
+            gate = chi2_2_quantile(o.fix_gate_probability)
             timings["filter_s"] += time.perf_counter() - t
-            if update.accepted:
+            if m2 <= gate:
+                t = time.perf_counter()
+                self.motion.update(xy, self.filter.fix_covariance(cov), fix.yaw_deg, fix.yaw_sigma_deg)
+                if not self.filter.update_fix(xy, cov, fix.yaw_deg, fix.yaw_sigma_deg).accepted:
+                    # the dead reckoning agrees with the fix, the particles (centreline + offset) did not follow
+                    # the car's path closely enough: start them again at the fix
+                    self.filter.initialise(xy, cov, fix.yaw_deg if math.isfinite(fix.yaw_deg) else query.heading_deg,
+                                           fix.yaw_sigma_deg if math.isfinite(fix.yaw_sigma_deg)
+                                           else query.heading_sigma_deg)
+                timings["filter_s"] += time.perf_counter() - t
+                timings["total_s"] = timings.get("total_s", 0.0) + time.perf_counter() - t
                 self.misses = 0
                 self._last_z = float(fix.position[2]) if len(fix.position) > 2 else None
                 self._bias, self._bias_edge = _reference_cov(fix), fix.edge
                 return self._output(query, self.filter.estimate(), "fix", notes, timings=timings, fix=fix)
-            why = (f"fix rejected by the gate: squared Mahalanobis distance {update.mahalanobis2:.1f} to the "
-                   f"prediction > {update.gate:.1f} (edge {fix.edge}: most likely the wrong edge)")
+            why = (f"fix rejected by the gate: squared Mahalanobis distance {m2:.1f} to the prediction > "
+                   f"{gate:.1f} (edge {fix.edge}: most likely the wrong edge)")
         else:
             why = f"image: {fix.reason}"
         self.misses += 1
@@ -158,6 +178,8 @@ class Tracker:
                                   "m sigma (TrackerOptions.no_odometry_sigma_m; give an odometry CSV)")
             self.filter.predict(0.0, None, motion_sigma_m=o.no_odometry_sigma_m, compass_deg=compass,
                                 compass_sigma_deg=q.heading_sigma_deg)
+            self.motion.predict(0.0, 0.0, o.no_odometry_sigma_m, 180.0)
+            self._compass(q)
             return
         if odo.distance_sigma_m is None:
             self._announce(notes, f"odometry distance noise: {o.distance_sigma_m:g} m + {o.distance_scale_sigma:g} x "
@@ -168,18 +190,31 @@ class Tracker:
         self.filter.predict(odo.distance_m, odo.yaw_change_deg, distance_sigma_m=odo.distance_sigma_m,
                             yaw_sigma_deg=odo.yaw_sigma_deg, compass_deg=compass,
                             compass_sigma_deg=q.heading_sigma_deg)
-        self._drift_references(odo.distance_m, notes)
+        drift = self._drift_references(odo.distance_m, notes)
+        d_sigma = odo.distance_sigma_m if odo.distance_sigma_m is not None else \
+            o.distance_sigma_m + o.distance_scale_sigma * odo.distance_m
+        y_sigma = odo.yaw_sigma_deg if odo.yaw_sigma_deg is not None else o.yaw_rate_sigma_deg
+        self.motion.predict(odo.distance_m, odo.yaw_change_deg, d_sigma, y_sigma, drift)
+        self._compass(q)
 
-    def _drift_references(self, distance_m: float, notes: list[str]) -> None:
-        """Process noise of the references' error changing over ``distance_m`` metres driven: the variance of a
-        Gauss-Markov difference, 2 var (1 - exp(-d / L)), per axis (see the module docstring)."""
+    def _compass(self, query: Query) -> None:
+        """The frame's compass corrects the dead reckoning's yaw (weakly: 5 deg against the fixes' tenths)."""
+        if query.heading_deg is not None and query.heading_sigma_deg > 0:
+            self.motion.update_yaw(query.heading_deg, query.heading_sigma_deg)
+
+    def _drift_references(self, distance_m: float, notes: list[str]) -> float:
+        """Process noise (1 sigma, m) of the references' error changing over ``distance_m`` metres driven: the
+        variance of a Gauss-Markov difference, 2 var (1 - exp(-d / L)), per axis (see the module docstring); the
+        particles are spread by it too."""
         var = 0.5 * float(np.trace(self._bias))
         if var <= 0 or distance_m <= 0:
-            return
+            return 0.0
         L = self.options.reference_correlation_m
         self._announce(notes, f"reference error correlation along the road: {L:g} m "
                               "(TrackerOptions.reference_correlation_m)")
-        self.filter.diffuse(math.sqrt(2.0 * var * (1.0 - math.exp(-abs(distance_m) / L))))
+        sigma = math.sqrt(2.0 * var * (1.0 - math.exp(-abs(distance_m) / L)))
+        self.filter.diffuse(sigma)
+        return sigma
 
     def _fix_cov(self, fix: Localisation, notes: list[str]) -> np.ndarray | None:
         """What the filter fuses a fix with: the part of its covariance that is its own (the pose solver's; the
@@ -221,6 +256,8 @@ class Tracker:
         if math.isfinite(fix.yaw_sigma_deg):
             sigma = fix.yaw_sigma_deg
         self.filter.initialise(np.asarray(fix.position[:2], float), cov, heading, sigma)
+        self.motion.reset(np.asarray(fix.position[:2], float), self.filter.fix_covariance(cov),
+                          heading if heading is not None else 0.0, sigma if heading is not None else 180.0)
         self._bias, self._bias_edge = _reference_cov(fix), fix.edge
         timings["filter_s"] += time.perf_counter() - t
         timings["total_s"] += time.perf_counter() - t
@@ -238,24 +275,25 @@ class Tracker:
         g = self.graph
         fixed = state == "fix" and fix is not None
         z = float(fix.position[2]) if fixed and len(fix.position) > 2 else float(self.peng.store.camera_height_m)
-        lat, lon = g.frame.to_latlon(est.xy)
+        xy = self.motion.xy
+        lat, lon = g.frame.to_latlon(xy)
         timings = dict(timings)
         timings.setdefault("filter_s", 0.0)
         if "total_s" not in timings:
             timings["total_s"] = timings["filter_s"]
-        yaw, yaw_sigma = est.yaw_deg, est.yaw_sigma_deg
-        if fixed and math.isfinite(fix.yaw_deg):
-            yaw = fix.yaw_deg
-            yaw_sigma = fix.yaw_sigma_deg if math.isfinite(fix.yaw_sigma_deg) else est.yaw_sigma_deg
+        yaw, yaw_sigma = self.motion.yaw_deg, self.motion.yaw_sigma_deg
         confidence = fix.confidence if fixed else float(est.edge_mass.get(est.edge, 0.0)) * \
             math.exp(-est.sigma_m / self.options.lost_sigma_m)
         assumed = tuple(notes) + (fix.assumed if fix is not None else ())
-        return Localisation(query.id, True, reason=reason, position=np.array([est.xy[0], est.xy[1], z]),
+        cov = self.motion.cov_xy + self._bias
+        if fixed:
+            self._fix_sigma = _sigma_m(cov)
+        return Localisation(query.id, True, reason=reason, position=np.array([xy[0], xy[1], z]),
                             lat=float(lat), lon=float(lon), yaw_deg=float(yaw), pose=fix.pose if fixed else None,
                             confidence=float(confidence), edge=int(est.edge),
                             candidates=fix.candidates if fix is not None else (),
                             estimates=fix.estimates if fix is not None else (), timings=timings, assumed=assumed,
-                            covariance_en=np.array(est.cov, float) + self._bias, yaw_sigma_deg=float(yaw_sigma),
+                            covariance_en=cov, yaw_sigma_deg=float(yaw_sigma),
                             tracking=state, reference_covariance_en=self._bias.copy())
 
     def _announce(self, notes: list[str], note: str) -> None:
@@ -263,6 +301,11 @@ class Tracker:
         if note not in self._announced:
             self._announced.add(note)
             notes.append(note)
+
+
+def _sigma_m(cov: np.ndarray) -> float:
+    """The larger semi-axis (m) of a 2 x 2 covariance's 1-sigma ellipse."""
+    return float(math.sqrt(max(float(np.linalg.eigvalsh(cov)[-1]), 0.0)))
 
 
 def _reference_cov(fix: Localisation) -> np.ndarray:

@@ -1,0 +1,109 @@
+"""The metric half of the tracker: an extended Kalman filter on the camera's (x, y, yaw), driven by the odometry and
+corrected by the fixes (the particle filter on the graph, :mod:`peng_geo.sequential.filter`, is the other half: which
+edge, which branch at a junction, which edges stage 2 tries).
+
+Why two: the particles live on the edges' centrelines with a lateral offset, which is the right state for the
+topology (a junction splits them into branches the compass and the fixes prune), but a car's path is not the
+centreline plus a constant: lanes curve with the road's polyline, corners are cut, lanes change. Predicted along the
+centreline the demo drives drifted ~1 m in three frames on a straight block and 13 m through a corner. Dead
+reckoning (the distance along the current yaw, the yaw by the odometry's yaw change) follows the path the car drives;
+its error grows with the odometry's noise alone (1 % of the distance and 0.2 deg per frame on the drives), so a frame
+can be reported from the prediction for several frames without losing what the last fix knew.
+
+State x = (east m, north m, yaw deg); covariance P (3, 3). Yaw is the camera's heading (the synthetic and KITTI
+cameras face the direction of travel; a camera mounted sideways would need its mounting yaw, which the odometry does
+not give: out of scope here).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from peng_geo.geo import wrap_deg
+
+
+class DeadReckoning:
+    """An EKF of (x, y, yaw) (see the module docstring). :meth:`reset` from a fix, :meth:`predict` by one frame's
+    odometry, :meth:`update` with a fix (position and optionally yaw) or :meth:`update_yaw` with a compass."""
+
+    def __init__(self) -> None:
+        self.x = np.zeros(3)
+        self.P = np.eye(3)
+
+    def reset(self, xy: np.ndarray, cov: np.ndarray, yaw_deg: float, yaw_sigma_deg: float) -> None:
+        """Start at a fix: position (2,) with covariance (2, 2), yaw and its sigma (degrees)."""
+        self.x = np.array([float(xy[0]), float(xy[1]), float(yaw_deg) % 360.0])
+        self.P = np.zeros((3, 3))
+        self.P[:2, :2] = np.asarray(cov, float)
+        self.P[2, 2] = float(yaw_sigma_deg) ** 2
+
+    def predict(self, distance_m: float, yaw_change_deg: float, distance_sigma_m: float, yaw_sigma_deg: float,
+                extra_sigma_m: float = 0.0) -> None:
+        """Move by ``distance_m`` along the mean of the yaws before and after the step (an arc's chord), turn by
+        ``yaw_change_deg`` (clockwise); their sigmas, and ``extra_sigma_m`` of isotropic process noise (the
+        tracker's model of the references' error changing as the car moves on)."""
+        yaw0 = self.x[2]
+        mid = math.radians(yaw0 + 0.5 * yaw_change_deg)
+        s, c = math.sin(mid), math.cos(mid)
+        self.x = np.array([self.x[0] + distance_m * s, self.x[1] + distance_m * c,
+                           (yaw0 + yaw_change_deg) % 360.0])
+        # Jacobian of the motion with respect to the state (yaw in degrees) and to the odometry (distance, dyaw)
+        k = math.radians(1.0) * distance_m
+        F = np.array([[1.0, 0.0, k * c], [0.0, 1.0, -k * s], [0.0, 0.0, 1.0]])
+        G = np.array([[s, 0.5 * k * c], [c, -0.5 * k * s], [0.0, 1.0]])
+        Q = G @ np.diag([distance_sigma_m ** 2, yaw_sigma_deg ** 2]) @ G.T
+        Q[:2, :2] += np.eye(2) * extra_sigma_m ** 2
+        self.P = F @ self.P @ F.T + Q
+
+    def mahalanobis2(self, xy: np.ndarray, cov: np.ndarray) -> float:
+        """Squared Mahalanobis distance of a fix's position (2,) from the prediction, under both covariances."""
+        d = np.asarray(xy, float)[:2] - self.x[:2]
+        return float(d @ np.linalg.solve(self.P[:2, :2] + np.asarray(cov, float), d))
+
+    def update(self, xy: np.ndarray, cov: np.ndarray, yaw_deg: float | None = None,
+               yaw_sigma_deg: float | None = None) -> None:
+        """Fuse a fix: its position (2,) with covariance (2, 2), and its yaw when given with a finite sigma."""
+        use_yaw = yaw_deg is not None and yaw_sigma_deg is not None and math.isfinite(yaw_deg) \
+            and math.isfinite(yaw_sigma_deg)
+        H = np.eye(3)[:3 if use_yaw else 2]
+        R = np.zeros((len(H), len(H)))
+        R[:2, :2] = np.asarray(cov, float)
+        z = np.asarray(xy, float)[:2] - self.x[:2]
+        if use_yaw:
+            R[2, 2] = max(float(yaw_sigma_deg), 0.05) ** 2
+            z = np.append(z, float(wrap_deg(yaw_deg - self.x[2])))
+        self._correct(H, R, z)
+
+    def update_yaw(self, yaw_deg: float, sigma_deg: float) -> None:
+        """Fuse a yaw measurement (a compass) of 1-sigma ``sigma_deg``."""
+        H = np.array([[0.0, 0.0, 1.0]])
+        self._correct(H, np.array([[float(sigma_deg) ** 2]]), np.array([float(wrap_deg(yaw_deg - self.x[2]))]))
+
+    def _correct(self, H: np.ndarray, R: np.ndarray, innovation: np.ndarray) -> None:
+        S = H @ self.P @ H.T + R
+        K = self.P @ H.T @ np.linalg.inv(S)
+        self.x = self.x + K @ innovation
+        self.x[2] %= 360.0
+        I_KH = np.eye(3) - K @ H
+        self.P = I_KH @ self.P @ I_KH.T + K @ R @ K.T            # Joseph form: stays symmetric and positive
+        self.P = 0.5 * (self.P + self.P.T)
+
+    @property
+    def xy(self) -> np.ndarray:
+        return self.x[:2].copy()
+
+    @property
+    def cov_xy(self) -> np.ndarray:
+        return self.P[:2, :2].copy()
+
+    @property
+    def yaw_deg(self) -> float:
+        return float(self.x[2])
+
+    @property
+    def yaw_sigma_deg(self) -> float:
+        return float(math.sqrt(max(self.P[2, 2], 0.0)))
+
+
+__all__ = ["DeadReckoning"]
