@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from peng_geo.evaluate import drive_frames, evaluate_drives
+from peng_geo.sequential import TrackerOptions
 from peng_geo.synth import load_synth_city
 
 
@@ -20,7 +21,10 @@ def drive_rows(drive_dir, tiny_store, tmp_path_factory):
     city = load_synth_city(drive_dir)
     drives = [(d, drive_frames(city, d)) for d in city.drives]
     out = tmp_path_factory.mktemp("drive-eval")
-    rows, curves = evaluate_drives(drive_dir, [("gnss", "gnss", {"retrieval": "gnss"})], drives, out, store)
+    # vision on every frame: a 60 m drive with a 6 s stop is too short to judge the policy of skipping it (the demo
+    # drives measure that, README), not too short to show what fusing the fixes does
+    rows, curves = evaluate_drives(drive_dir, [("gnss", "gnss", {"retrieval": "gnss"})], drives, out, store,
+                                   options=TrackerOptions(localise_growth=0.0))
     return city, drives, out, store, rows, curves
 
 
@@ -46,8 +50,8 @@ def test_a_tracked_drive_bridges_its_bad_frames_and_loses_nothing(drive_rows):
 
 @pytest.mark.slow
 def test_tracking_is_no_worse_than_single_images_and_its_covariance_holds(drive_rows):
-    """Same frames: the tracked median error within 10 % (+2 cm) of the single images' (a 60 m drive on metre-off
-    references: the references' shared error dominates both), and the truth inside the tracked 3-sigma regions for
+    """Same frames: the tracked median error within 10 % (+2 cm) of the single images' (measured 0.77 against 0.82 m:
+    a 60 m drive on metre-off references, whose shared error dominates both), and the truth inside the tracked 3-sigma regions for
     at least 80 % of the frames (the covariance adds the references' part to the filter's: without it the track
     would claim centimetres)."""
     _, _, _, _, rows, _ = drive_rows
@@ -69,7 +73,8 @@ def test_drive_records_resume_without_relocalising(drive_rows, monkeypatch):
         raise AssertionError("localised again")
     monkeypatch.setattr(pipeline.PEnG, "localise_query", refuse)
     monkeypatch.setattr(pipeline.PEnG, "localise_on_edges", refuse)
-    again, _ = evaluate_drives(city.root, [("gnss", "gnss", {"retrieval": "gnss"})], drives, out, store)
+    again, _ = evaluate_drives(city.root, [("gnss", "gnss", {"retrieval": "gnss"})], drives, out, store,
+                               options=TrackerOptions(localise_growth=0.0))
     for a, b in zip(rows, again):
         assert a["median_m"] == b["median_m"] and a["mode"] == b["mode"]
 

@@ -371,7 +371,7 @@ def test_a_real_tracked_sequence_bridges_a_corrupt_frame_and_keeps_the_track(edg
     city_dir, store, folder, frames, names, corrupt_at = edge_sequence
     peng = PEnG(city_dir, PipelineConfig(retrieval="sameview"), store_dir=store)
     from peng_geo.sequential import Tracker
-    t = Tracker(peng, TrackerOptions())
+    t = Tracker(peng, TrackerOptions(localise_growth=0.0))     # vision on every frame: the corrupt one is read
     fixes = list(t.track(frames))
     assert len(fixes) == len(frames) >= 5
     assert fixes[0].tracking == "fix"

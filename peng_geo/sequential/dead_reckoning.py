@@ -10,9 +10,8 @@ reckoning (the distance along the current yaw, the yaw by the odometry's yaw cha
 its error grows with the odometry's noise alone (1 % of the distance and 0.2 deg per frame on the drives), so a frame
 can be reported from the prediction for several frames without losing what the last fix knew.
 
-State x = (east m, north m, yaw deg); covariance P (3, 3). Yaw is the camera's heading (the synthetic and KITTI
-cameras face the direction of travel; a camera mounted sideways would need its mounting yaw, which the odometry does
-not give: out of scope here).
+State x = (east m, north m, yaw deg); covariance P (3, 3). Yaw is the camera's heading; the car moves along it less
+the camera's mounting yaw (``TrackerOptions.camera_mount_deg``: 0 for a forward camera, announced).
 """
 from __future__ import annotations
 
@@ -39,12 +38,13 @@ class DeadReckoning:
         self.P[2, 2] = float(yaw_sigma_deg) ** 2
 
     def predict(self, distance_m: float, yaw_change_deg: float, distance_sigma_m: float, yaw_sigma_deg: float,
-                extra_sigma_m: float = 0.0) -> None:
-        """Move by ``distance_m`` along the mean of the yaws before and after the step (an arc's chord), turn by
+                extra_sigma_m: float = 0.0, mount_deg: float = 0.0) -> None:
+        """Move by ``distance_m`` along the mean of the yaws before and after the step (an arc's chord) less the
+        camera's ``mount_deg`` (its yaw from the direction of travel: 0 forward, 180 a rear camera), turn by
         ``yaw_change_deg`` (clockwise); their sigmas, and ``extra_sigma_m`` of isotropic process noise (the
         tracker's model of the references' error changing as the car moves on)."""
         yaw0 = self.x[2]
-        mid = math.radians(yaw0 + 0.5 * yaw_change_deg)
+        mid = math.radians(yaw0 + 0.5 * yaw_change_deg - mount_deg)
         s, c = math.sin(mid), math.cos(mid)
         self.x = np.array([self.x[0] + distance_m * s, self.x[1] + distance_m * c,
                            (yaw0 + yaw_change_deg) % 360.0])

@@ -76,13 +76,23 @@ class TrackerOptions:
             references' part included) exceeds (1 + this) x the 1-sigma of the last fix; until then the frame is
             reported from the prediction (0: vision on every frame). The prediction of a frame costs the filter's
             milliseconds, its vision a feature extraction and stage 2; where the references' error dominates a fix
-            (metre-off metadata), the prediction is as good as a new fix for many metres.
+            (metre-off metadata), the prediction is as good as a new fix for many metres. 0.25 measured on the
+            demo drives (realistic, 323 frames): 0.11x the single images' compute at a better median (1.29 against
+            1.50 m); 0 (vision on every frame): 0.64x, 1.39 m.
+        localise_every_m: ... but at least once every this many metres driven (0: no such bound): fixes on
+            neighbouring references share only part of their references' error (the tiny city's drive: single fixes
+            0.6-2.3 m off along one edge), so a track that never looks again keeps its first fix's error; one look
+            per reference spacing or so averages it.
         near_mass: an edge holding at least this particle mass is tried by stage 2 (most mass first).
         max_edges: at most this many edges are tried by stage 2 on a tracked frame.
         snap_radius_m: a first fix's draws are projected onto the nearest edge within this distance of it (else
             onto the nearest edge).
         junction_sigma_m: how far a turning vehicle strays from the graph's corner (1 sigma for a U-turn, x
             sin(theta / 2) for a turn by theta: :meth:`GraphParticleFilter._corner_noise`).
+        camera_mount_deg: the camera's yaw from the direction of travel (0: facing forward, 180: a rear camera;
+            announced): the dead reckoning moves the car along the camera's yaw less this. (Reading it from the
+            particles' heading offset was tried: at junctions it swung to a quarter turn and sent the prediction
+            sideways, 3-5 m per frame.)
         near_hint_sigma_m: a tracked frame whose prediction's 1-sigma (the filter's own, without the references')
             is within this is localised against the references nearest the prediction
             (``PEnG.localise_on_edges(near_xy=...)``: one PnP, no search by appearance); else by appearance.
@@ -108,7 +118,9 @@ class TrackerOptions:
     no_odometry_sigma_m: float = 10.0
     lost_sigma_m: float = 30.0
     max_rejections: int = 5
-    localise_growth: float = 0.0
+    localise_growth: float = 0.25
+    localise_every_m: float = 12.0
+    camera_mount_deg: float = 0.0
     near_mass: float = 0.05
     max_edges: int = 3
     snap_radius_m: float = 10.0

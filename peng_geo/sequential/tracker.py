@@ -64,6 +64,7 @@ class Tracker:
         self._bias: np.ndarray = np.zeros((2, 2))      # the references' covariance of the last accepted fix
         self._bias_edge: int | None = None
         self._fix_sigma = 0.0                          # the reported 1-sigma (m) of the last fixed frame
+        self._since_vision_m = 0.0                     # metres driven since vision last ran
 
     # ------------------------------------------------------------------ public
     def track(self, frames: Iterable[Frame | Query]) -> Iterator[Localisation]:
@@ -120,7 +121,8 @@ class Tracker:
         if sigma > o.lost_sigma_m:
             return self._relocalise(query, notes, relocalisation=True, filter_s=filter_s,
                                     why=f"predicted sigma {sigma:.1f} m > lost_sigma_m {o.lost_sigma_m:g}")
-        if o.localise_growth > 0 and sigma <= (1.0 + o.localise_growth) * self._fix_sigma:
+        overdue = o.localise_every_m > 0 and self._since_vision_m >= o.localise_every_m
+        if o.localise_growth > 0 and sigma <= (1.0 + o.localise_growth) * self._fix_sigma and not overdue:
             return self._output(query, est, "predicted", notes, timings={"filter_s": filter_s},
                                 reason=f"predicted sigma {sigma:.3f} m within (1 + localise_growth {o.localise_growth:g})"
                                        f" x the last fix's {self._fix_sigma:.3f} m: no vision needed")
@@ -130,6 +132,7 @@ class Tracker:
         # a prediction within near_hint_sigma_m names the references to use; a vaguer one leaves it to appearance
         near = self.motion.xy if _sigma_m(self.motion.cov_xy) <= o.near_hint_sigma_m else None
         fix = self.peng.localise_on_edges(query, edges, near_xy=near)
+        self._since_vision_m = 0.0
         timings = _vision_timings(fix, filter_s)
         if fix.success and fix.position is not None:
             t = time.perf_counter()
@@ -191,11 +194,20 @@ class Tracker:
                             yaw_sigma_deg=odo.yaw_sigma_deg, compass_deg=compass,
                             compass_sigma_deg=q.heading_sigma_deg)
         drift = self._drift_references(odo.distance_m, notes)
+        self._since_vision_m += odo.distance_m
         d_sigma = odo.distance_sigma_m if odo.distance_sigma_m is not None else \
             o.distance_sigma_m + o.distance_scale_sigma * odo.distance_m
         y_sigma = odo.yaw_sigma_deg if odo.yaw_sigma_deg is not None else o.yaw_rate_sigma_deg
-        self.motion.predict(odo.distance_m, odo.yaw_change_deg, d_sigma, y_sigma, drift)
+        self.motion.predict(odo.distance_m, odo.yaw_change_deg, d_sigma, y_sigma, drift, self._mount(notes))
         self._compass(q)
+
+    def _mount(self, notes: list[str]) -> float:
+        """The camera's yaw from the direction of travel (``TrackerOptions.camera_mount_deg``), announced once per
+        track: the odometry gives the car's motion, the fixes the camera's yaw."""
+        mount = self.options.camera_mount_deg
+        self._announce(notes, f"camera mount: the camera faces {mount:g} deg from the direction of travel "
+                              "(TrackerOptions.camera_mount_deg)")
+        return mount
 
     def _compass(self, query: Query) -> None:
         """The frame's compass corrects the dead reckoning's yaw (weakly: 5 deg against the fixes' tenths)."""
