@@ -384,7 +384,7 @@ def test_a_real_tracked_sequence_bridges_a_corrupt_frame_and_keeps_the_track(edg
             assert np.linalg.norm(f.position[:2] - truth[:2]) < 5.0
     s = t.summary()
     assert s["frames"] == len(frames) and s["first_fix_frame"] == 0 and s["lost"] == 0 and s["predicted"] >= 1
-    public = list(peng.track(frames, TrackerOptions()))          # PEnG.track: the same tracker, the same track
+    public = list(peng.track(frames, TrackerOptions(localise_growth=0.0)))   # PEnG.track: the same tracker and track
     assert [f.tracking for f in public] == [f.tracking for f in fixes]
     assert np.allclose([f.position for f in public], [f.position for f in fixes])
 

@@ -38,11 +38,13 @@ class DeadReckoning:
         self.P[2, 2] = float(yaw_sigma_deg) ** 2
 
     def predict(self, distance_m: float, yaw_change_deg: float, distance_sigma_m: float, yaw_sigma_deg: float,
-                extra_sigma_m: float = 0.0, mount_deg: float = 0.0) -> None:
+                extra_sigma_m: float = 0.0, mount_deg: float = 0.0, mount_sigma_deg: float = 0.0) -> None:
         """Move by ``distance_m`` along the mean of the yaws before and after the step (an arc's chord) less the
         camera's ``mount_deg`` (its yaw from the direction of travel: 0 forward, 180 a rear camera), turn by
-        ``yaw_change_deg`` (clockwise); their sigmas, and ``extra_sigma_m`` of isotropic process noise (the
-        tracker's model of the references' error changing as the car moves on)."""
+        ``yaw_change_deg`` (clockwise); their sigmas, ``mount_sigma_deg`` the uncertainty of the direction of travel
+        about the camera's yaw (mounting, side-slip: not the yaw's own error, so it spreads the motion across its
+        direction without turning the camera), and ``extra_sigma_m`` of isotropic process noise (the tracker's
+        model of the references' error changing as the car moves on)."""
         yaw0 = self.x[2]
         mid = math.radians(yaw0 + 0.5 * yaw_change_deg - mount_deg)
         s, c = math.sin(mid), math.cos(mid)
@@ -54,6 +56,8 @@ class DeadReckoning:
         G = np.array([[s, 0.5 * k * c], [c, -0.5 * k * s], [0.0, 1.0]])
         Q = G @ np.diag([distance_sigma_m ** 2, yaw_sigma_deg ** 2]) @ G.T
         Q[:2, :2] += np.eye(2) * extra_sigma_m ** 2
+        across = np.array([c, -s])
+        Q[:2, :2] += (k * mount_sigma_deg) ** 2 * np.outer(across, across)
         self.P = F @ self.P @ F.T + Q
 
     def mahalanobis2(self, xy: np.ndarray, cov: np.ndarray) -> float:

@@ -93,6 +93,9 @@ class TrackerOptions:
             announced): the dead reckoning moves the car along the camera's yaw less this. (Reading it from the
             particles' heading offset was tried: at junctions it swung to a quarter turn and sent the prediction
             sideways, 3-5 m per frame.)
+        mount_sigma_deg: 1-sigma of the direction of travel about the camera's yaw less its mount (mounting error,
+            side-slip, a road's camber): KITTI's camera axis and its motion differ by a degree or two, which with
+            no such noise left the dead reckoning 2-5 cm off a 1 cm fix for frames on end.
         near_hint_sigma_m: a tracked frame whose prediction's 1-sigma (the filter's own, without the references')
             is within this is localised against the references nearest the prediction
             (``PEnG.localise_on_edges(near_xy=...)``: one PnP, no search by appearance); else by appearance.
@@ -121,6 +124,7 @@ class TrackerOptions:
     localise_growth: float = 0.25
     localise_every_m: float = 12.0
     camera_mount_deg: float = 0.0
+    mount_sigma_deg: float = 2.0
     near_mass: float = 0.05
     max_edges: int = 3
     snap_radius_m: float = 10.0

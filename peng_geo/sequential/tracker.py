@@ -198,7 +198,8 @@ class Tracker:
         d_sigma = odo.distance_sigma_m if odo.distance_sigma_m is not None else \
             o.distance_sigma_m + o.distance_scale_sigma * odo.distance_m
         y_sigma = odo.yaw_sigma_deg if odo.yaw_sigma_deg is not None else o.yaw_rate_sigma_deg
-        self.motion.predict(odo.distance_m, odo.yaw_change_deg, d_sigma, y_sigma, drift, self._mount(notes))
+        self.motion.predict(odo.distance_m, odo.yaw_change_deg, d_sigma, y_sigma, drift, self._mount(notes),
+                            o.mount_sigma_deg)
         self._compass(q)
 
     def _mount(self, notes: list[str]) -> float:
