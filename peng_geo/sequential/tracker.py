@@ -60,7 +60,6 @@ class Tracker:
         self.frame_seconds: list[float] = []
         self._announced: set[str] = set()
         self._elapsed = 0.0
-        self._last_z: float | None = None
         self._bias: np.ndarray = np.zeros((2, 2))      # the references' covariance of the last accepted fix
         self._bias_edge: int | None = None
         self._fix_sigma = 0.0                          # the reported 1-sigma (m) of the last fixed frame
@@ -158,7 +157,6 @@ class Tracker:
                 timings["filter_s"] += time.perf_counter() - t
                 timings["total_s"] = timings.get("total_s", 0.0) + time.perf_counter() - t
                 self.misses = 0
-                self._last_z = float(fix.position[2]) if len(fix.position) > 2 else None
                 self._bias, self._bias_edge = _reference_cov(fix), fix.edge
                 return self._output(query, self.filter.estimate(), "fix", notes, timings=timings, fix=fix)
             why = (f"fix rejected by the gate: squared Mahalanobis distance {m2:.1f} to the prediction > "
@@ -276,15 +274,13 @@ class Tracker:
         timings["total_s"] += time.perf_counter() - t
         self.tracking = True
         self.misses = 0
-        self._last_z = float(fix.position[2]) if len(fix.position) > 2 else None
         if relocalisation:
             self.counts["relocalisations"] += 1
         reason = f"relocalised ({why})" if relocalisation else ""
-        return self._output(query, self.filter.estimate(), "fix", notes, timings=timings, fix=fix, reason=reason,
-                            filter_timed=True)
+        return self._output(query, self.filter.estimate(), "fix", notes, timings=timings, fix=fix, reason=reason)
 
     def _output(self, query: Query, est: Estimate, state: str, notes: list[str], *, timings: dict,
-                fix: Localisation | None = None, reason: str = "", filter_timed: bool = False) -> Localisation:
+                fix: Localisation | None = None, reason: str = "") -> Localisation:
         g = self.graph
         fixed = state == "fix" and fix is not None
         z = float(fix.position[2]) if fixed and len(fix.position) > 2 else float(self.peng.store.camera_height_m)
