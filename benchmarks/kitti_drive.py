@@ -17,7 +17,6 @@ first fix; writes ``DIR/results.json``.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time

@@ -18,7 +18,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from peng_geo.geo import angle_diff_deg
-from peng_geo.localisation import GnssFix, Localisation, Query, Truth
+from peng_geo.localisation import GnssFix, Localisation, Query, Truth, semi_major_sigma
 from peng_geo.localise.uncertainty import SIGMA_LEVELS, mahalanobis_distance, mahalanobis_radius
 from solvers import rotation_error_deg
 
@@ -165,12 +165,12 @@ def calibration(records: Iterable[dict[str, Any]]) -> dict[str, Any]:
     (the 2-D regions holding 68.27 / 95.45 / 99.73 %: :data:`peng_geo.localise.uncertainty.SIGMA_LEVELS`; a
     calibrated covariance gives those figures), over the successful fixes with a covariance (``n``), and their
     median 1-sigma semi-major axis (m). Failures are not in it: they have no fix to be inside or outside of."""
+    records = list(records)
     d = np.array([r["mahalanobis"] for r in records if r.get("mahalanobis") is not None], float)
     out: dict[str, Any] = {"n": int(len(d))}
     for k, p in SIGMA_LEVELS.items():
         out[f"within_{k}sigma_pct"] = float(100.0 * np.mean(d <= mahalanobis_radius(p))) if len(d) else None
-    sig = [math.sqrt(max(float(np.linalg.eigvalsh(np.asarray(r["covariance_en"]))[-1]), 0.0)) for r in records
-           if r.get("mahalanobis") is not None]
+    sig = [semi_major_sigma(r["covariance_en"]) for r in records if r.get("mahalanobis") is not None]
     out["median_sigma_m"] = float(np.median(sig)) if sig else None
     return out
 
@@ -207,7 +207,7 @@ def plot_cdf(curves: dict[str, list[dict[str, Any]]], out: Path, title: str = ""
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from peng_geo.fileio import atomic_write_bytes
+    from peng_geo.plots import save_figure
 
     fig, ax = plt.subplots(figsize=(7.5, 4.8), dpi=120)
     for label, recs in curves.items():
@@ -226,12 +226,7 @@ def plot_cdf(curves: dict[str, list[dict[str, Any]]], out: Path, title: str = ""
     ax.set_title(title, fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8, loc="upper left")
-    fig.tight_layout()
-    import io
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    return atomic_write_bytes(out, buf.getvalue())
+    return save_figure(fig, out)
 
 
 def plot_reliability(curves: dict[str, list[dict[str, Any]]], out: Path, title: str = "") -> Path:
@@ -239,13 +234,11 @@ def plot_reliability(curves: dict[str, list[dict[str, Any]]], out: Path, title: 
     inside the region of each stated probability (2-D Gaussian regions, 1 to 99.9 %) against that probability; a
     calibrated covariance lies on the diagonal, an over-confident one below it. The 1-, 2- and 3-sigma levels are
     marked."""
-    import io
-
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from peng_geo.fileio import atomic_write_bytes
+    from peng_geo.plots import save_figure
 
     levels = np.concatenate([np.linspace(0.01, 0.99, 99), [0.995, 0.999]])
     fig, ax = plt.subplots(figsize=(5.2, 5.0), dpi=120)
@@ -266,11 +259,7 @@ def plot_reliability(curves: dict[str, list[dict[str, Any]]], out: Path, title: 
     ax.set_title(title or "calibration of the fixes' covariances", fontsize=9)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    return atomic_write_bytes(out, buf.getvalue())
+    return save_figure(fig, out)
 
 
 # ---------------------------------------------------------------------------------------------------- runs

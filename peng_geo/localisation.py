@@ -183,9 +183,7 @@ class Localisation:
     @property
     def horizontal_sigma_m(self) -> float:
         """The larger semi-axis of the 1-sigma ellipse of ``covariance_en`` (metres), NaN without one."""
-        if self.covariance_en is None:
-            return math.nan
-        return float(math.sqrt(max(float(np.linalg.eigvalsh(self.covariance_en)[-1]), 0.0)))
+        return math.nan if self.covariance_en is None else semi_major_sigma(self.covariance_en)
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready summary (no arrays larger than a pose)."""
@@ -211,10 +209,16 @@ class Localisation:
                 "error_traceback": self.error_traceback or None}
 
 
+def semi_major_sigma(covariance: np.ndarray) -> float:
+    """The larger semi-axis (metres) of the 1-sigma ellipse of a horizontal covariance (2, 2; m^2)."""
+    return float(math.sqrt(max(float(np.linalg.eigvalsh(np.asarray(covariance, float))[-1]), 0.0)))
+
+
 def failed(query_id: str, reason: str, **extra: Any) -> Localisation:
     """A failed localisation with its reason."""
     return Localisation(query_id=query_id, success=False, reason=reason, **extra)
 
 
 __all__ = ["GnssFix", "Truth", "Query", "QueryError", "Candidate", "EdgeEstimate", "Localisation", "failed",
+           "semi_major_sigma",
            "ImageInput"]

@@ -349,7 +349,7 @@ class PEnG:
             timings["stage2_s"] = time.perf_counter() - t2
             return failed(query.id, f"hloc: {reason}", timings=timings)
         u = fix_uncertainty(pose, p2d[inliers], p3d[inliers], ctx.camera,   # references by their raw metadata
-                            [metadata_uncertainty(store, v.node) for v in (best, partner)],
+                            metadata_uncertainty(store, [best.node, partner.node]),
                             np.array([best.pose.center[:2], partner.pose.center[:2]]))
         timings["stage2_s"] = time.perf_counter() - t2
         conf = n_in / (n_in + cfg.accept_inliers)

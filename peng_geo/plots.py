@@ -46,11 +46,7 @@ def plot_graph(graph: CityGraph, out: str | Path, *, title: str | None = None, d
     ax.set_title(title or f"{graph.metadata.get('source', 'city')} graph: {len(graph.edges)} edges ({origin})",
                  fontsize=9)
     ax.legend(loc="upper right", fontsize=8, markerscale=3)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format=out.suffix.lstrip(".").lower() or "png")
-    plt.close(fig)
-    return atomic_write_bytes(out, buf.getvalue())
+    return save_figure(fig, out)
 
 
 def plot_fix(graph: CityGraph, fix, out: str | Path, *, truth_xy: np.ndarray | None = None,
@@ -101,11 +97,7 @@ def plot_fix(graph: CityGraph, fix, out: str | Path, *, truth_xy: np.ndarray | N
                  fontsize=9)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="upper right", fontsize=7)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    return atomic_write_bytes(out, buf.getvalue())
+    return save_figure(fig, out)
 
 
 def plot_track(graph: CityGraph, fixes, out: str | Path, *, truth_xy: np.ndarray | None = None,
@@ -157,8 +149,17 @@ def plot_track(graph: CityGraph, fixes, out: str | Path, *, truth_xy: np.ndarray
     ax.set_title(title or f"track of {len(fixes)} frames ({probability:.2%} ellipses)", fontsize=9)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="upper right", fontsize=7)
+    return save_figure(fig, out)
+
+
+def save_figure(fig, out: str | Path) -> Path:
+    """Lay out ``fig``, render it in the format of ``out``'s suffix (PNG without one) and write it atomically
+    (:func:`peng_geo.fileio.atomic_write_bytes`: a killed run leaves no half image); the figure is closed."""
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
     fig.tight_layout()
     buf = io.BytesIO()
-    fig.savefig(buf, format="png")
+    fig.savefig(buf, format=out.suffix.lstrip(".").lower() or "png")
     plt.close(fig)
     return atomic_write_bytes(out, buf.getvalue())

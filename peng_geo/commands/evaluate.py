@@ -203,7 +203,6 @@ def _run_synth(args: argparse.Namespace) -> int:
 
     from peng_geo.fileio import atomic_write_json
     from peng_geo.pipeline import SharedCache
-    from peng_geo.synth import load_synth_city
 
     gnss_sigma = 30.0 if args.gnss_sigma is None else args.gnss_sigma
     heading_sigma = 5.0 if args.heading_sigma is None else args.heading_sigma
@@ -212,10 +211,7 @@ def _run_synth(args: argparse.Namespace) -> int:
     metrics: dict = {"cities": [], "runs": [], "stage1": []}
     curves_all = {}
     for city_dir in args.cities:
-        metadata = "stored"
-        if args.exact_metadata:
-            city_dir, metadata = _exact_copy(city_dir, args.store, args.workers, not args.quiet), "exact"
-        city = load_synth_city(city_dir)
+        city_dir, city, metadata = _synth_city(args, city_dir)
         fov = float(city.config.get("fov_deg", 90.0))
         tag = f"{city_dir.name} ({fov:g} deg, {city.config.get('difficulty')})"
         queries = synth_queries(city, heading_sigma, gnss_sigma, seed, limit)
@@ -260,17 +256,13 @@ def _run_drives(args: argparse.Namespace) -> int:
     from peng_geo.evaluate import evaluate_drives, drive_frames, markdown_table, plot_cdf, plot_reliability
     from peng_geo.fileio import atomic_write_json
     from peng_geo.pipeline import SharedCache
-    from peng_geo.synth import load_synth_city
 
     gnss_sigma = 30.0 if args.gnss_sigma is None else args.gnss_sigma
     seed = 0 if args.seed is None else args.seed
     metrics: dict = {"cities": [], "runs": []}
     curves_all = {}
     for city_dir in args.cities:
-        metadata = "stored"
-        if args.exact_metadata:
-            city_dir, metadata = _exact_copy(city_dir, args.store, args.workers, not args.quiet), "exact"
-        city = load_synth_city(city_dir)
+        city_dir, city, metadata = _synth_city(args, city_dir)
         drives = [(d, drive_frames(city, d, gnss_sigma, seed)[:args.limit]) for d in city.drives]
         rows, curves = evaluate_drives(city_dir, _runs(args), drives, args.out / _slug(city_dir), args.store,
                                        cache=SharedCache(), progress=not args.quiet)
@@ -292,6 +284,17 @@ def _run_drives(args: argparse.Namespace) -> int:
     plot_reliability(curves_all, args.out / "calibration.png")
     print(f"\nwrote {args.out / 'metrics.json'}, {args.out / 'cdf.png'} and {args.out / 'calibration.png'}")
     return 0
+
+
+def _synth_city(args: argparse.Namespace, city_dir: Path) -> tuple[Path, object, str]:
+    """The synthetic city to evaluate (its exact-metadata copy with --exact-metadata), loaded, and its metadata
+    label ("stored" or "exact")."""
+    from peng_geo.synth import load_synth_city
+
+    metadata = "stored"
+    if args.exact_metadata:
+        city_dir, metadata = _exact_copy(city_dir, args.store, args.workers, not args.quiet), "exact"
+    return city_dir, load_synth_city(city_dir), metadata
 
 
 def _exact_copy(city_dir: Path, store: Path | None, workers: int, progress: bool) -> Path:

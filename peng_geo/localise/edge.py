@@ -31,7 +31,7 @@ from matchers import Features
 from peng_geo.localisation import EdgeEstimate, Query
 from peng_geo.localise.config import PipelineConfig
 from peng_geo.localise.uncertainty import fix_uncertainty
-from peng_geo.references.priors import node_metadata_covariance
+from peng_geo.references.priors import node_metadata_covariances
 from peng_geo.references.store import EdgeCloud, EdgePrior, ReferenceStore
 from peng_geo.references.views import View
 from peng_geo.retrieval.base import QueryFeatures
@@ -244,16 +244,17 @@ def _coarse_uncertainty(ctx: QueryContext, prior: EdgePrior, views: list[View], 
             if 0 <= k < len(views)]
     half = 0.5 * (max(gaps) if gaps else 10.0)
     node = prior.node_covariance[views[best].node] if ctx.config.use_priors else \
-        metadata_uncertainty(ctx.store, views[best].node)
+        metadata_uncertainty(ctx.store, [views[best].node])[0]
     yaw_sigma = ctx.query.heading_sigma_deg if ctx.query.heading_deg is not None else math.sqrt(node[2, 2])
     return {"covariance_en": node[:2, :2] + np.eye(2) * half ** 2 / 3.0, "yaw_sigma_deg": float(yaw_sigma),
             "reference_covariance_en": node[:2, :2]}
 
 
-def metadata_uncertainty(store: ReferenceStore, node: int) -> np.ndarray:
-    """The covariance (3, 3) of a reference node placed by its raw metadata (the online geometry of "2 Pose" and of
-    the hloc-style mode, which use no adjusted priors)."""
-    return node_metadata_covariance(store.graph, node, store.config.priors.accuracy(store.graph))
+def metadata_uncertainty(store: ReferenceStore, nodes: list[int]) -> list[np.ndarray]:
+    """The covariances (3, 3) of reference nodes placed by their raw metadata, in the order given (the online
+    geometry of "2 Pose" and of the hloc-style mode, which use no adjusted priors)."""
+    cov = node_metadata_covariances(store.graph, nodes, store.config.priors.accuracy(store.graph))
+    return [cov[int(n)] for n in nodes]
 
 
 @dataclass(frozen=True)
@@ -416,7 +417,7 @@ def _refine_pnp(ctx: QueryContext, views: list[View], poses: dict[str, Pose], a:
     if pose is None:
         return None, n, f"{reason} (references {views[a].name}, {views[b].name})", {}
     return pose, n, "", _uncertainty(ctx, pose, p2d[inliers], p3d[inliers],
-                                     [metadata_uncertainty(ctx.store, views[k].node) for k in (a, b)],
+                                     metadata_uncertainty(ctx.store, [views[a].node, views[b].node]),
                                      [poses[views[k].name].center[:2] for k in (a, b)])
 
 

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from peng_geo.errors import ConfigError
 from solvers import Camera, Pose
 
 #: The smallest reprojection sigma a covariance is computed with (pixels): keypoints are localised to a few tenths
@@ -130,9 +131,17 @@ def fix_uncertainty(pose: Pose, pixels: np.ndarray, points: np.ndarray, camera: 
 SIGMA_LEVELS = {1: 0.6827, 2: 0.9545, 3: 0.9973}
 
 
+def chi2_2_quantile(probability: float) -> float:
+    """The ``probability`` quantile of the chi-square distribution with 2 degrees of freedom: -2 ln(1 - p) (the
+    squared Mahalanobis radius of a 2-D Gaussian's region holding ``probability``)."""
+    if not 0.0 < probability < 1.0:
+        raise ConfigError(f"a probability must lie in (0, 1), got {probability!r}")
+    return -2.0 * math.log1p(-probability)
+
+
 def mahalanobis_radius(probability: float) -> float:
-    """The Mahalanobis radius of the 2-D Gaussian region holding ``probability`` (chi-square with 2 dof)."""
-    return math.sqrt(-2.0 * math.log(1.0 - probability))
+    """The Mahalanobis radius of the 2-D Gaussian region holding ``probability`` (:func:`chi2_2_quantile`)."""
+    return math.sqrt(chi2_2_quantile(probability))
 
 
 def mahalanobis_distance(error_xy: np.ndarray, covariance: np.ndarray) -> float:
@@ -154,5 +163,6 @@ def ellipse_axes(covariance: np.ndarray, probability: float = SIGMA_LEVELS[2]) -
             math.degrees(math.atan2(major[0], major[1])) % 180.0)
 
 
-__all__ = ["FixUncertainty", "MIN_REPROJECTION_SIGMA_PX", "SIGMA_LEVELS", "ellipse_axes", "fix_uncertainty",
+__all__ = ["FixUncertainty", "MIN_REPROJECTION_SIGMA_PX", "SIGMA_LEVELS", "chi2_2_quantile", "ellipse_axes",
+           "fix_uncertainty",
            "mahalanobis_distance", "mahalanobis_radius", "pose_covariance", "reference_covariance"]

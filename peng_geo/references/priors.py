@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -254,7 +254,7 @@ def adjust_edge(store: ReferenceStore, views: list[View], measured: list[_Measur
     usable = [m.observation for m in measured if m.observation is not None and m.inliers >= opts.adjust_min_inliers]
     info: dict[str, Any] = {"nodes": len(nodes), "relative_poses": len(usable), "adjusted": False}
     zero = {n: np.zeros(3) for n in nodes}
-    unadjusted = {n: node_metadata_covariance(store.graph, n, accuracy) for n in nodes}
+    unadjusted = node_metadata_covariances(store.graph, nodes, accuracy)
     if not opts.adjust or not usable or accuracy.exact:
         return zero, unadjusted, info
     height = {v.node: float(v.pose.center[2]) for v in views}     # a node's views share its camera centre
@@ -313,11 +313,15 @@ def declared_node_covariances(graph: CityGraph) -> np.ndarray | None:
     return cov
 
 
-def node_metadata_covariance(graph: CityGraph, node: int, accuracy: MetadataAccuracy) -> np.ndarray:
-    """The covariance (3, 3) of one reference's (x, y, yaw) as the metadata states it: its own where the graph
-    declares per-node covariances (:func:`declared_node_covariances`), else :func:`metadata_covariance`."""
+def node_metadata_covariances(graph: CityGraph, nodes: Iterable[int], accuracy: MetadataAccuracy) -> \
+        dict[int, np.ndarray]:
+    """Per node of ``nodes`` the covariance (3, 3) of its (x, y, yaw) as the metadata states it: its own where the
+    graph declares per-node covariances (:func:`declared_node_covariances`, read once), else
+    :func:`metadata_covariance`."""
     declared = declared_node_covariances(graph)
-    return metadata_covariance(accuracy) if declared is None else declared[node]
+    if declared is None:
+        return {int(n): metadata_covariance(accuracy) for n in nodes}
+    return {int(n): declared[n] for n in nodes}
 
 
 def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePrior:
@@ -333,8 +337,8 @@ def compute_edge_prior(store: ReferenceStore, matcher: Any, edge: int) -> EdgePr
     else:   # tilted photos: the level-camera model does not apply; bundle adjustment with priors below
         # ... and their uncertainty is the metadata's: the photo bundle adjustment's own is not propagated
         corrections, info = {}, {"nodes": len({v.node for v in all_views.values()}), "adjusted": False}
-        covariances = {v.node: node_metadata_covariance(store.graph, v.node, opts.accuracy(store.graph))
-                       for v in all_views.values()}
+        covariances = node_metadata_covariances(store.graph, {v.node for v in all_views.values()},
+                                                opts.accuracy(store.graph))
         poses = {name: v.pose for name, v in all_views.items()}
     if by_images:   # photos only (never all level)
         # Metres-off GNSS: a cloud triangulated from it keeps only the matches its errors happen to explain, and the

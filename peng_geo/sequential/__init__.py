@@ -33,7 +33,8 @@ of the prediction's moments with the fix, each draw placed on the edge of an anc
 direction and heading offset kept; past the end of that edge, on a branch at that junction chosen by the compass).
 The reported covariance of a fixed frame is that of the fused Gaussian; between fixes it is the particles'.
 """
-from peng_geo.sequential.filter import (Estimate, FixUpdate, GraphParticleFilter, TrackerOptions, chi2_2_quantile)
+from peng_geo.localise.uncertainty import chi2_2_quantile
+from peng_geo.sequential.filter import Estimate, FixUpdate, GraphParticleFilter, TrackerOptions
 from peng_geo.sequential.frames import Frame, Sequence, read_sequence
 from peng_geo.sequential.tracker import Tracker
 

@@ -28,18 +28,8 @@ import numpy as np
 
 from peng_geo.errors import ConfigError
 from peng_geo.graph.model import CityGraph, polyline_lengths
-
-#: Mahalanobis radius of the 2-sigma (95.45 %) region of a 2-D Gaussian: sqrt(-2 ln(1 - 0.9545)).
-TWO_SIGMA_PROBABILITY = 0.9545
-
-
-def chi2_2_quantile(probability: float) -> float:
-    """The ``probability`` quantile of the chi-square distribution with 2 degrees of freedom: -2 ln(1 - p) (the
-    squared Mahalanobis radius of a 2-D Gaussian's region holding ``probability``)."""
-    if not 0.0 < probability < 1.0:
-        raise ConfigError(f"a probability must lie in (0, 1), got {probability!r}")
-    return -2.0 * math.log1p(-probability)
-
+from peng_geo.localisation import semi_major_sigma
+from peng_geo.localise.uncertainty import chi2_2_quantile
 
 @dataclass(frozen=True)
 class TrackerOptions:
@@ -177,7 +167,7 @@ class Estimate:
     @property
     def sigma_m(self) -> float:
         """Larger semi-axis of the 1-sigma ellipse (metres)."""
-        return float(math.sqrt(max(float(np.linalg.eigvalsh(self.cov)[-1]), 0.0)))
+        return semi_major_sigma(self.cov)
 
 
 @dataclass(frozen=True)
@@ -623,5 +613,4 @@ class GraphParticleFilter:
         return Estimate(np.asarray(mean, float).copy(), cov, yaw_deg, yaw_sigma, int(order[0]), edge_mass)
 
 
-__all__ = ["GraphParticleFilter", "TrackerOptions", "Estimate", "FixUpdate", "chi2_2_quantile",
-           "TWO_SIGMA_PROBABILITY"]
+__all__ = ["GraphParticleFilter", "TrackerOptions", "Estimate", "FixUpdate"]

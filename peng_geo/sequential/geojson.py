@@ -8,16 +8,18 @@ from typing import Any, Sequence
 import numpy as np
 
 from peng_geo.localisation import Localisation
-from peng_geo.sequential.filter import TWO_SIGMA_PROBABILITY, chi2_2_quantile
+from peng_geo.localise.uncertainty import SIGMA_LEVELS, mahalanobis_radius
+
+TWO_SIGMA = SIGMA_LEVELS[2]
 
 
-def ellipse_xy(centre: np.ndarray, cov: np.ndarray, probability: float = TWO_SIGMA_PROBABILITY,
+def ellipse_xy(centre: np.ndarray, cov: np.ndarray, probability: float = TWO_SIGMA,
                points: int = 36) -> np.ndarray:
     """The closed ring (points + 1, 2) of the region of a 2-D Gaussian N(``centre``, ``cov``) holding
     ``probability``: the ellipse of squared Mahalanobis radius -2 ln(1 - p). With the default p = 0.9545 (the
     "2-sigma" region of a 1-D Gaussian) the radius is sqrt(-2 ln 0.0455) = 2.486 along each principal axis's
     sigma: a calibrated filter's truth lies inside it in 95.45 % of frames."""
-    r = math.sqrt(chi2_2_quantile(probability))
+    r = mahalanobis_radius(probability)
     vals, vecs = np.linalg.eigh(0.5 * (np.asarray(cov, float) + np.asarray(cov, float).T))
     axes = vecs * np.sqrt(np.maximum(vals, 0.0))
     t = np.linspace(0.0, 2.0 * math.pi, points + 1)
@@ -27,7 +29,7 @@ def ellipse_xy(centre: np.ndarray, cov: np.ndarray, probability: float = TWO_SIG
 
 
 def track_geojson(fixes: Sequence[Localisation], frame: Any, *, images: Sequence[str] | None = None,
-                  probability: float = TWO_SIGMA_PROBABILITY, summary: dict | None = None) -> dict:
+                  probability: float = TWO_SIGMA, summary: dict | None = None) -> dict:
     """A FeatureCollection of a track: the LineString (``kind: "track"``), then per frame a Point (``kind:
     "frame"``: frame, image, tracking, success, reason, sigma_m, covariance_en, yaw_deg, yaw_sigma_deg, confidence,
     timings; no geometry without a position) and, with a covariance, the Polygon of its ``probability`` ellipse

@@ -35,10 +35,11 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 from peng_geo.errors import EXPECTED_ERRORS
-from peng_geo.localisation import Localisation, Query, failed
+from peng_geo.localisation import Localisation, Query, failed, semi_major_sigma
 from peng_geo.localise.compass import CandidateEdge
 from peng_geo.sequential.dead_reckoning import DeadReckoning
-from peng_geo.sequential.filter import Estimate, GraphParticleFilter, TrackerOptions, chi2_2_quantile
+from peng_geo.localise.uncertainty import chi2_2_quantile
+from peng_geo.sequential.filter import Estimate, GraphParticleFilter, TrackerOptions
 from peng_geo.sequential.frames import Frame
 
 
@@ -116,7 +117,7 @@ class Tracker:
         self._predict(frame, notes)
         est = self.filter.estimate()
         filter_s = time.perf_counter() - t
-        sigma = _sigma_m(self.motion.cov_xy + self._bias)
+        sigma = semi_major_sigma(self.motion.cov_xy + self._bias)
         if sigma > o.lost_sigma_m:
             return self._relocalise(query, notes, relocalisation=True, filter_s=filter_s,
                                     why=f"predicted sigma {sigma:.1f} m > lost_sigma_m {o.lost_sigma_m:g}")
@@ -129,7 +130,7 @@ class Tracker:
         if not edges:
             edges = [CandidateEdge(est.edge, est.edge_mass.get(est.edge, 1.0), est.edge_mass.get(est.edge, 1.0))]
         # a prediction within near_hint_sigma_m names the references to use; a vaguer one leaves it to appearance
-        near = self.motion.xy if _sigma_m(self.motion.cov_xy) <= o.near_hint_sigma_m else None
+        near = self.motion.xy if semi_major_sigma(self.motion.cov_xy) <= o.near_hint_sigma_m else None
         fix = self.peng.localise_on_edges(query, edges, near_xy=near)
         self._since_vision_m = 0.0
         timings = _vision_timings(fix, filter_s)
@@ -142,12 +143,13 @@ class Tracker:
                 jump = math.sqrt(0.5 * float(np.trace(self._bias + _reference_cov(fix))))
                 self.filter.diffuse(jump)
                 self.motion.P[:2, :2] += np.eye(2) * jump ** 2
-            m2 = self.motion.mahalanobis2(xy, self.filter.fix_covariance(cov))
+            fused_cov = self.filter.fix_covariance(cov)
+            m2 = self.motion.mahalanobis2(xy, fused_cov)
             gate = chi2_2_quantile(o.fix_gate_probability)
             timings["filter_s"] += time.perf_counter() - t
             if m2 <= gate:
                 t = time.perf_counter()
-                self.motion.update(xy, self.filter.fix_covariance(cov), fix.yaw_deg, fix.yaw_sigma_deg)
+                self.motion.update(xy, fused_cov, fix.yaw_deg, fix.yaw_sigma_deg)
                 if not self.filter.update_fix(xy, cov, fix.yaw_deg, fix.yaw_sigma_deg).accepted:
                     # the dead reckoning agrees with the fix, the particles (centreline + offset) did not follow
                     # the car's path closely enough: start them again at the fix
@@ -296,7 +298,7 @@ class Tracker:
         assumed = tuple(notes) + (fix.assumed if fix is not None else ())
         cov = self.motion.cov_xy + self._bias
         if fixed:
-            self._fix_sigma = _sigma_m(cov)
+            self._fix_sigma = semi_major_sigma(cov)
         return Localisation(query.id, True, reason=reason, position=np.array([xy[0], xy[1], z]),
                             lat=float(lat), lon=float(lon), yaw_deg=float(yaw), pose=fix.pose if fixed else None,
                             confidence=float(confidence), edge=int(est.edge),
@@ -310,11 +312,6 @@ class Tracker:
         if note not in self._announced:
             self._announced.add(note)
             notes.append(note)
-
-
-def _sigma_m(cov: np.ndarray) -> float:
-    """The larger semi-axis (m) of a 2 x 2 covariance's 1-sigma ellipse."""
-    return float(math.sqrt(max(float(np.linalg.eigvalsh(cov)[-1]), 0.0)))
 
 
 def _reference_cov(fix: Localisation) -> np.ndarray:
