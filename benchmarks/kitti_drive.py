@@ -72,6 +72,24 @@ def drive(ds, city_frame, seed: int = 0) -> list:
     return frames
 
 
+def build_city(ds, out: Path, log=print) -> Path | None:
+    """The photo city of ``ds``'s references with exact metadata in ``out/city`` (its queries in ``out/queries``),
+    built and precomputed through the CLI as ``benchmarks.real_city`` does; None (after logging the failed step)
+    when a step fails. ``out`` must be a new folder: ``graph build`` scans every image below the city folder, the
+    store's crops included, so a second build there writes another graph.json (and the store refuses it)."""
+    files = write_city(ds, "exact", out / "city", out / "queries")
+    gnss_sigma, yaw_sigma = PRECOMPUTE_SIGMAS["exact"]
+    for step, cli in (("graph build", ["graph", "build", "--from", "images", files.references, "--positions",
+                                       files.positions, "--order", "name", "--out", files.city / "graph.json"]),
+                      ("precompute", ["precompute", files.city, "--gnss-sigma", gnss_sigma, "--yaw-sigma", yaw_sigma,
+                                      "--quiet"])):
+        ok, error, seconds = peng_geo_cli(cli, 1800.0)
+        log(f"{step}: {'ok' if ok else error} ({seconds:.1f} s)")
+        if not ok:
+            return None
+    return Path(files.city)
+
+
 def _row(name: str, recs: list[dict], keep: set[str] | None = None) -> dict:
     recs = [r for r in recs if keep is None or r["query_id"] in keep]
     s = summarise(recs)
@@ -102,25 +120,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"kitti: unavailable: {exc}")
         return 0
     out = args.out
-    files = write_city(ds, "exact", out / "city", out / "queries")
-    gnss_sigma, yaw_sigma = PRECOMPUTE_SIGMAS["exact"]
-    for step, cli in (("graph build", ["graph", "build", "--from", "images", files.references, "--positions",
-                                       files.positions, "--order", "name", "--out", files.city / "graph.json"]),
-                      ("precompute", ["precompute", files.city, "--gnss-sigma", gnss_sigma, "--yaw-sigma", yaw_sigma,
-                                      "--quiet"])):
-        ok, error, seconds = peng_geo_cli(cli, 1800.0)
-        log(f"{step}: {'ok' if ok else error} ({seconds:.1f} s)")
-        if not ok:
-            return 1
+    city = build_city(ds, out, log)
+    if city is None:
+        return 1
     from peng_geo.graph.io import load_graph
-    frames = drive(ds, load_graph(files.city / "graph.json").frame)
+    frames = drive(ds, load_graph(city / "graph.json").frame)
     refs = {f"f{i:04d}" for i in ds.refs}
-    peng = PEnG(files.city, PipelineConfig(retrieval="gnss"), cache=SharedCache())
+    peng = PEnG(city, PipelineConfig(retrieval="gnss"), cache=SharedCache())
     t = time.perf_counter()
     single = [record(peng.localise_query(fr.query), fr.query) for fr in frames]
     log(f"single images: {time.perf_counter() - t:.1f} s")
     opts = TrackerOptions() if args.localise_growth is None else TrackerOptions(localise_growth=args.localise_growth)
-    peng_tracked = PEnG(files.city, PipelineConfig(retrieval="gnss"), cache=SharedCache())   # nothing shared
+    peng_tracked = PEnG(city, PipelineConfig(retrieval="gnss"), cache=SharedCache())   # nothing shared
     t = time.perf_counter()
     from peng_geo.sequential import Tracker
     tracker = Tracker(peng_tracked, opts)

@@ -98,6 +98,17 @@ class Candidate:
 
 
 @dataclass(frozen=True)
+class Correspondences:
+    """2D-3D correspondences of a query: its pixels (N, 2) and the local-frame points (N, 3, metres) they see."""
+
+    pixels: np.ndarray
+    points: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+@dataclass(frozen=True)
 class EdgeEstimate:
     """Stage 2 on one candidate edge.
 
@@ -108,7 +119,10 @@ class EdgeEstimate:
     ``covariance_en`` (2, 2; m^2, east/north) and ``yaw_sigma_deg``: the estimate's uncertainty
     (:mod:`peng_geo.localise.uncertainty`); None / NaN where the path has no pose information to give one (the
     paper's relative variant); ``reference_covariance_en`` the part of it that comes from the references (shared by
-    every fix on the same references, so not averaged away by repeating them).
+    every fix on the same references, so not averaged away by repeating them). ``direction``: the way the query was
+    taken to face along the edge ("forward", "backward"; "" where the path does not say); ``inliers``: the PnP's
+    inlier correspondences, on the paths that solve one against an edge cloud (what a tracker's next frame follows:
+    :mod:`peng_geo.localise.follow`), else None.
     """
 
     edge: int
@@ -126,6 +140,8 @@ class EdgeEstimate:
     covariance_en: np.ndarray | None = None
     yaw_sigma_deg: float = math.nan
     reference_covariance_en: np.ndarray | None = None
+    direction: str = ""
+    inliers: Correspondences | None = None
 
     @property
     def position(self) -> np.ndarray | None:
@@ -219,6 +235,6 @@ def failed(query_id: str, reason: str, **extra: Any) -> Localisation:
     return Localisation(query_id=query_id, success=False, reason=reason, **extra)
 
 
-__all__ = ["GnssFix", "Truth", "Query", "QueryError", "Candidate", "EdgeEstimate", "Localisation", "failed",
+__all__ = ["GnssFix", "Truth", "Query", "QueryError", "Candidate", "Correspondences", "EdgeEstimate", "Localisation", "failed",
            "semi_major_sigma",
            "ImageInput"]

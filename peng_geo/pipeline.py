@@ -33,12 +33,14 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 import matchers
+from matchers.base import rgb_to_grey
 from peng_geo.errors import (EXPECTED_ERRORS, ImageError, PengGeoError, QueryError, RetrievalError,
                              strict_from_env)
 from peng_geo.geo import angle_diff_deg
 from peng_geo.localisation import (Candidate, EdgeEstimate, GnssFix, Localisation, Query, Truth, failed)
 from peng_geo.localise.compass import CandidateEdge, candidate_edges
 from peng_geo.localise.config import PipelineConfig
+from peng_geo.localise.follow import FollowedPoints, follow_on_edge
 from peng_geo.localise.edge import (QueryContext, direction_for, lift_to_3d, localise_on_edge, metadata_uncertainty,
                                     solve_pnp_inliers, stop_threshold_deg, triangulate_views)
 from peng_geo.localise.uncertainty import fix_uncertainty
@@ -92,6 +94,7 @@ class PEnG:
             self.backend = get_backend(self.config.retrieval, **self.config.retrieval_config)
             self.backend.prepare(self.store)
         self._stage2_key = self.config.stage2_key()
+        self._last_image: tuple[str, np.ndarray] | None = None     # (query key, RGB) of the last image loaded
 
     # ------------------------------------------------------------------ public API
     def localise(self, image: Any, *, heading: float | None = None, heading_sigma_deg: float = 5.0,
@@ -156,10 +159,7 @@ class PEnG:
             result = self._graph(ctx)
         timings = {"extract_s": extract_s, **result.timings}
         timings["total_s"] = extract_s + timings.get("stage1_s", 0.0) + timings.get("stage2_s", 0.0)
-        assumed = () if query.camera is not None else (
-            f"query intrinsics: a horizontal FOV of {self.config.default_hfov_deg:g} deg with the principal point at "
-            "the centre (PipelineConfig.default_hfov_deg; give the query's camera, or fx/fy/cx/cy or fov in a "
-            "query metadata CSV)",)
+        assumed = self._intrinsics_assumed(query)
         if self.backend is not None:
             assumed += self.backend.assumptions(query)
         if self._downscaled(ctx.camera.width, ctx.camera.height):
@@ -167,6 +167,13 @@ class PEnG:
                         f"{self.config.query_max_side_px} px on its long side (PipelineConfig.query_max_side_px, which "
                         "bounds the memory of one query; keypoints are in the image's own pixels)",)
         return _with(result, timings=timings, assumed=assumed)
+
+    def _intrinsics_assumed(self, query: Query) -> tuple[str, ...]:
+        """The assumption made for a query without intrinsics (none when it has them)."""
+        return () if query.camera is not None else (
+            f"query intrinsics: a horizontal FOV of {self.config.default_hfov_deg:g} deg with the principal point at "
+            "the centre (PipelineConfig.default_hfov_deg; give the query's camera, or fx/fy/cx/cy or fov in a "
+            "query metadata CSV)",)
 
     def _downscaled(self, width: int, height: int) -> bool:
         """Whether a query of this size has its features extracted at ``query_max_side_px`` instead of full size."""
@@ -178,28 +185,40 @@ class PEnG:
         cached = self.cache.features.get(key) if self.cache is not None else None
         if cached is None:
             t = time.perf_counter()
-            try:
-                # an array or a path, checked either way against the size limits (the pixel limit in force, at least
-                # MIN_QUERY_SIDE) before any matching (a file from its header, before it is decoded): a failed result
-                # then names the real problem
-                rgb = matchers.load_image(query.image, min_side=MIN_QUERY_SIDE)
-            except matchers.MatcherError as exc:
-                raise ImageError(str(exc)) from None
+            rgb = self._load(query)
             feats = (self.large_query_matcher if self._downscaled(*rgb.shape[1::-1]) else self.matcher).extract(rgb)
             qf = QueryFeatures(feats, self.store.index.encode(feats.descriptors.astype(np.float32)))
             cached = (qf, time.perf_counter() - t, rgb.shape[1], rgb.shape[0])
             if self.cache is not None:
                 self.cache.features[key] = cached
         qf, extract_s, w, h = cached
-        camera = query.camera if query.camera is not None else Camera.from_fov(self.config.default_hfov_deg, w, h)
-        if camera.size != (w, h):
-            raise QueryError(f"query {query.id}: camera is {camera.size[0]}x{camera.size[1]} but the image is "
-                               f"{w}x{h}")
+        camera = self._camera(query, w, h)
         ctx = QueryContext(query, camera, qf, self.store, self.matcher, self.config, self.subset_matcher)
         if self.cache is not None:   # query-to-view matches are the same for every pipeline with these settings
             verify = (self.config.verify_max_error_px, self.config.verify_iterations, self.config.min_verified_inliers)
             ctx._matches = self.cache.contexts.setdefault((key, str(self.store.root), verify), {})
         return ctx, extract_s
+
+    def _load(self, query: Query) -> np.ndarray:
+        """The query's image (H, W, 3) uint8 RGB, kept as the last image loaded (what :meth:`followable` reads)."""
+        try:
+            # an array or a path, checked either way against the size limits (the pixel limit in force, at least
+            # MIN_QUERY_SIDE) before any matching (a file from its header, before it is decoded): a failed result
+            # then names the real problem
+            rgb = matchers.load_image(query.image, min_side=MIN_QUERY_SIDE)
+        except matchers.MatcherError as exc:
+            raise ImageError(str(exc)) from None
+        self._last_image = (_query_key(query), rgb)
+        return rgb
+
+    def _camera(self, query: Query, width: int, height: int) -> Camera:
+        """The query's camera (its own, else ``default_hfov_deg`` centred), checked against its image's size."""
+        camera = query.camera if query.camera is not None else \
+            Camera.from_fov(self.config.default_hfov_deg, width, height)
+        if camera.size != (width, height):
+            raise QueryError(f"query {query.id}: camera is {camera.size[0]}x{camera.size[1]} but the image is "
+                             f"{width}x{height}")
+        return camera
 
     def _estimate(self, ctx: QueryContext, edge: int, direction: str, near_xy: np.ndarray | None = None) -> \
             EdgeEstimate:
@@ -296,6 +315,58 @@ class PEnG:
                 raise
             return failed(getattr(query, "id", "query"), f"internal error: {type(exc).__name__}: {exc}",
                           timings={"total_s": time.perf_counter() - start}, error_traceback=traceback.format_exc())
+
+    def followable(self, query: Query, fix: Localisation) -> FollowedPoints | None:
+        """What the next frame of a sequence can follow from ``fix``, the result of this query (:meth:`follow`):
+        its chosen estimate's PnP inliers and the query's grey image; None when the fix has no such inliers (a
+        failure, or a stage-2 path without an edge cloud)."""
+        chosen = next((e for e in fix.estimates if e.success and e.pose is fix.pose and e.inliers is not None
+                       and e.direction), None) if fix.success and fix.pose is not None else None
+        if chosen is None or len(chosen.inliers) < self.config.min_inliers:
+            return None
+        key = _query_key(query)
+        rgb = self._last_image[1] if self._last_image is not None and self._last_image[0] == key else \
+            self._load(query)
+        own = np.zeros((2, 2))
+        if chosen.covariance_en is not None:
+            own = np.asarray(chosen.covariance_en, float) - (0.0 if chosen.reference_covariance_en is None
+                                                             else np.asarray(chosen.reference_covariance_en, float))
+        return FollowedPoints(rgb_to_grey(rgb), np.asarray(chosen.inliers.pixels, float),
+                              np.asarray(chosen.inliers.points, float), chosen.pose, chosen.edge, chosen.direction,
+                              chosen.references, len(chosen.inliers), own)
+
+    def follow(self, query: Query, previous: FollowedPoints, predicted: Pose) -> \
+            tuple[Localisation, FollowedPoints | None]:
+        """Stage 2 for a frame whose pose is predicted (``predicted``, e.g. :func:`peng_geo.localise.follow
+        .predicted_pose` of a tracker's dead reckoning): ``previous``'s points followed into ``query``'s image by
+        optical flow and PnP on them (:mod:`peng_geo.localise.follow`; no feature extraction, no stage 1). Returns
+        the fix (a failed result with its reason when too few points follow or a gate rejects the pose;
+        ``timings["stage2_s"]`` the flow and PnP, ``extract_s`` the image's decoding) and what the next frame can
+        follow (None on failure). Never raises for a bad image: as :meth:`localise_query`."""
+        start = time.perf_counter()
+        try:
+            rgb = self._load(query)
+            camera = self._camera(query, rgb.shape[1], rgb.shape[0])
+            decode_s = time.perf_counter() - start
+            est, following = follow_on_edge(self.store, previous, rgb_to_grey(rgb), camera, predicted, query,
+                                            self.config)
+            timings = {"extract_s": decode_s, "stage2_s": est.timings["stage2_s"]}
+            timings["total_s"] = time.perf_counter() - start
+            assumed = self._intrinsics_assumed(query)
+            if not est.success:
+                return failed(query.id, f"following the previous frame's points: {est.reason}", estimates=(est,),
+                              timings=timings, assumed=assumed), None
+            fix = self._fix(query, (), (est,), est, est.pose.center, est.confidence, None, timings, pose=est.pose)
+            return _with(fix, assumed=assumed), following
+        except EXPECTED_ERRORS as exc:
+            return failed(query.id, f"{type(exc).__name__}: {exc}",
+                          timings={"total_s": time.perf_counter() - start}), None
+        except Exception as exc:
+            if self.strict:
+                raise
+            return failed(getattr(query, "id", "query"), f"internal error: {type(exc).__name__}: {exc}",
+                          timings={"total_s": time.perf_counter() - start},
+                          error_traceback=traceback.format_exc()), None
 
     def _directions(self, edge: int, query: Query) -> list[str]:
         """The way(s) the query may face along ``edge``: the compass decides; without one, both are tried."""

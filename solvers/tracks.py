@@ -127,27 +127,53 @@ def query_only_tracks(groups: Sequence[Sequence[tuple[int, np.ndarray]]], views:
     return X[ok], Observations(new_id[obs.point[keep]], obs.view[keep], obs.pixels[keep])
 
 
-def refine_query_pose(points: np.ndarray, track_obs: Observations, query_px: np.ndarray, views: list[View],
-                      query_view: int, extra_points: np.ndarray | None = None,
-                      extra_obs: Observations | None = None, scale_px: float = 1.0) -> "Pose":
-    """The maximum-likelihood pose of the query (view ``query_view`` of ``views``, its pose the initial estimate):
-    the points (T, 3) it observes at ``query_px`` (T, 2) with every reference observation of them
-    (``track_obs``: point ids 0..T-1, reference view indices), plus query-only tracks (``extra_points`` /
-    ``extra_obs`` from :func:`query_only_tracks`, point ids 0..K-1), refined jointly with the query pose under a
-    soft-L1 loss of scale ``scale_px``; reference poses fixed. A point poorly triangulated by the references (far
-    ahead of a forward-moving camera) is then weighted by its rays, not taken as exact."""
+@dataclass(frozen=True)
+class QueryRefinement:
+    """What :func:`refine_query` gives: the query's refined ``pose`` (None when the refinement gave none), the
+    refined ``points`` (T + K, 3): the T given points then the K query-only ones (NaN for a point driven to
+    infinity), each one's pixel in the query ``query_pixels`` (T + K, 2) and its reprojection error there under the
+    refined pose ``query_errors`` (T + K,; inf where it cannot be projected)."""
+
+    pose: "Pose | None"
+    points: np.ndarray
+    query_pixels: np.ndarray
+    query_errors: np.ndarray
+
+
+def refine_query(points: np.ndarray, track_obs: Observations, query_px: np.ndarray, views: list[View],
+                 query_view: int, extra_points: np.ndarray | None = None, extra_obs: Observations | None = None,
+                 scale_px: float = 1.0) -> QueryRefinement:
+    """The maximum-likelihood pose of the query (view ``query_view`` of ``views``, its pose the initial estimate)
+    and the structure it stands on: the points (T, 3) it observes at ``query_px`` (T, 2) with every reference
+    observation of them (``track_obs``: point ids 0..T-1, reference view indices), plus query-only tracks
+    (``extra_points`` / ``extra_obs`` from :func:`query_only_tracks`, point ids 0..K-1, the query's observation
+    among each one's), refined jointly with the query pose under a soft-L1 loss of scale ``scale_px``; reference
+    poses fixed. A point poorly triangulated by the references (far ahead of a forward-moving camera) is then
+    weighted by its rays, not taken as exact."""
     from solvers.bundle import refine_structure
 
     t = len(points)
     extra_points = np.zeros((0, 3)) if extra_points is None else extra_points
     extra_obs = extra_obs if extra_obs is not None else Observations([], [], np.zeros((0, 2)))
+    query_px = np.asarray(query_px, float).reshape(-1, 2)
     obs = Observations(np.concatenate([track_obs.point, np.arange(t), extra_obs.point + t]),
                        np.concatenate([track_obs.view, np.full(t, query_view), extra_obs.view]),
-                       np.concatenate([track_obs.pixels, np.asarray(query_px, float).reshape(-1, 2),
-                                       extra_obs.pixels]))
-    _, pose, _ = refine_structure(np.concatenate([points, extra_points]), obs, views, free_view=query_view,
-                                  scale_px=scale_px)
-    return pose
+                       np.concatenate([track_obs.pixels, query_px, extra_obs.pixels]))
+    X, pose, errors = refine_structure(np.concatenate([points, extra_points]), obs, views, free_view=query_view,
+                                       scale_px=scale_px)
+    in_query = np.flatnonzero(obs.view == query_view)        # one per point: the query sees every one
+    pixels = np.full((len(X), 2), np.nan)
+    err = np.full(len(X), np.inf)
+    pixels[obs.point[in_query]] = obs.pixels[in_query]
+    err[obs.point[in_query]] = errors[in_query]
+    return QueryRefinement(pose, X, pixels, err)
 
 
-__all__ += ["query_only_tracks", "refine_query_pose"]
+def refine_query_pose(points: np.ndarray, track_obs: Observations, query_px: np.ndarray, views: list[View],
+                      query_view: int, extra_points: np.ndarray | None = None,
+                      extra_obs: Observations | None = None, scale_px: float = 1.0) -> "Pose":
+    """The query's refined pose alone (:func:`refine_query`)."""
+    return refine_query(points, track_obs, query_px, views, query_view, extra_points, extra_obs, scale_px).pose
+
+
+__all__ += ["query_only_tracks", "QueryRefinement", "refine_query", "refine_query_pose"]

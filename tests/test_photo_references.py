@@ -18,7 +18,7 @@ from peng_geo.imagery import camera_rotation, yaw_pitch_roll_deg
 from peng_geo.references.covisibility import frustum_overlap
 from peng_geo.references.views import ViewOptions, view_assumptions, views_of_node
 from solvers import Camera, Observations, Pose, PosePriors, bundle_adjust_with_priors, rotation_error_deg
-from solvers.tracks import query_only_tracks, refine_query_pose
+from solvers.tracks import query_only_tracks, refine_query, refine_query_pose
 
 
 def _line_graph(cameras: list[NodeCamera | None], metadata: dict | None = None) -> CityGraph:
@@ -183,10 +183,22 @@ def test_ml_query_refinement_with_query_only_tracks():
     groups = [[(2, q_uv[i])] + [(int(v), p) for v, p in zip(obs.view[obs.point == i], obs.pixels[obs.point == i])]
               for i in only]
     X_new, obs_new = query_only_tracks(groups, all_views, 2.0)
-    pose = refine_query_pose(X[t_in] + rng.normal(0, 0.05, (len(t_in), 3)), track_obs, q_uv[t_in], all_views, 2,
-                             X_new, obs_new, scale_px=1.0)
+    refined = refine_query(X[t_in] + rng.normal(0, 0.05, (len(t_in), 3)), track_obs, q_uv[t_in], all_views, 2,
+                           X_new, obs_new, scale_px=1.0)
+    pose = refined.pose
     assert np.linalg.norm(pose.center - q_true.center) < 0.05
     assert rotation_error_deg(pose.R, q_true.R) < 0.1
+    assert refine_query_pose(X[t_in] + rng.normal(0, 0.05, (len(t_in), 3)), track_obs, q_uv[t_in], all_views, 2,
+                             X_new, obs_new, scale_px=1.0) is not None
+    # the structure it stands on (what a tracker's next frame follows): the given points first, then the new ones,
+    # each with its query pixel; the refined pose reprojects them to within the pixel noise
+    assert refined.points.shape == (len(t_in) + len(X_new), 3)
+    assert np.allclose(refined.query_pixels[:len(t_in)], q_uv[t_in])
+    good = np.isfinite(refined.query_errors)
+    assert good.mean() > 0.95 and np.median(refined.query_errors[good]) < 0.6
+    assert len(X_new) == len(only) > 20     # every query-only track kept (0.3 px noise, 2 px gate)
+    new_err = np.linalg.norm(refined.points[len(t_in):] - X[only], axis=1)
+    assert np.median(new_err) < 0.1        # triangulated from the query and one reference, refined with the pose
 
 
 # ---------------------------------------------------------------------------------------------------- end to end

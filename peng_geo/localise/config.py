@@ -83,6 +83,13 @@ class PipelineConfig:
     joint_scale_px: float = 1.0
     joint_max_shift_m: float = 2.0
     min_inliers: int = 12
+    # Following a tracked frame's points into the next frame (``peng_geo.localise.follow``): the Lucas-Kanade window
+    # (px, odd), its pyramid levels above full resolution, and the largest forward-backward round-trip error (px) of
+    # a point kept.
+    follow_window_px: int = 21
+    follow_levels: int = 3
+    follow_max_fb_px: float = 0.5
+    follow_max_error_px: float = 1.0
     max_rotation_error_deg: float = 3.0
     no_compass_yaw_allowance_deg: float = 20.0
     accept_inliers: int = 30
@@ -107,7 +114,7 @@ class PipelineConfig:
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         for name in ("top_k", "max_edges", "coarse_verify", "verify_iterations", "min_verified_inliers",
-                     "min_inliers", "accept_inliers", "hloc_top_k"):
+                     "min_inliers", "accept_inliers", "hloc_top_k", "follow_window_px"):
             value = getattr(self, name)
             if not is_integer(value) or value < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {value!r}")
@@ -117,7 +124,9 @@ class PipelineConfig:
                 raise ConfigError(f"query_max_side_px must be None or an integer >= {MIN_QUERY_MAX_SIDE_PX}, got "
                                   f"{self.query_max_side_px!r}")
             object.__setattr__(self, "query_max_side_px", int(self.query_max_side_px))
-        for name in ("pnp_window", "refine_nearest"):
+        if self.follow_window_px < 3 or self.follow_window_px % 2 == 0:
+            raise ConfigError(f"follow_window_px must be an odd integer >= 3, got {self.follow_window_px!r}")
+        for name in ("pnp_window", "refine_nearest", "follow_levels"):
             value = getattr(self, name)
             if not is_integer(value) or value < 0:
                 raise ConfigError(f"{name} must be a non-negative integer, got {value!r}")
@@ -126,7 +135,7 @@ class PipelineConfig:
                      "max_height_diff_m", "max_edge_distance_m", "default_hfov_deg", "hloc_neighbour_m",
                      "joint_scale_px", "joint_max_shift_m", "triangulation_max_error_px",
                      "triangulation_min_angle_deg", "triangulation_min_depth_m", "relative_max_error_px",
-                     "relative_prior_weight",
+                     "relative_prior_weight", "follow_max_fb_px", "follow_max_error_px",
                      "hloc_partner_heading_deg"):
             value = getattr(self, name)
             if not is_finite_number(value) or not value > 0:

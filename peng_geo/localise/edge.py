@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from matchers import Features
-from peng_geo.localisation import EdgeEstimate, Query
+from peng_geo.localisation import Correspondences, EdgeEstimate, Query
 from peng_geo.localise.config import PipelineConfig
 from peng_geo.localise.uncertainty import fix_uncertainty
 from peng_geo.references.priors import node_metadata_covariances
@@ -38,7 +38,7 @@ from peng_geo.retrieval.base import QueryFeatures
 from solvers import (Camera, LiftSource, Pose, angle_diff_deg, camera_rotation, estimate_absolute_pose,
                      estimate_relative_pose, intersect_rays, lift_matches, link_by_votes, rotation_mean,
                      triangulate_pair, weighted_rotation_error_deg, yaw_pitch_roll_deg)
-from solvers.tracks import query_only_tracks, refine_query_pose
+from solvers.tracks import query_only_tracks, refine_query
 
 
 @dataclass
@@ -158,7 +158,7 @@ def _localise_on_edge(ctx: QueryContext, edge: int, direction: str, t0: float,
     base["timings"]["refine_s"] = time.perf_counter() - t1
     if pose is None:
         return EdgeEstimate(edge, False, reason=reason, num_inliers=n_in, references=(names[a], names[b]), **base)
-    gate = _gate(store, edge, pose, poses[names[a]].center[2], cfg)
+    gate = gate_pose(store, edge, pose, poses[names[a]].center[2], cfg)
     if gate:
         return EdgeEstimate(edge, False, reason=gate, num_inliers=n_in, references=(names[a], names[b]), **base)
     return _scored(ctx, edge, direction, prior, pose, n_in, (names[a], names[b]), base, t0)
@@ -201,17 +201,20 @@ def _pnp_search(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, 
                 refs = tuple(views[j].name for j in near)
     photos = any(not views[j].is_crop for j in window)
     if pose is not None and (cfg.joint_refinement == "always" or (cfg.joint_refinement == "photos" and photos)):
-        pose = joint_refinement(ctx, cloud, prior, [views[j] for j in window], links, inliers, pose)
+        pose, structure = joint_refinement(ctx, cloud, prior, [views[j] for j in window], links, inliers, pose)
+        if structure is not None:
+            base["inliers"] = structure
     base["timings"]["refine_s"] = time.perf_counter() - t0
     if pose is not None:
         used = [views[j] for j in window]
+        base.setdefault("inliers", Correspondences(links.pixels[inliers], links.points[inliers]))
         base.update(_uncertainty(ctx, pose, links.pixels[inliers], links.points[inliers],
                                  [prior.node_covariance[v.node] for v in used],
                                  [prior.poses[v.name].center[:2] for v in used]))
     if pose is None:
         return EdgeEstimate(edge, False, reason=f"no pose on edge {edge} from {len(refs)} reference view(s): {reason}",
                             num_inliers=n_in, references=refs, **base)
-    gate = _gate(ctx.store, edge, pose, prior.poses[views[ranked[0]].name].center[2], cfg)
+    gate = gate_pose(ctx.store, edge, pose, prior.poses[views[ranked[0]].name].center[2], cfg)
     if gate:
         return EdgeEstimate(edge, False, reason=gate, num_inliers=n_in, references=refs, **base)
     return _scored(ctx, edge, direction, prior, pose, n_in, refs, base, t0)
@@ -287,12 +290,13 @@ def cloud_correspondences(ctx: QueryContext, cloud: EdgeCloud, views: list[View]
 
 
 def joint_refinement(ctx: QueryContext, cloud: EdgeCloud, prior: EdgePrior, near: list[View], links: CloudLinks,
-                     inliers: np.ndarray, pose0: Pose) -> Pose:
-    """The maximum-likelihood query pose (``solvers.tracks.refine_query_pose``, the rpe benchmark's ``mle`` path):
-    the PnP inliers' cloud points with every reference observation of them, plus query-only tracks - the query's
-    full matches to the ``near`` views whose reference keypoint is in no cloud track (the near road beside a
-    reference, which the reference ahead no longer sees: what pins the position along the road) - refined jointly
-    with the query pose, the reference poses fixed. Falls back to ``pose0`` when the refinement diverges."""
+                     inliers: np.ndarray, pose0: Pose) -> tuple[Pose, Correspondences | None]:
+    """The maximum-likelihood query pose (``solvers.tracks.refine_query``, the rpe benchmark's ``mle`` path): the
+    PnP inliers' cloud points with every reference observation of them, plus query-only tracks - the query's full
+    matches to the ``near`` views whose reference keypoint is in no cloud track (the near road beside a reference,
+    which the reference ahead no longer sees: what pins the position along the road) - refined jointly with the
+    query pose, the reference poses fixed. Returns the pose and the refined points with their query pixels (those
+    within ``pnp_max_error_px`` of the pose); ``(pose0, None)`` when the refinement diverges."""
     store, cfg = ctx.store, ctx.config
     keep = np.flatnonzero(inliers)
     keep = keep[np.unique(links.tracks[keep], return_index=True)[1]]
@@ -301,7 +305,7 @@ def joint_refinement(ctx: QueryContext, cloud: EdgeCloud, prior: EdgePrior, near
     local[t_in] = np.arange(len(t_in))
     names, track_obs = store.cloud_observations(cloud, local)
     if not len(track_obs):
-        return pose0
+        return pose0, None
     views = [(store.view(n).camera, prior.poses[n]) for n in names]
     col = {n: k for k, n in enumerate(names)}
     q = len(views)
@@ -319,12 +323,35 @@ def joint_refinement(ctx: QueryContext, cloud: EdgeCloud, prior: EdgePrior, near
             if int(iq) not in linked and int(iv) not in in_cloud:
                 groups.setdefault(int(iq), [(q, q_kp[iq])]).append((col[v.name], v_kp[iv]))
     X_new, obs_new = query_only_tracks(list(groups.values()), views, cfg.joint_scale_px)
-    pose = refine_query_pose(cloud.points3D[t_in], track_obs, links.pixels[keep], views, q, X_new, obs_new,
-                             scale_px=cfg.joint_scale_px)
+    refined = refine_query(cloud.points3D[t_in], track_obs, links.pixels[keep], views, q, X_new, obs_new,
+                           scale_px=cfg.joint_scale_px)
+    pose = refined.pose
     if pose is None or not np.all(np.isfinite(pose.t)) or \
             np.linalg.norm(pose.center - pose0.center) > cfg.joint_max_shift_m:
-        return pose0
-    return pose
+        return pose0, None
+    good = np.all(np.isfinite(refined.points), axis=1) & (refined.query_errors <= cfg.pnp_max_error_px)
+    # A query-only point seen at a narrow angle (near the epipole of a camera driving towards its reference) is
+    # placed by its reprojection in the query, not in depth: it would mislead the next frame that follows it.
+    t = len(t_in)
+    good[t:] &= _ray_angles_deg(refined.points[t:], obs_new, views, pose.center) >= cfg.triangulation_min_angle_deg
+    return pose, Correspondences(refined.query_pixels[good], refined.points[good])
+
+
+def _ray_angles_deg(points: np.ndarray, obs: Any, views: list[tuple[Camera, Pose]], query_center: np.ndarray) -> \
+        np.ndarray:
+    """Per point (K, 3) the widest angle (degrees) between its ray from ``query_center`` and its ray from a
+    reference view observing it (``obs``: point ids 0..K-1 into ``views``; the query's own observation gives 0)."""
+    angles = np.zeros(len(points))
+    if not len(points):
+        return angles
+    centres = np.array([p.center for _, p in views])
+    to_q = (points - query_center)[obs.point]
+    to_v = points[obs.point] - centres[obs.view]
+    norms = np.linalg.norm(to_q, axis=1) * np.linalg.norm(to_v, axis=1)
+    ok = np.isfinite(norms) & (norms > 0)       # a point driven to infinity (NaN) keeps angle 0: not kept
+    cos = np.einsum("ij,ij->i", to_q[ok], to_v[ok]) / norms[ok]
+    np.maximum.at(angles, obs.point[ok], np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return angles
 
 
 def _index_settings(matcher: Any) -> tuple[float | None, int]:
@@ -360,18 +387,26 @@ def solve_pnp_inliers(p2d: np.ndarray, p3d: np.ndarray, camera: Camera, cfg: Pip
 
 def _scored(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, pose: Pose, n_inliers: int,
             refs: tuple[str, ...], base: dict, t0: float) -> EdgeEstimate:
-    R_exp = expected_rotation(prior, direction, ctx.query.heading_deg)
-    if R_exp is not None and refs and not ctx.store.view(refs[0]).is_level:
+    rot_err, confidence = rotation_score(ctx.store, prior, direction, pose, n_inliers, refs, ctx.query, ctx.config)
+    return EdgeEstimate(edge, True, pose=pose, num_inliers=int(n_inliers), rotation_error_deg=rot_err,
+                        confidence=confidence, references=refs, direction=direction, **base)
+
+
+def rotation_score(store: ReferenceStore, prior: EdgePrior, direction: str, pose: Pose, n_inliers: int,
+                   refs: tuple[str, ...], query: Query, config: PipelineConfig) -> tuple[float, float]:
+    """Step (c) of the module docstring: (the weighted rotational error of ``pose`` in degrees, inf without an
+    expected rotation; the stage-2 confidence in [0, 1] from it and the inlier count)."""
+    R_exp = expected_rotation(prior, direction, query.heading_deg)
+    if R_exp is not None and refs and not store.view(refs[0]).is_level:
         # Photo references: nothing says the query is level either, so only its yaw is held against the compass
         # (or the edge's median heading); its pitch and roll are the estimate's own.
         yaw_exp = yaw_pitch_roll_deg(R_exp)[0]
         _, pitch, roll = yaw_pitch_roll_deg(pose.R)
         R_exp = camera_rotation(yaw_exp, pitch, roll)
     rot_err = weighted_rotation_error_deg(pose.R, R_exp) if R_exp is not None else math.inf
-    theta = stop_threshold_deg(ctx.config, ctx.query)
-    confidence = n_inliers / (n_inliers + ctx.config.accept_inliers) * math.exp(-0.5 * (rot_err / theta) ** 2)
-    return EdgeEstimate(edge, True, pose=pose, num_inliers=int(n_inliers), rotation_error_deg=float(rot_err),
-                        confidence=float(confidence), references=refs, **base)
+    theta = stop_threshold_deg(config, query)
+    confidence = n_inliers / (n_inliers + config.accept_inliers) * math.exp(-0.5 * (rot_err / theta) ** 2)
+    return float(rot_err), float(confidence)
 
 
 def stop_threshold_deg(config: PipelineConfig, query: Query) -> float:
@@ -382,7 +417,9 @@ def stop_threshold_deg(config: PipelineConfig, query: Query) -> float:
     return config.max_rotation_error_deg + config.no_compass_yaw_allowance_deg
 
 
-def _gate(store: ReferenceStore, edge: int, pose: Pose, ref_height: float, cfg: PipelineConfig) -> str:
+def gate_pose(store: ReferenceStore, edge: int, pose: Pose, ref_height: float, cfg: PipelineConfig) -> str:
+    """Why ``pose`` is not a camera on ``edge`` (its height off the references' by more than ``max_height_diff_m``,
+    or farther than ``max_edge_distance_m`` from the edge), or "" when it passes."""
     c = pose.center
     if abs(c[2] - ref_height) > cfg.max_height_diff_m:
         return (f"pose rejected: camera {c[2] - ref_height:+.1f} m above the references' height (more than "

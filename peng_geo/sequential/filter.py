@@ -94,6 +94,13 @@ class TrackerOptions:
             the filter tracks the fixes' frame (truth + that error) and adds it to what it reports; the error
             changes as the camera moves on, a Gauss-Markov process of this correlation (announced; 60 m is the
             GNSS correlation the references' adjustment assumes, ``AdjustOptions.gnss_correlation_m``).
+        follow_max_gap_m: a frame needing vision at most this many metres after the last fixed frame first follows
+            that frame's PnP inliers into its image by optical flow (``PEnG.follow``, :mod:`peng_geo.localise
+            .follow`: no feature extraction, no search; 0: never, always full stage 2); farther, the views differ
+            too much for the flow.
+        follow_min_fraction: a follow is used only if it keeps at least this fraction of the points of the last
+            full stage-2 fix (and ``PipelineConfig.min_inliers``); with fewer left (the camera has driven past
+            them), full stage 2 runs and picks up the next references' points.
     """
 
     particles: int = 500
@@ -121,6 +128,8 @@ class TrackerOptions:
     reference_correlation_m: float = 60.0
     junction_sigma_m: float = 3.0
     near_hint_sigma_m: float = 5.0
+    follow_max_gap_m: float = 3.0
+    follow_min_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -143,6 +152,8 @@ class TrackerOptions:
         if not 0.0 < self.fix_gate_probability < 1.0:
             raise ConfigError(f"TrackerOptions.fix_gate_probability must lie in (0, 1), got "
                               f"{self.fix_gate_probability}")
+        if self.follow_min_fraction > 1.0:
+            raise ConfigError(f"TrackerOptions.follow_min_fraction must lie in [0, 1], got {self.follow_min_fraction}")
         if not 0.0 < self.near_mass <= 1.0:
             raise ConfigError(f"TrackerOptions.near_mass must lie in (0, 1], got {self.near_mass}")
         for name in ("lateral_sigma_m", "default_fix_sigma_m", "no_odometry_sigma_m", "lost_sigma_m",

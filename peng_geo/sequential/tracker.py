@@ -6,10 +6,12 @@ Per frame (:meth:`Tracker.track`):
   stage 2). A fix initialises the filter (``tracking="fix"``); a failure is a failed frame (``tracking="lost"``).
 * **tracking**: predict with the frame's odometry and compass. If the predicted horizontal 1-sigma has grown by at
   most ``localise_growth`` since the last fix, the frame is reported from the prediction alone (``"predicted"``,
-  no vision). Otherwise
-  stage 2 runs only on the edges holding most particle mass (``localise_on_edges``); an accepted fix inside the gate
-  updates the filter (``"fix"``); a failed, unreadable or gated-out frame is *bridged* by the prediction
-  (``"predicted"``, ``success`` True, ``reason`` says why the image was not used).
+  no vision). Otherwise, when the last fixed frame is at most ``follow_max_gap_m`` back, its PnP inliers are
+  followed into this frame by optical flow (``PEnG.follow``: no feature extraction, no search; used when it keeps
+  ``follow_min_fraction`` of the last full stage 2's points); else, or when the follow fails, stage 2 runs only on
+  the edges holding most particle mass (``localise_on_edges``). An accepted fix inside the gate updates the filter
+  (``"fix"``); a failed, unreadable or gated-out frame is *bridged* by the prediction (``"predicted"``, ``success``
+  True, ``reason`` says why the image was not used).
 * after ``max_rejections`` consecutive frames without an accepted fix, or when the predicted sigma exceeds
   ``lost_sigma_m``, the same frame is relocalised by the full pipeline; a fix re-initialises the filter (a
   relocalisation), a failure loses the track (``"lost"``) and the next frame starts from scratch.
@@ -22,8 +24,9 @@ with the camera like a Gauss-Markov process of ``reference_correlation_m``: proc
 again when a fix comes from another edge's references), and every frame reports the filter's covariance *plus* the
 references' covariance of the last fix. Without that, a sequence on metre-off references would claim centimetres.
 
-The tracker uses only the pipeline's interface (``localise_query``, ``localise_on_edges``, ``store.graph``,
-``store.camera_height_m``, ``strict``), never imports :mod:`peng_geo.pipeline` (which imports this package).
+The tracker uses only the pipeline's interface (``localise_query``, ``localise_on_edges``, ``follow``,
+``followable``, ``config``, ``store.graph``, ``store.camera_height_m``, ``strict``), never imports
+:mod:`peng_geo.pipeline` (which imports this package).
 """
 from __future__ import annotations
 
@@ -37,6 +40,7 @@ import numpy as np
 from peng_geo.errors import EXPECTED_ERRORS
 from peng_geo.localisation import Localisation, Query, failed, semi_major_sigma
 from peng_geo.localise.compass import CandidateEdge
+from peng_geo.localise.follow import follow_min_points, predicted_pose
 from peng_geo.sequential.dead_reckoning import DeadReckoning
 from peng_geo.localise.uncertainty import chi2_2_quantile
 from peng_geo.sequential.filter import Estimate, GraphParticleFilter, TrackerOptions
@@ -57,7 +61,7 @@ class Tracker:
         self.tracking = False
         self.misses = 0
         self.first_fix: tuple[int, float] | None = None
-        self.counts = {"frames": 0, "fix": 0, "predicted": 0, "lost": 0, "relocalisations": 0}
+        self.counts = {"frames": 0, "fix": 0, "predicted": 0, "lost": 0, "relocalisations": 0, "followed": 0}
         self.frame_seconds: list[float] = []
         self._announced: set[str] = set()
         self._elapsed = 0.0
@@ -65,6 +69,8 @@ class Tracker:
         self._bias_edge: int | None = None
         self._fix_sigma = 0.0                          # the reported 1-sigma (m) of the last fixed frame
         self._since_vision_m = 0.0                     # metres driven since vision last ran
+        self._points: Any = None                       # what the next frame may follow (FollowedPoints)
+        self._points_m = 0.0                           # metres driven since those points' frame
 
     # ------------------------------------------------------------------ public
     def track(self, frames: Iterable[Frame | Query]) -> Iterator[Localisation]:
@@ -97,10 +103,12 @@ class Tracker:
             yield out
 
     def summary(self) -> dict:
-        """Frames, fixes, predicted (bridged) and lost frames, relocalisations, the first fix (frame index and
-        cumulative compute seconds until it) and the median compute seconds per frame."""
+        """Frames, fixes (of which ``followed``: by the previous fixed frame's points), predicted (bridged) and lost
+        frames, relocalisations, the first fix (frame index and cumulative compute seconds until it) and the median
+        compute seconds per frame."""
         return {"frames": self.counts["frames"], "fixes": self.counts["fix"], "predicted": self.counts["predicted"],
                 "lost": self.counts["lost"], "relocalisations": self.counts["relocalisations"],
+                "followed": self.counts["followed"],
                 "first_fix_frame": None if self.first_fix is None else self.first_fix[0],
                 "first_fix_s": None if self.first_fix is None else self.first_fix[1],
                 "median_frame_s": float(np.median(self.frame_seconds)) if self.frame_seconds else None}
@@ -129,11 +137,16 @@ class Tracker:
         edges = [CandidateEdge(k, m, m) for k, m in list(est.edge_mass.items())[:o.max_edges] if m >= o.near_mass]
         if not edges:
             edges = [CandidateEdge(est.edge, est.edge_mass.get(est.edge, 1.0), est.edge_mass.get(est.edge, 1.0))]
-        # a prediction within near_hint_sigma_m names the references to use; a vaguer one leaves it to appearance
-        near = self.motion.xy if semi_major_sigma(self.motion.cov_xy) <= o.near_hint_sigma_m else None
-        fix = self.peng.localise_on_edges(query, edges, near_xy=near)
+        fix, following, follow_s = self._follow(query)
+        if fix is None:
+            # a prediction within near_hint_sigma_m names the references to use; a vaguer one leaves it to appearance
+            near = self.motion.xy if semi_major_sigma(self.motion.cov_xy) <= o.near_hint_sigma_m else None
+            fix = self.peng.localise_on_edges(query, edges, near_xy=near)
         self._since_vision_m = 0.0
         timings = _vision_timings(fix, filter_s)
+        if follow_s and following is None:       # a follow was tried first and not used: its time counts too
+            timings["follow_s"] = follow_s
+            timings["total_s"] += follow_s
         if fix.success and fix.position is not None:
             t = time.perf_counter()
             cov = self._fix_cov(fix, notes)
@@ -160,7 +173,15 @@ class Tracker:
                 timings["total_s"] = timings.get("total_s", 0.0) + time.perf_counter() - t
                 self.misses = 0
                 self._bias, self._bias_edge = _reference_cov(fix), fix.edge
-                return self._output(query, self.filter.estimate(), "fix", notes, timings=timings, fix=fix)
+                self._set_points(following if following is not None else self.peng.followable(query, fix))
+                reason = ""
+                if following is not None:
+                    self.counts["followed"] += 1
+                    reason = (f"followed {len(following)} points of the previous fixed frame (of "
+                              f"{following.anchored} at the last full stage 2)")
+                return self._output(query, self.filter.estimate(), "fix", notes, timings=timings, fix=fix,
+                                    reason=reason)
+            self._set_points(None)          # a rejected fix: its points may be the wrong edge's
             why = (f"fix rejected by the gate: squared Mahalanobis distance {m2:.1f} to the prediction > "
                    f"{gate:.1f} (edge {fix.edge}: most likely the wrong edge)")
         else:
@@ -172,6 +193,35 @@ class Tracker:
                                     spent=timings, bridge=est)
         return self._output(query, est, "predicted", notes, timings=timings, fix=fix,
                             reason=f"{why}; bridged by the prediction")
+
+    def _follow(self, query: Query) -> tuple[Localisation | None, Any, float]:
+        """The last fixed frame's points followed into ``query`` (``PEnG.follow``) when they are at most
+        ``follow_max_gap_m`` back: (the fix, what the next frame follows, seconds spent) when the follow keeps
+        enough points (``follow_min_fraction``), else (None, None, seconds spent: 0 when not tried)."""
+        o, previous = self.options, self._points
+        if previous is None or o.follow_max_gap_m <= 0 or self._points_m > o.follow_max_gap_m:
+            return None, None, 0.0
+        fix, following = self.peng.follow(query, previous,
+                                          predicted_pose(previous, self.motion.xy, self.motion.yaw_deg))
+        spent = float(fix.timings.get("total_s", 0.0))
+        if fix.success and following is not None and \
+                len(following) >= follow_min_points(previous, o.follow_min_fraction, self.peng.config) and \
+                self._within_gate(fix):
+            return fix, following, spent
+        return None, None, spent
+
+    def _within_gate(self, fix: Localisation) -> bool:
+        """Whether ``fix`` passes the gate of the prediction (checked before a followed fix is used: one outside it
+        is a flow gone wrong, and full stage 2 gets the frame instead of the prediction)."""
+        if fix.covariance_en is None:
+            return True
+        own = self._fix_cov(fix, [])
+        m2 = self.motion.mahalanobis2(np.asarray(fix.position[:2], float), self.filter.fix_covariance(own))
+        return m2 <= chi2_2_quantile(self.options.fix_gate_probability)
+
+    def _set_points(self, points: Any) -> None:
+        """What the next frame may follow (a :class:`peng_geo.localise.follow.FollowedPoints`, or None)."""
+        self._points, self._points_m = points, 0.0
 
     def _predict(self, frame: Frame, notes: list[str]) -> None:
         o, q, odo = self.options, frame.query, frame.odometry
@@ -195,6 +245,7 @@ class Tracker:
                             compass_sigma_deg=q.heading_sigma_deg)
         drift = self._drift_references(odo.distance_m, notes)
         self._since_vision_m += odo.distance_m
+        self._points_m += odo.distance_m
         d_sigma = odo.distance_sigma_m if odo.distance_sigma_m is not None else \
             o.distance_sigma_m + o.distance_scale_sigma * odo.distance_m
         y_sigma = odo.yaw_sigma_deg if odo.yaw_sigma_deg is not None else o.yaw_rate_sigma_deg
@@ -258,6 +309,7 @@ class Tracker:
         if not fix.success or fix.position is None:
             self.tracking = False
             self.misses = 0
+            self._set_points(None)
             reason = f"{why}; relocalisation failed: {fix.reason}" if why else fix.reason
             return _replace(fix, success=False, reason=reason, tracking="lost", timings=timings,
                             assumed=tuple(notes) + fix.assumed)
@@ -272,6 +324,7 @@ class Tracker:
         self.motion.reset(np.asarray(fix.position[:2], float), self.filter.fix_covariance(cov),
                           heading if heading is not None else 0.0, sigma if heading is not None else 180.0)
         self._bias, self._bias_edge = _reference_cov(fix), fix.edge
+        self._set_points(self.peng.followable(query, fix))
         timings["filter_s"] += time.perf_counter() - t
         timings["total_s"] += time.perf_counter() - t
         self.tracking = True
