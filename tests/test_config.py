@@ -29,7 +29,7 @@ def _changed(value):
 def _alternative(config: PipelineConfig, f: dataclasses.Field):
     choices = {"mode": "hloc", "retrieval": "gnss", "stage2": "coarse", "refine": "relative",
                "joint_refinement": "never", "absolute_method": "opencv", "relative_method": "opencv-ransac",
-               "query_max_side_px": 1024}
+               "query_max_side_px": 1024, "follow_window_px": 15}
     return choices.get(f.name, _changed(getattr(config, f.name)))
 
 
