@@ -12,7 +12,8 @@ stated to the tracker. Both runs use the ``gnss`` back end.
 
 Prints, per run (single / sequential) and over all 51 frames and over the 42 that are not references: median /
 p90 / max horizontal error (cm), mean and median compute seconds per frame, the calibration of the covariances, the
-first fix; writes ``DIR/results.json``.
+first fix and how many tracked frames were fixed by following the previous fixed frame's points
+(:mod:`peng_geo.localise.follow`); writes ``DIR/results.json``. ``DIR`` must be new (see :func:`build_city`).
 """
 from __future__ import annotations
 
@@ -120,6 +121,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"kitti: unavailable: {exc}")
         return 0
     out = args.out
+    if (out / "city").exists():
+        print(f"{out / 'city'} exists: give a new --out folder (a second graph build there would scan the store's "
+              "crops too)", file=sys.stderr)
+        return 2
     city = build_city(ds, out, log)
     if city is None:
         return 1
@@ -148,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{cal['within_1sigma_pct']:.0f} / {cal['within_2sigma_pct']:.0f} / {cal['within_3sigma_pct']:.0f} | "
               f"{r['tracking']} |")
     print(f"first fix: frame {summary['first_fix_frame']} after {summary['first_fix_s']:.2f} s; "
-          f"compute per frame, tracked / single: {rows[1]['mean_frame_s'] / rows[0]['mean_frame_s']:.2f} (mean)")
+          f"compute per frame, tracked / single: {rows[1]['mean_frame_s'] / rows[0]['mean_frame_s']:.2f} (mean); "
+          f"{summary['followed']} of {summary['fixes']} tracked fixes by following the previous fixed frame's points")
     from peng_geo.fileio import atomic_write_json
     atomic_write_json(out / "results.json", {"rows": rows, "tracker": summary, "options": opts.__dict__,
                                              "records": {"single": single, "sequential": tracked}}, indent=1)

@@ -318,8 +318,8 @@ class PEnG:
 
     def followable(self, query: Query, fix: Localisation) -> FollowedPoints | None:
         """What the next frame of a sequence can follow from ``fix``, the result of this query (:meth:`follow`):
-        its chosen estimate's PnP inliers and the query's grey image; None when the fix has no such inliers (a
-        failure, or a stage-2 path without an edge cloud)."""
+        the correspondences its chosen estimate stands on (``EdgeEstimate.inliers``) and the query's grey image;
+        None when the fix has none (a failure, or a stage-2 path without an edge cloud)."""
         chosen = next((e for e in fix.estimates if e.success and e.pose is fix.pose and e.inliers is not None
                        and e.direction), None) if fix.success and fix.pose is not None else None
         if chosen is None or len(chosen.inliers) < self.config.min_inliers:
@@ -327,13 +327,7 @@ class PEnG:
         key = _query_key(query)
         rgb = self._last_image[1] if self._last_image is not None and self._last_image[0] == key else \
             self._load(query)
-        own = np.zeros((2, 2))
-        if chosen.covariance_en is not None:
-            own = np.asarray(chosen.covariance_en, float) - (0.0 if chosen.reference_covariance_en is None
-                                                             else np.asarray(chosen.reference_covariance_en, float))
-        return FollowedPoints(rgb_to_grey(rgb), np.asarray(chosen.inliers.pixels, float),
-                              np.asarray(chosen.inliers.points, float), chosen.pose, chosen.edge, chosen.direction,
-                              chosen.references, len(chosen.inliers), own)
+        return FollowedPoints.from_estimate(chosen, rgb_to_grey(rgb))
 
     def follow(self, query: Query, previous: FollowedPoints, predicted: Pose) -> \
             tuple[Localisation, FollowedPoints | None]:

@@ -190,3 +190,29 @@ def test_kitti_a_frame_the_flow_cannot_follow_goes_to_full_stage_2_and_a_noise_f
     assert out[6].timings.get("follow_s", 0.0) > 0          # the follow was tried first
     assert _error_m(out[4], frames[4]) < 0.06
     assert _error_m(out[6], frames[6]) < 0.10       # half its image covered: fewer, one-sided matches
+
+
+@pytest.mark.slow
+def test_kitti_follow_of_a_bad_frame_is_a_failed_result_naming_the_problem(kitti_drive, tmp_path):
+    import dataclasses
+
+    from peng_geo.localisation import failed
+    from peng_geo.localise.config import PipelineConfig
+    from peng_geo.pipeline import PEnG
+    city, frames = kitti_drive
+    peng = PEnG(city, PipelineConfig(retrieval="gnss"))
+    first = frames[0].query
+    fix = peng.localise_query(first)
+    points = peng.followable(first, fix)
+    assert fix.success and points is not None and len(points) >= 50
+    assert peng.followable(first, failed(first.id, "no fix")) is None
+    predicted = predicted_pose(points, frames[1].query.truth.position[:2], 0.0)
+    corrupt = tmp_path / "corrupt.png"
+    corrupt.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 40)
+    cam = frames[1].query.camera
+    cases = [(dataclasses.replace(frames[1].query, image=str(corrupt)), "corrupt.png"),
+             (dataclasses.replace(frames[1].query, camera=Camera(cam.fx, cam.fy, 300.0, 100.0, 600, 200)),
+              "camera is 600x200 but the image is")]
+    for query, words in cases:
+        out, following = peng.follow(query, points, predicted)
+        assert not out.success and following is None and words in out.reason, out.reason

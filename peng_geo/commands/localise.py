@@ -250,7 +250,8 @@ def _run_sequence(args: argparse.Namespace) -> int:
     first = "never" if summary["first_fix_frame"] is None else \
         f"frame {summary['first_fix_frame']} after {summary['first_fix_s']:.2f} s"
     median = summary["median_frame_s"] or 0.0
-    print(f"wrote {out}: {summary['frames']} frames, {summary['fixes']} fixed, {summary['predicted']} predicted, "
+    print(f"wrote {out}: {summary['frames']} frames, {summary['fixes']} fixed ({summary['followed']} by following "
+          f"the previous fixed frame's points), {summary['predicted']} predicted, "
           f"{summary['lost']} lost, {summary['relocalisations']} relocalisations; first fix: {first}; "
           f"median {median:.2f} s per frame")
     return 0

@@ -61,6 +61,17 @@ class FollowedPoints:
     def __len__(self) -> int:
         return len(self.points)
 
+    @classmethod
+    def from_estimate(cls, estimate: EdgeEstimate, grey: np.ndarray) -> "FollowedPoints":
+        """The points of a full stage-2 estimate (its ``inliers``, which must be set) in its query's ``grey`` image."""
+        own = np.zeros((2, 2))
+        if estimate.covariance_en is not None:
+            own = np.asarray(estimate.covariance_en, float)
+            if estimate.reference_covariance_en is not None:
+                own = own - np.asarray(estimate.reference_covariance_en, float)
+        return cls(grey, np.asarray(estimate.inliers.pixels, float), np.asarray(estimate.inliers.points, float),
+                   estimate.pose, estimate.edge, estimate.direction, estimate.references, len(estimate.inliers), own)
+
 
 def predicted_pose(previous: FollowedPoints, xy: np.ndarray, yaw_deg: float) -> Pose:
     """The pose a follow starts from: the horizontal position ``xy`` (2,) and yaw of a prediction (a tracker's dead
