@@ -398,7 +398,8 @@ def evaluate_drives(city_dir: Path, runs: list[tuple[str, str, dict[str, Any]]],
 
     Each row: :func:`summarise` of its frames plus ``mode``, ``median_frame_s`` and ``mean_frame_s`` (compute per
     frame: a tracked frame that needed no vision costs only the filter), ``bad_frames`` and how many of them were
-    fixed / bridged; sequential rows also ``lost_after_first_fix``, ``predicted``, ``relocalisations`` and per
+    fixed / bridged; sequential rows also ``lost_after_first_fix``, ``predicted``, ``relocalisations``,
+    ``followed`` (fixes by following the previous fixed frame's points: :mod:`peng_geo.localise.follow`) and per
     drive the first fix (frame index, cumulative compute seconds). Returns (rows, {run name: records})."""
     from peng_geo.locks import exclusive_lock
 
@@ -426,7 +427,7 @@ def _evaluate_drives(city_dir: Path, runs: list, drives: list, out: Path, store_
         curves[f"{name} single"] = single
         if cfg.mode == "hloc":
             continue
-        tracked, firsts, counts = [], [], {"relocalisations": 0, "lost_after_first_fix": 0}
+        tracked, firsts, counts = [], [], {"relocalisations": 0, "lost_after_first_fix": 0, "followed": 0}
         for drive, frames in drives:
             recs, summary = _tracked_drive(peng, drive, frames, out / f"{file_name(name)}-sequential-{drive.id}.jsonl",
                                            options)
@@ -435,6 +436,7 @@ def _evaluate_drives(city_dir: Path, runs: list, drives: list, out: Path, store_
                            "first_fix_s": summary["first_fix_s"]})
             counts["relocalisations"] += summary["relocalisations"]
             counts["lost_after_first_fix"] += summary["lost_after_first_fix"]
+            counts["followed"] += summary.get("followed", 0)
         rows.append({"run": name, "label": label, "backend": backend, "mode": "sequential",
                      **_frame_summary(tracked, bad), **counts,
                      "predicted": sum(r.get("tracking") == "predicted" for r in tracked), "first_fix": firsts})

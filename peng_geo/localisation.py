@@ -170,7 +170,9 @@ class Localisation:
             plus that of the references it stands on (:mod:`peng_geo.localise.uncertainty`); None without a fix.
         yaw_sigma_deg: 1-sigma of ``yaw_deg`` (degrees), NaN without a fix.
         reference_covariance_en: the part of ``covariance_en`` that comes from the references the fix stands on
-            (shared by consecutive fixes on the same references: a sequence must not average it away); None without.
+            (shared by consecutive fixes on the same references: a sequence must not average it away), plus, for a
+            fix by following a previous frame's points (:mod:`peng_geo.localise.follow`), the covariance of the fix
+            it follows (shared by every fix following it); None without.
         tracking: "" for a single-image localisation; in a sequence (:mod:`peng_geo.sequential`) "fix" (a frame
             whose own image was localised and fused with the track), "predicted" (bridged by the prediction alone:
             the frame's image gave no accepted fix) or "lost" (no track: the frame is a failure).

@@ -33,14 +33,13 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 import matchers
-from matchers.base import rgb_to_grey
 from peng_geo.errors import (EXPECTED_ERRORS, ImageError, PengGeoError, QueryError, RetrievalError,
                              strict_from_env)
 from peng_geo.geo import angle_diff_deg
 from peng_geo.localisation import (Candidate, EdgeEstimate, GnssFix, Localisation, Query, Truth, failed)
 from peng_geo.localise.compass import CandidateEdge, candidate_edges
 from peng_geo.localise.config import PipelineConfig
-from peng_geo.localise.follow import FollowedPoints, follow_on_edge
+from peng_geo.localise.follow import FollowedPoints, flow_image, follow_on_edge
 from peng_geo.localise.edge import (QueryContext, direction_for, lift_to_3d, localise_on_edge, metadata_uncertainty,
                                     solve_pnp_inliers, stop_threshold_deg, triangulate_views)
 from peng_geo.localise.uncertainty import fix_uncertainty
@@ -318,7 +317,7 @@ class PEnG:
 
     def followable(self, query: Query, fix: Localisation) -> FollowedPoints | None:
         """What the next frame of a sequence can follow from ``fix``, the result of this query (:meth:`follow`):
-        the correspondences its chosen estimate stands on (``EdgeEstimate.inliers``) and the query's grey image;
+        the correspondences its chosen estimate stands on (``EdgeEstimate.inliers``) and the query's flow image;
         None when the fix has none (a failure, or a stage-2 path without an edge cloud)."""
         chosen = next((e for e in fix.estimates if e.success and e.pose is fix.pose and e.inliers is not None
                        and e.direction), None) if fix.success and fix.pose is not None else None
@@ -327,7 +326,7 @@ class PEnG:
         key = _query_key(query)
         rgb = self._last_image[1] if self._last_image is not None and self._last_image[0] == key else \
             self._load(query)
-        return FollowedPoints.from_estimate(chosen, rgb_to_grey(rgb))
+        return FollowedPoints.from_estimate(chosen, flow_image(rgb), query.id)
 
     def follow(self, query: Query, previous: FollowedPoints, predicted: Pose) -> \
             tuple[Localisation, FollowedPoints | None]:
@@ -342,7 +341,7 @@ class PEnG:
             rgb = self._load(query)
             camera = self._camera(query, rgb.shape[1], rgb.shape[0])
             decode_s = time.perf_counter() - start
-            est, following = follow_on_edge(self.store, previous, rgb_to_grey(rgb), camera, predicted, query,
+            est, following = follow_on_edge(self.store, previous, flow_image(rgb), camera, predicted, query,
                                             self.config)
             timings = {"extract_s": decode_s, "stage2_s": est.timings["stage2_s"]}
             timings["total_s"] = time.perf_counter() - start

@@ -249,7 +249,7 @@ DRIVE_COLUMNS = [("run", "run", ""), ("mode", "mode", ""), ("frames", "n_queries
                  ("fails", "failures", ""), ("in 2 sigma %", "calibration.within_2sigma_pct", "{:.1f}"),
                  ("s/frame (mean)", "mean_frame_s", "{:.3f}"), ("s/frame (median)", "median_frame_s", "{:.3f}"),
                  ("bad frames", "bad_frames", ""), ("bridged", "bad_frames_bridged", ""),
-                 ("lost after 1st fix", "lost_after_first_fix", "")]
+                 ("lost after 1st fix", "lost_after_first_fix", ""), ("followed", "followed", "")]
 
 
 def _run_drives(args: argparse.Namespace) -> int:

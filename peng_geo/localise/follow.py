@@ -7,8 +7,9 @@ few hundred points by optical flow costs milliseconds. So:
 
 1. every inlier of the previous fix (its pixel and the metric cloud point it was matched to) is projected with the
    predicted pose: where the flow starts;
-2. pyramidal Lucas-Kanade flow (OpenCV) moves it from the previous frame's grey image into this one's, and back
-   again: a point whose round trip misses its start by more than ``follow_max_fb_px`` (occluded, out of view, slid
+2. pyramidal Lucas-Kanade flow (OpenCV) moves it from the previous frame's image into this one's (both locally
+   contrast-normalised, :func:`flow_image`: the flow assumes constant brightness, a camera's exposure does not
+   keep it), and back again: a point whose round trip misses its start by more than ``follow_max_fb_px`` (occluded, out of view, slid
    along an edge) is dropped;
 3. PnP (the configured solver, RANSAC at ``pnp_max_error_px``) on the followed pixels and their cloud points, the
    same sanity gates as stage 2 (height, distance from the edge), and the same uncertainty
@@ -40,15 +41,15 @@ from solvers import Camera, Pose, camera_rotation, yaw_pitch_roll_deg
 class FollowedPoints:
     """What a fixed frame hands its successor to follow (:func:`follow_on_edge`).
 
-    ``grey`` (H, W) uint8: the frame's image; ``pixels`` (N, 2): the PnP inliers' pixels in it; ``points`` (N, 3):
+    ``image`` (H, W) uint8: the frame's :func:`flow_image`; ``pixels`` (N, 2): the PnP inliers' pixels in it; ``points`` (N, 3):
     their cloud points (local frame, metres); ``pose``: the frame's world-to-camera pose; ``edge``, ``direction``
     and ``references``: the edge cloud the points belong to and the reference views they were matched through (their
     covariances are the fix's references' part); ``anchored``: how many points the last descriptor fix (full stage
     2) had, which the following frames' counts are compared with; ``anchor_covariance_en`` (2, 2; m^2): that fix's
-    own (pose solver's) horizontal covariance, which every fix following its points inherits (see
-    :func:`follow_on_edge`)."""
+    own (pose solver's) horizontal covariance, which every fix following its points inherits and shares (see
+    :func:`follow_on_edge`); ``anchor_id``: that fix's query id."""
 
-    grey: np.ndarray
+    image: np.ndarray
     pixels: np.ndarray
     points: np.ndarray
     pose: Pose
@@ -57,20 +58,44 @@ class FollowedPoints:
     references: tuple[str, ...]
     anchored: int
     anchor_covariance_en: np.ndarray
+    anchor_id: str = ""
 
     def __len__(self) -> int:
         return len(self.points)
 
     @classmethod
-    def from_estimate(cls, estimate: EdgeEstimate, grey: np.ndarray) -> "FollowedPoints":
-        """The points of a full stage-2 estimate (its ``inliers``, which must be set) in its query's ``grey`` image."""
+    def from_estimate(cls, estimate: EdgeEstimate, image: np.ndarray, query_id: str) -> "FollowedPoints":
+        """The points of a full stage-2 estimate (its ``inliers``, which must be set) in its query's ``image`` (the
+        query's :func:`flow_image`); ``query_id`` names the query (the anchor)."""
         own = np.zeros((2, 2))
         if estimate.covariance_en is not None:
             own = np.asarray(estimate.covariance_en, float)
             if estimate.reference_covariance_en is not None:
                 own = own - np.asarray(estimate.reference_covariance_en, float)
-        return cls(grey, np.asarray(estimate.inliers.pixels, float), np.asarray(estimate.inliers.points, float),
-                   estimate.pose, estimate.edge, estimate.direction, estimate.references, len(estimate.inliers), own)
+        return cls(image, np.asarray(estimate.inliers.pixels, float), np.asarray(estimate.inliers.points, float),
+                   estimate.pose, estimate.edge, estimate.direction, estimate.references, len(estimate.inliers), own,
+                   query_id)
+
+
+#: Scale (px) of the local normalisation of :func:`flow_image`, and the contrast floor (grey levels) that keeps a flat
+#: patch's noise from being amplified.
+FLOW_NORM_SIGMA_PX = 16.0
+FLOW_NORM_FLOOR = 2.0
+
+
+def flow_image(rgb: np.ndarray) -> np.ndarray:
+    """The image (H, W) uint8 the flow follows points in: the grey image with its local mean removed and its local
+    contrast divided out (Gaussian windows of :data:`FLOW_NORM_SIGMA_PX`), ``128 + 48 z`` clipped. Consecutive frames
+    of a camera differ in exposure, white balance and gamma (the synthetic drives: 0.3 EV and 5 % gamma per frame),
+    which raw-intensity Lucas-Kanade reads as motion or rejects; locally normalised, a gain and an offset cancel."""
+    import cv2
+
+    from matchers.base import rgb_to_grey
+
+    g = rgb_to_grey(rgb).astype(np.float32) if rgb.ndim == 3 else rgb.astype(np.float32)
+    d = g - cv2.GaussianBlur(g, (0, 0), FLOW_NORM_SIGMA_PX)
+    sd = np.sqrt(cv2.GaussianBlur(d * d, (0, 0), FLOW_NORM_SIGMA_PX)) + FLOW_NORM_FLOOR
+    return np.clip(128.0 + 48.0 * d / sd, 0, 255).astype(np.uint8)
 
 
 def predicted_pose(previous: FollowedPoints, xy: np.ndarray, yaw_deg: float) -> Pose:
@@ -90,17 +115,17 @@ SCALE_STEP = 1.05
 SCALE_LEVELS = (-14, 14)      # 0.50x .. 1.98x
 
 
-def follow_points(previous: FollowedPoints, grey: np.ndarray, camera: Camera, predicted: Pose,
+def follow_points(previous: FollowedPoints, image: np.ndarray, camera: Camera, predicted: Pose,
                   config: PipelineConfig) -> tuple[np.ndarray, np.ndarray]:
     """Steps 1-2 of the module docstring: (indices (M,) into ``previous.points`` of the points followed into
-    ``grey`` (H, W) uint8, their pixels (M, 2) there)."""
+    ``image`` ((H, W) uint8: this frame's :func:`flow_image`), their pixels (M, 2) there)."""
     import cv2
 
     none = (np.zeros(0, int), np.zeros((0, 2)))
-    if grey.shape != previous.grey.shape or not len(previous):
+    if image.shape != previous.image.shape or not len(previous):
         return none
     start = camera.project(predicted.transform(previous.points))
-    h, w = grey.shape
+    h, w = image.shape
     inside = np.all(np.isfinite(start), axis=1) & (start[:, 0] >= 0) & (start[:, 0] <= w - 1) & \
         (start[:, 1] >= 0) & (start[:, 1] <= h - 1)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -116,11 +141,11 @@ def follow_points(previous: FollowedPoints, grey: np.ndarray, camera: Camera, pr
     for lv in np.unique(level):
         rows = idx[level == lv]
         s = SCALE_STEP ** float(lv)
-        template, target = previous.grey, grey
+        template, target = previous.image, image
         if lv != 0:
-            template = cv2.resize(previous.grey, None, fx=s, fy=s,
+            template = cv2.resize(previous.image, None, fx=s, fy=s,
                                   interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
-            template, target = _same_size(template, grey)
+            template, target = _same_size(template, image)
         # pixel centres at integers: x -> (x + 0.5) s - 0.5 in the rescaled image
         p0 = np.ascontiguousarray((previous.pixels[rows] + 0.5) * s - 0.5, np.float32).reshape(-1, 1, 2)
         guess = np.ascontiguousarray(start[rows], np.float32).reshape(-1, 1, 2)
@@ -147,14 +172,14 @@ def _same_size(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
                  for x in (a, b))
 
 
-def follow_on_edge(store: ReferenceStore, previous: FollowedPoints, grey: np.ndarray, camera: Camera,
+def follow_on_edge(store: ReferenceStore, previous: FollowedPoints, image: np.ndarray, camera: Camera,
                    predicted: Pose, query: Query, config: PipelineConfig) -> tuple[EdgeEstimate, FollowedPoints | None]:
     """The module docstring's three steps: an estimate on ``previous.edge`` (``success`` False with its reason when
     too few points follow, the PnP fails or a gate rejects it; ``timings["stage2_s"]`` its cost) and, on success,
     what the next frame follows (this frame's inliers)."""
     t0 = time.perf_counter()
     edge, refs = previous.edge, previous.references
-    idx, pixels = follow_points(previous, grey, camera, predicted, config)
+    idx, pixels = follow_points(previous, image, camera, predicted, config)
     points = previous.points[idx]
     pose, n_in, reason, inliers = solve_pnp_inliers(pixels, points, camera,
                                                     config.replace(pnp_max_error_px=config.follow_max_error_px))
@@ -177,15 +202,17 @@ def follow_on_edge(store: ReferenceStore, previous: FollowedPoints, grey: np.nda
     # A followed pixel is its point's pixel in the anchor frame moved by the flow: the anchor match's own error rides
     # along, the same for this frame as for the next, so it does not average down over the points as the PnP's
     # information matrix assumes (KITTI: followed fixes 0.1-0.2 cm "sigma" for 0.5-3 cm errors without it). The
-    # anchor fix's covariance, which that error made, is added to this one's.
+    # anchor fix's covariance, which that error made, is added to this one's, as a part it shares with every fix
+    # that follows the same anchor (like the references' part: a tracker must not average it away).
     covariance = u.covariance_en + previous.anchor_covariance_en
+    shared = u.reference_covariance_en + previous.anchor_covariance_en
     rot_err, confidence = rotation_score(store, prior, previous.direction, pose, n_in, refs, query, config)
     estimate = EdgeEstimate(edge, True, pose=pose, num_inliers=int(n_in), rotation_error_deg=rot_err,
                             confidence=confidence, fused_confidence=confidence, references=refs, timings={},
                             covariance_en=covariance, yaw_sigma_deg=u.yaw_sigma_deg,
-                            reference_covariance_en=u.reference_covariance_en)
-    following = FollowedPoints(grey, pixels[inliers], points[inliers], pose, edge, previous.direction, refs,
-                               previous.anchored, previous.anchor_covariance_en)
+                            reference_covariance_en=shared)
+    following = FollowedPoints(image, pixels[inliers], points[inliers], pose, edge, previous.direction, refs,
+                               previous.anchored, previous.anchor_covariance_en, previous.anchor_id)
     return result(estimate), following
 
 
@@ -195,4 +222,4 @@ def follow_min_points(previous: FollowedPoints, fraction: float, config: Pipelin
     return max(config.min_inliers, int(math.ceil(fraction * previous.anchored)))
 
 
-__all__ = ["FollowedPoints", "predicted_pose", "follow_points", "follow_on_edge", "follow_min_points"]
+__all__ = ["FollowedPoints", "flow_image", "predicted_pose", "follow_points", "follow_on_edge", "follow_min_points"]

@@ -128,7 +128,7 @@ class TrackerOptions:
     reference_correlation_m: float = 60.0
     junction_sigma_m: float = 3.0
     near_hint_sigma_m: float = 5.0
-    follow_max_gap_m: float = 3.0
+    follow_max_gap_m: float = 6.0
     follow_min_fraction: float = 0.5
 
     def __post_init__(self) -> None:

@@ -71,6 +71,7 @@ class Tracker:
         self._since_vision_m = 0.0                     # metres driven since vision last ran
         self._points: Any = None                       # what the next frame may follow (FollowedPoints)
         self._points_m = 0.0                           # metres driven since those points' frame
+        self._anchor: tuple[str, np.ndarray] | None = None   # (id, covariance) of the fix the last fix followed
 
     # ------------------------------------------------------------------ public
     def track(self, frames: Iterable[Frame | Query]) -> Iterator[Localisation]:
@@ -156,6 +157,12 @@ class Tracker:
                 jump = math.sqrt(0.5 * float(np.trace(self._bias + _reference_cov(fix))))
                 self.filter.diffuse(jump)
                 self.motion.P[:2, :2] += np.eye(2) * jump ** 2
+            elif self._anchor is not None and (following is None or following.anchor_id != self._anchor[0]):
+                # leaving the fixes that followed one anchor: the track carries that anchor's error, this fix does not
+                part = self._anchor[1]
+                self.filter.diffuse(math.sqrt(0.5 * max(float(np.trace(part)), 0.0)))
+                self.motion.P[:2, :2] += part
+            self._anchor = None
             fused_cov = self.filter.fix_covariance(cov)
             m2 = self.motion.mahalanobis2(xy, fused_cov)
             gate = chi2_2_quantile(o.fix_gate_probability)
@@ -174,6 +181,8 @@ class Tracker:
                 self.misses = 0
                 self._bias, self._bias_edge = _reference_cov(fix), fix.edge
                 self._set_points(following if following is not None else self.peng.followable(query, fix))
+                if following is not None:
+                    self._anchor = (following.anchor_id, np.asarray(following.anchor_covariance_en, float))
                 reason = ""
                 if following is not None:
                     self.counts["followed"] += 1
@@ -324,6 +333,7 @@ class Tracker:
         self.motion.reset(np.asarray(fix.position[:2], float), self.filter.fix_covariance(cov),
                           heading if heading is not None else 0.0, sigma if heading is not None else 180.0)
         self._bias, self._bias_edge = _reference_cov(fix), fix.edge
+        self._anchor = None
         self._set_points(self.peng.followable(query, fix))
         timings["filter_s"] += time.perf_counter() - t
         timings["total_s"] += time.perf_counter() - t
