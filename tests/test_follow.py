@@ -117,14 +117,16 @@ def test_a_different_image_size_or_no_points_follows_nothing(scene):
 
 
 def test_predicted_pose_keeps_the_previous_height_pitch_and_roll():
-    prev = FollowedPoints(np.zeros((4, 4), np.uint8), np.zeros((0, 2)), np.zeros((0, 3)), POSE_A, 0, "forward", (), 0, np.zeros((2, 2)), "a")
+    prev = FollowedPoints(np.zeros((4, 4), np.uint8), np.zeros((0, 2)), np.zeros((0, 3)), POSE_A, 0, "forward", (), 0,
+                          np.zeros((2, 2)), "a")
     p = predicted_pose(prev, np.array([3.0, 4.0]), 10.0)
     assert np.allclose(p.center, [3.0, 4.0, 1.6])
     assert np.allclose(p.R, camera_rotation(10.0, -1.0, 0.5), atol=1e-9)
 
 
 def test_the_fewest_points_a_follow_keeps():
-    prev = FollowedPoints(np.zeros((4, 4), np.uint8), np.zeros((0, 2)), np.zeros((0, 3)), POSE_A, 0, "forward", (), 200, np.zeros((2, 2)), "a")
+    prev = FollowedPoints(np.zeros((4, 4), np.uint8), np.zeros((0, 2)), np.zeros((0, 3)), POSE_A, 0, "forward", (), 200,
+                          np.zeros((2, 2)), "a")
     assert follow_min_points(prev, 0.5, PipelineConfig()) == 100
     assert follow_min_points(prev, 0.01, PipelineConfig()) == 12        # never below min_inliers
 

@@ -5,21 +5,23 @@ to centimetres and a degree, and the points that fixed the previous frame are mo
 features alone costs what the rest of stage 2 does (0.10 s of 0.28 s per KITTI frame, measured), while following a
 few hundred points by optical flow costs milliseconds. So:
 
-1. every inlier of the previous fix (its pixel and the metric cloud point it was matched to) is projected with the
+1. every correspondence the previous fix stood on (its pixel and its metric point: the PnP inliers' cloud points
+   and, on photo edges, the joint refinement's refined points, the near road included) is projected with the
    predicted pose: where the flow starts;
-2. pyramidal Lucas-Kanade flow (OpenCV) moves it from the previous frame's image into this one's (both locally
-   contrast-normalised, :func:`flow_image`: the flow assumes constant brightness, a camera's exposure does not
-   keep it), and back again: a point whose round trip misses its start by more than ``follow_max_fb_px`` (occluded, out of view, slid
-   along an edge) is dropped;
-3. PnP (the configured solver, RANSAC at ``pnp_max_error_px``) on the followed pixels and their cloud points, the
-   same sanity gates as stage 2 (height, distance from the edge), and the same uncertainty
-   (:func:`peng_geo.localise.uncertainty.fix_uncertainty`: the inliers at their measured reprojection sigma plus
-   the covariances of the references the points came from).
+2. pyramidal Lucas-Kanade flow (OpenCV) moves it from the previous frame's image, rescaled by the point's predicted
+   scale change, into this one's (both locally contrast-normalised, :func:`flow_image`: the flow assumes constant
+   brightness, a camera's exposure does not keep it), and back again: a point whose round trip misses its start by
+   more than ``follow_max_fb_px`` (occluded, out of view, slid along an edge) is dropped;
+3. PnP (the configured solver, RANSAC at ``follow_max_error_px``, 1 px: a flow point a pixel or two off is wrong,
+   not noisy) on the followed pixels and their points, the same sanity gates as stage 2 (height, distance from the
+   edge), and the same uncertainty (:func:`peng_geo.localise.uncertainty.fix_uncertainty`) plus the covariance of
+   the full fix whose points are followed (their errors ride along with every followed pixel), counted as a part
+   the fix shares with every other fix following the same points (``reference_covariance_en``).
 
 The points keep their cloud coordinates, the references' adjusted metric points (not a visual odometry's own
 triangulation), so a followed pose does not drift in scale or position: its error is the flow's sub-pixel error
-on top of the cloud's. Points leave the view as the camera drives on; the caller goes back to full stage 2 (SIFT)
-when too few are left (``TrackerOptions.follow_min_fraction``), which picks up the next references' points.
+on top of the fix it follows. Points leave the view as the camera drives on; the caller goes back to full stage 2
+(SIFT) when too few are left (``TrackerOptions.follow_min_fraction``), which picks up the next references' points.
 """
 from __future__ import annotations
 
@@ -41,13 +43,13 @@ from solvers import Camera, Pose, camera_rotation, yaw_pitch_roll_deg
 class FollowedPoints:
     """What a fixed frame hands its successor to follow (:func:`follow_on_edge`).
 
-    ``image`` (H, W) uint8: the frame's :func:`flow_image`; ``pixels`` (N, 2): the PnP inliers' pixels in it; ``points`` (N, 3):
-    their cloud points (local frame, metres); ``pose``: the frame's world-to-camera pose; ``edge``, ``direction``
-    and ``references``: the edge cloud the points belong to and the reference views they were matched through (their
-    covariances are the fix's references' part); ``anchored``: how many points the last descriptor fix (full stage
-    2) had, which the following frames' counts are compared with; ``anchor_covariance_en`` (2, 2; m^2): that fix's
-    own (pose solver's) horizontal covariance, which every fix following its points inherits and shares (see
-    :func:`follow_on_edge`); ``anchor_id``: that fix's query id."""
+    ``image`` (H, W) uint8: the frame's :func:`flow_image`; ``pixels`` (N, 2): the correspondences' pixels in it;
+    ``points`` (N, 3): their points (local frame, metres); ``pose``: the frame's world-to-camera pose; ``edge``,
+    ``direction`` and ``references``: the edge cloud the points belong to and the reference views they were matched
+    through (their covariances are the fix's references' part); ``anchored``: how many points the last descriptor
+    fix (full stage 2) had, which the following frames' counts are compared with; ``anchor_covariance_en`` (2, 2;
+    m^2): that fix's own (pose solver's) horizontal covariance, which every fix following its points inherits and
+    shares (see :func:`follow_on_edge`); ``anchor_id``: that fix's query id."""
 
     image: np.ndarray
     pixels: np.ndarray

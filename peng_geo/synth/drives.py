@@ -378,16 +378,21 @@ def _stop_arc(path: _Path, length_m: float, rng: np.random.Generator) -> float:
     return float(rng.uniform(lo, hi))
 
 
-def frame_times(path: _Path, v: np.ndarray, stop_arc: float, stop_s: float, rate_hz: float
+def frame_times(path: _Path, v: np.ndarray, stop_arc: float, stop_frames: int, rate_hz: float
                 ) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
     """Frames at ``rate_hz`` along the speed profile: their times (K,), camera arc (K,), and the standing interval
-    (start, end) seconds. Time between samples is that of constant acceleration, 2 ds / (v_i + v_i+1)."""
+    (start, end) seconds. Time between samples is that of constant acceleration, 2 ds / (v_i + v_i+1). The car
+    stands from when it reaches ``stop_arc`` until the ``stop_frames``-th frame after the first one it stands for,
+    so exactly ``stop_frames`` frames have not moved since the previous one (a stop of a fixed duration would give
+    one frame fewer or more, by the phase of the frame clock)."""
     n = len(v)
     arc = path.arc[:n]
     dt = 2.0 * np.diff(arc) / np.maximum(v[:-1] + v[1:], 1e-9)
     t = np.concatenate([[0.0], np.cumsum(dt)])
     i_stop = int(np.argmin(np.abs(arc - stop_arc)))
     t_stop = float(t[i_stop])
+    first = math.ceil(t_stop * rate_hz - 1e-9)               # the first frame the car stands for
+    stop_s = (first + stop_frames) / rate_hz - t_stop + 1e-6  # past the last standing frame's tick, never before it
     t[i_stop + 1:] += stop_s
     t_ext = np.concatenate([t[:i_stop + 1], [t_stop + stop_s], t[i_stop + 1:]])
     a_ext = np.concatenate([arc[:i_stop + 1], [arc[i_stop]], arc[i_stop + 1:]])
@@ -429,8 +434,8 @@ def plan_drive(graph: CityGraph, layout: CityLayout, spec: Difficulty, seed: int
     path = build_path(graph, layout, route, rng)
     stop_arc = _stop_arc(path, length_m, rng)
     v = speed_profile(path, length_m, stop_arc, rng)
-    stop_s = int(rng.integers(STOP_FRAMES[0], STOP_FRAMES[1] + 1)) / rate_hz
-    times, arcs, stop = frame_times(path, v, stop_arc, stop_s, rate_hz)
+    stop_frames = int(rng.integers(STOP_FRAMES[0], STOP_FRAMES[1] + 1))
+    times, arcs, stop = frame_times(path, v, stop_arc, stop_frames, rate_hz)
     n = len(times)
     standing = np.concatenate([[False], np.diff(arcs) == 0.0])
     scale = float(rng.normal(0.0, model.distance_scale_sigma))
