@@ -181,10 +181,9 @@ class Tracker:
                 self.misses = 0
                 self._bias, self._bias_edge = _reference_cov(fix), fix.edge
                 self._set_points(following if following is not None else self.peng.followable(query, fix))
-                if following is not None:
-                    self._anchor = (following.anchor_id, np.asarray(following.anchor_covariance_en, float))
                 reason = ""
                 if following is not None:
+                    self._anchor = (following.anchor_id, np.asarray(following.anchor_covariance_en, float))
                     self.counts["followed"] += 1
                     reason = (f"followed {len(following)} points of the previous fixed frame (of "
                               f"{following.anchored} at the last full stage 2)")
