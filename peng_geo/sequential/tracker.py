@@ -333,7 +333,9 @@ class Tracker:
                           heading if heading is not None else 0.0, sigma if heading is not None else 180.0)
         self._bias, self._bias_edge = _reference_cov(fix), fix.edge
         self._anchor = None
-        self._set_points(self.peng.followable(query, fix))
+        # Nothing checks a first fix yet, so the next frame runs full stage 2 rather than inheriting its error by
+        # following it (KITTI: frame 0's 5 cm carried into frames 1-5, 3.6-5.5 cm against their own 1.9-2.4 cm).
+        self._set_points(None)
         timings["filter_s"] += time.perf_counter() - t
         timings["total_s"] += time.perf_counter() - t
         self.tracking = True
