@@ -131,6 +131,14 @@ def test_the_fewest_points_a_follow_keeps():
     assert follow_min_points(prev, 0.01, PipelineConfig()) == 12        # never below min_inliers
 
 
+@pytest.mark.parametrize("bad", [dict(follow_min_fraction=1.5), dict(follow_max_gap_m=-1.0),
+                                 dict(follow_min_fraction=math.inf)])
+def test_tracker_follow_options_are_validated(bad):
+    from peng_geo.sequential import TrackerOptions
+    with pytest.raises(ConfigError, match=next(iter(bad))):
+        TrackerOptions(**bad)
+
+
 @pytest.mark.parametrize("bad", [dict(follow_window_px=20), dict(follow_window_px=1), dict(follow_levels=-1),
                                  dict(follow_max_fb_px=0.0), dict(follow_max_error_px=math.nan)])
 def test_follow_options_are_validated(bad):

@@ -95,9 +95,10 @@ class TrackerOptions:
             changes as the camera moves on, a Gauss-Markov process of this correlation (announced; 60 m is the
             GNSS correlation the references' adjustment assumes, ``AdjustOptions.gnss_correlation_m``).
         follow_max_gap_m: a frame needing vision at most this many metres after the last fixed frame first follows
-            that frame's PnP inliers into its image by optical flow (``PEnG.follow``, :mod:`peng_geo.localise
-            .follow`: no feature extraction, no search; 0: never, always full stage 2); farther, the views differ
-            too much for the flow.
+            the correspondences that frame's pose stood on into its image by optical flow (``PEnG.follow``,
+            :mod:`peng_geo.localise.follow`: no feature extraction, no search; 0: never, always full stage 2);
+            farther, the views differ too much for the flow. A first fix (or a relocalisation) is not followed:
+            the next frame runs full stage 2, since nothing has checked that fix yet.
         follow_min_fraction: a follow is used only if it keeps at least this fraction of the points of the last
             full stage-2 fix (and ``PipelineConfig.min_inliers``); with fewer left (the camera has driven past
             them), full stage 2 runs and picks up the next references' points.
