@@ -120,8 +120,9 @@ class EdgeEstimate:
     (:mod:`peng_geo.localise.uncertainty`); None / NaN where the path has no pose information to give one (the
     paper's relative variant); ``reference_covariance_en`` the part of it that comes from the references (shared by
     every fix on the same references, so not averaged away by repeating them). ``direction``: the way the query was
-    taken to face along the edge ("forward", "backward"; "" where the path does not say); ``inliers``: the PnP's
-    inlier correspondences, on the paths that solve one against an edge cloud (what a tracker's next frame follows:
+    taken to face along the edge ("forward", "backward"; "" where the path does not say); ``inliers``: the
+    correspondences the pose stands on (the PnP's inliers against an edge cloud, or the joint refinement's refined
+    points where it ran), on the paths that solve against an edge cloud (what a tracker's next frame follows:
     :mod:`peng_geo.localise.follow`), else None.
     """
 
@@ -237,6 +238,6 @@ def failed(query_id: str, reason: str, **extra: Any) -> Localisation:
     return Localisation(query_id=query_id, success=False, reason=reason, **extra)
 
 
-__all__ = ["GnssFix", "Truth", "Query", "QueryError", "Candidate", "Correspondences", "EdgeEstimate", "Localisation", "failed",
-           "semi_major_sigma",
+__all__ = ["GnssFix", "Truth", "Query", "QueryError", "Candidate", "Correspondences", "EdgeEstimate", "Localisation",
+           "failed", "semi_major_sigma",
            "ImageInput"]

@@ -138,13 +138,21 @@ class PEnG:
         start = time.perf_counter()
         try:
             return self._localise(query, start)
-        except EXPECTED_ERRORS as exc:   # a malformed query or a graph corner case, not a crash
-            return failed(query.id, f"{type(exc).__name__}: {exc}", timings={"total_s": time.perf_counter() - start})
-        except Exception as exc:         # a bug: kept with its traceback, so one query cannot lose the batch
-            if self.strict:
-                raise
-            return failed(getattr(query, "id", "query"), f"internal error: {type(exc).__name__}: {exc}",
-                          timings={"total_s": time.perf_counter() - start}, error_traceback=traceback.format_exc())
+        except Exception as exc:
+            return self._failure(query, exc, start)
+
+    def _failure(self, query: Query, exc: Exception, start: float) -> Localisation:
+        """The failed result of an exception raised while localising ``query`` (called from an ``except``): an
+        expected one (:data:`~peng_geo.errors.EXPECTED_ERRORS`: a malformed query or a graph corner case) with its
+        reason; an unexpected one (a bug) re-raised when ``strict``, else kept with its traceback, so one query
+        cannot lose the batch."""
+        total = {"total_s": time.perf_counter() - start}
+        if isinstance(exc, EXPECTED_ERRORS):
+            return failed(query.id, f"{type(exc).__name__}: {exc}", timings=total)
+        if self.strict:
+            raise exc
+        return failed(getattr(query, "id", "query"), f"internal error: {type(exc).__name__}: {exc}", timings=total,
+                      error_traceback=traceback.format_exc())
 
     def _localise(self, query: Query, start: float) -> Localisation:
         """:meth:`localise_query` without its handlers: features, then graph search or the hloc-style peer."""
@@ -307,13 +315,8 @@ class PEnG:
             timings = {"extract_s": extract_s, **result.timings}
             timings["total_s"] = extract_s + timings.get("stage2_s", 0.0)
             return _with(result, timings=timings)
-        except EXPECTED_ERRORS as exc:
-            return failed(query.id, f"{type(exc).__name__}: {exc}", timings={"total_s": time.perf_counter() - start})
         except Exception as exc:
-            if self.strict:
-                raise
-            return failed(getattr(query, "id", "query"), f"internal error: {type(exc).__name__}: {exc}",
-                          timings={"total_s": time.perf_counter() - start}, error_traceback=traceback.format_exc())
+            return self._failure(query, exc, start)
 
     def followable(self, query: Query, fix: Localisation) -> FollowedPoints | None:
         """What the next frame of a sequence can follow from ``fix``, the result of this query (:meth:`follow`):
@@ -351,15 +354,8 @@ class PEnG:
                               timings=timings, assumed=assumed), None
             fix = self._fix(query, (), (est,), est, est.pose.center, est.confidence, None, timings, pose=est.pose)
             return _with(fix, assumed=assumed), following
-        except EXPECTED_ERRORS as exc:
-            return failed(query.id, f"{type(exc).__name__}: {exc}",
-                          timings={"total_s": time.perf_counter() - start}), None
         except Exception as exc:
-            if self.strict:
-                raise
-            return failed(getattr(query, "id", "query"), f"internal error: {type(exc).__name__}: {exc}",
-                          timings={"total_s": time.perf_counter() - start},
-                          error_traceback=traceback.format_exc()), None
+            return self._failure(query, exc, start), None
 
     def _directions(self, edge: int, query: Query) -> list[str]:
         """The way(s) the query may face along ``edge``: the compass decides; without one, both are tried."""

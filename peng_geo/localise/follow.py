@@ -183,8 +183,7 @@ def follow_on_edge(store: ReferenceStore, previous: FollowedPoints, image: np.nd
     edge, refs = previous.edge, previous.references
     idx, pixels = follow_points(previous, image, camera, predicted, config)
     points = previous.points[idx]
-    pose, n_in, reason, inliers = solve_pnp_inliers(pixels, points, camera,
-                                                    config.replace(pnp_max_error_px=config.follow_max_error_px))
+    pose, n_in, reason, inliers = solve_pnp_inliers(pixels, points, camera, config, config.follow_max_error_px)
 
     def result(estimate: EdgeEstimate) -> EdgeEstimate:
         estimate.timings["stage2_s"] = time.perf_counter() - t0

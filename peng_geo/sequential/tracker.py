@@ -58,6 +58,7 @@ class Tracker:
         self.graph = peng.store.graph
         self.filter = GraphParticleFilter(self.graph, self.options)
         self.motion = DeadReckoning()
+        self._gate = chi2_2_quantile(self.options.fix_gate_probability)   # squared Mahalanobis bound of a fix
         self.tracking = False
         self.misses = 0
         self.first_fix: tuple[int, float] | None = None
@@ -165,9 +166,8 @@ class Tracker:
             self._anchor = None
             fused_cov = self.filter.fix_covariance(cov)
             m2 = self.motion.mahalanobis2(xy, fused_cov)
-            gate = chi2_2_quantile(o.fix_gate_probability)
             timings["filter_s"] += time.perf_counter() - t
-            if m2 <= gate:
+            if m2 <= self._gate:
                 t = time.perf_counter()
                 self.motion.update(xy, fused_cov, fix.yaw_deg, fix.yaw_sigma_deg)
                 if not self.filter.update_fix(xy, cov, fix.yaw_deg, fix.yaw_sigma_deg).accepted:
@@ -191,7 +191,7 @@ class Tracker:
                                     reason=reason)
             self._set_points(None)          # a rejected fix: its points may be the wrong edge's
             why = (f"fix rejected by the gate: squared Mahalanobis distance {m2:.1f} to the prediction > "
-                   f"{gate:.1f} (edge {fix.edge}: most likely the wrong edge)")
+                   f"{self._gate:.1f} (edge {fix.edge}: most likely the wrong edge)")
         else:
             why = f"image: {fix.reason}"
         self.misses += 1
@@ -225,7 +225,7 @@ class Tracker:
             return True
         own = self._fix_cov(fix, [])
         m2 = self.motion.mahalanobis2(np.asarray(fix.position[:2], float), self.filter.fix_covariance(own))
-        return m2 <= chi2_2_quantile(self.options.fix_gate_probability)
+        return m2 <= self._gate
 
     def _set_points(self, points: Any) -> None:
         """What the next frame may follow (a :class:`peng_geo.localise.follow.FollowedPoints`, or None)."""
