@@ -23,6 +23,7 @@ from peng_geo.fileio import atomic_write_bytes
 from peng_geo.geo import wrap_deg
 from solvers import Camera, Pose
 from solvers.geometry import camera_rotation, yaw_pitch_roll_deg  # noqa: F401  (the kernel's; re-exported here)
+from solvers.vanishing import AttitudeEstimate, vertical_attitude
 
 
 def load_image(path: str | Path, *, max_pixels: int | None = None, min_side: int | None = None) -> np.ndarray:
@@ -162,3 +163,33 @@ def perspective_crop(pano: np.ndarray, pano_yaw_deg: float, hfov_deg: float | No
     map_y = ((90.0 - elevation) / 180.0 * pano_h - 0.5).astype(np.float32)
     image = cv2.remap(pano, map_x, map_y, interpolation, borderMode=cv2.BORDER_WRAP)
     return Crop(image=image, camera=camera, pose=Pose(R, np.zeros(3)))
+
+
+#: Images are searched for line segments at most this many pixels on their long side (a 3072 px photo's segments
+#: are found at half size and scaled back: the same edges, a quarter of the time).
+LINE_DETECTION_MAX_SIDE = 1600
+
+
+def line_segments(gray: np.ndarray) -> np.ndarray:
+    """Straight line segments (N, 4) ``x1, y1, x2, y2`` in the pixels of ``gray`` (H, W) uint8 (OpenCV's LSD
+    detector, on a copy shrunk to :data:`LINE_DETECTION_MAX_SIDE` when larger)."""
+    if gray.ndim != 2:
+        raise ImageError(f"line_segments needs a single-channel image, got shape {gray.shape}")
+    scale = min(1.0, LINE_DETECTION_MAX_SIDE / max(gray.shape))
+    small = gray if scale == 1.0 else cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    found = cv2.createLineSegmentDetector().detect(np.ascontiguousarray(small, dtype=np.uint8))[0]
+    if found is None:
+        return np.zeros((0, 4))
+    # a pixel centre at (x, y) of the small image is at ((x + 0.5) / scale - 0.5) in the full one
+    return (found.reshape(-1, 4).astype(float) + 0.5) / scale - 0.5
+
+
+def image_attitude(image: np.ndarray, camera: Camera, pitch_deg: float, roll_deg: float,
+                   prior_sigma_deg: float) -> AttitudeEstimate:
+    """A photo's pitch and roll from its vertical lines (``solvers.vanishing.vertical_attitude``) around the
+    metadata's (degrees, one sigma ``prior_sigma_deg``). ``image`` (H, W, 3) RGB or (H, W) grey uint8; ``camera``
+    its intrinsics (rescaled when the image's size differs)."""
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    h, w = gray.shape[:2]
+    cam = camera if camera.size == (w, h) else camera.scaled(w, h)
+    return vertical_attitude(line_segments(gray), cam, pitch_deg, roll_deg, prior_sigma_deg=prior_sigma_deg)

@@ -291,19 +291,21 @@ def test_spacing_ratios_measured_from_the_store_match_the_true_spacing(tiny_stor
 
 
 @pytest.mark.slow
-def test_photos_register_with_their_own_cameras_and_a_searched_pitch_and_roll(photo_dir):  # noqa: F811
+def test_photos_register_with_their_own_cameras_and_an_attitude_from_their_lines(photo_dir):  # noqa: F811
     """Reference photos at varied FOV, principal point, pitch (-5 to 15 deg) and roll, registered over every 6th
-    node (truth: the manifest's true minus stored position) three ways. Projected with each photo's own camera from
-    graph.json, searching pitch and roll (the default), they land on their tile within 1 m far more often than with
-    one assumed camera (a 90 deg level pinhole). And the stored pitch and roll are ~1 deg off, which moves a photo's
-    ground 10-20 m ahead by metres: the search places the camera clearly closer than the stored attitude as given.
-    (Measured: 14 of 24 within 1 m with their own cameras, 4 assumed; median 0.72 m searched against 2.04 m stored.)"""
+    node (truth: the manifest's true minus stored position) four ways. The stored pitch and roll are ~1 deg off,
+    which moves a photo's ground 10-20 m ahead by metres. Projected with each photo's own camera from graph.json and
+    its pitch and roll from its vertical lines (the default), they land on their tile far closer than with the
+    correlation search over pitch and roll alone, which is itself closer than the stored attitude as given; and with
+    their own cameras far more often than with one assumed camera (a 90 deg level pinhole). (Measured on the whole
+    city: median 0.25 m with the lines, 0.84 m with the search alone; on these 24 nodes see the assertions.)"""
     from peng_geo.refine.satellite import PhotoGeometry
 
     city = load_synth_city(photo_dir)
     graph = load_graph(photo_dir / "graph.json")
-    ways = {"search": (SatelliteOptions(), True), "stored": (SatelliteOptions(attitude_range_deg=0.0), True),
-            "assumed": (SatelliteOptions(), False)}
+    ways = {"lines": (SatelliteOptions(), True), "search": (SatelliteOptions(attitude_from_lines=False), True),
+            "stored": (SatelliteOptions(attitude_from_lines=False, attitude_range_deg=0.0), True),
+            "assumed": (SatelliteOptions(attitude_from_lines=False), False)}
     err: dict[str, list[float]] = {name: [] for name in ways}
     for n in city.nodes[::6]:
         street, tile = load_image(n.image), load_image(n.satellite)
@@ -316,6 +318,9 @@ def test_photos_register_with_their_own_cameras_and_a_searched_pitch_and_roll(ph
             err[name].append(float(np.linalg.norm(r.offset_m - truth)) if r.accepted else np.inf)
     close = {name: int(np.sum(np.array(e) < 1.0)) for name, e in err.items()}
     assert close["search"] >= 0.25 * len(city.nodes[::6]) and close["search"] >= 2 * close["assumed"], close
+    assert close["lines"] >= close["search"], close
+    med = {name: float(np.median(e)) for name, e in err.items()}
+    assert med["lines"] < 0.5 and med["lines"] < 0.6 * med["search"], med
     med = {name: float(np.median(e)) for name, e in err.items()}
     assert med["search"] < 0.6 * med["stored"], med
 

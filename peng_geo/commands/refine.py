@@ -40,6 +40,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--photo-pitch", type=float_type(minimum=-80, maximum=30), default=0.0,
                    help="perspective reference photos without a pitch in graph.json: tilt up, degrees (negative "
                    "looks down; default 0); photos with pitch/roll/height use their own")
+    p.add_argument("--no-line-attitude", action="store_true",
+                   help="perspective photos: take pitch and roll from the metadata (and the correlation search) only, "
+                        "not first from the photo's vertical lines (its vertical vanishing point)")
     p.add_argument("--orthophoto", type=Path, default=None, metavar="FILE_OR_DIR",
                    help="cut every node's satellite tile from this orthophoto instead of graph.json's tiles: a "
                    "GeoTIFF in any CRS, or a folder of XYZ (Web Mercator) tiles {z}/{x}/{y}.png|jpg; nodes outside "
@@ -79,7 +82,8 @@ def _run(args: argparse.Namespace) -> int:
     from peng_geo.scheduler import check_scheduler
     scheduler = check_scheduler(args.scheduler)     # a bad or silent address fails now, not after phase 0
     from peng_geo.refine import AdjustOptions, RefineOptions, SatelliteOptions, refine_city   # slow: after the checks
-    opts = RefineOptions(satellite=SatelliteOptions(photo_hfov_deg=args.photo_fov, photo_pitch_deg=args.photo_pitch),
+    opts = RefineOptions(satellite=SatelliteOptions(photo_hfov_deg=args.photo_fov, photo_pitch_deg=args.photo_pitch,
+                                                    attitude_from_lines=not args.no_line_attitude),
                          adjust=AdjustOptions(gnss_sigma_m=args.gnss_sigma, yaw_sigma_deg=args.yaw_sigma,
                                               use_relative=not args.no_relative, use_scale=not args.no_scale),
                          camera_height_m=args.camera_height, junctions=not args.no_junctions,

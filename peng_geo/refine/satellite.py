@@ -33,6 +33,7 @@ import numpy as np
 from peng_geo.errors import RefineError
 from peng_geo.geo import wrap_deg
 from peng_geo.graph.camera import NodeCamera, photo_camera
+from peng_geo.imagery import image_attitude
 from solvers import Camera
 
 
@@ -59,6 +60,8 @@ class SatelliteOptions:
     photo_pitch_deg: float = 0.0          # and tilt up, [-80, 30] deg (negative: looking down at the road)
     attitude_range_deg: float = 2.0       # photos: search the metadata's pitch, then roll, then pitch again, +- this
     attitude_step_deg: float = 0.5        # in these steps (0 range: no search; see register_to_tile)
+    attitude_from_lines: bool = True      # photos: pitch and roll from their vertical lines first (image_attitude),
+    attitude_prior_sigma_deg: float = 2.0  # the metadata's as a prior of this sigma
 
     def __post_init__(self) -> None:
         checks = {"m_per_px": self.m_per_px > 0, "max_radius_m": self.max_radius_m > self.min_radius_m >= 0,
@@ -69,7 +72,8 @@ class SatelliteOptions:
                   "photo_hfov_deg": self.photo_hfov_deg is None or 10.0 <= self.photo_hfov_deg <= 170.0,
                   "photo_pitch_deg": -80.0 <= self.photo_pitch_deg <= 30.0,
                   "attitude_range_deg": 0.0 <= self.attitude_range_deg <= 10.0,
-                  "attitude_step_deg": self.attitude_step_deg > 0}
+                  "attitude_step_deg": self.attitude_step_deg > 0,
+                  "attitude_prior_sigma_deg": 0.0 < self.attitude_prior_sigma_deg <= 20.0}
         ranges = {"photo_hfov_deg": " (allowed: 10 to 170 degrees, or None)",
                   "photo_pitch_deg": " (allowed: -80 to 30 degrees)"}
         for name, ok in checks.items():
@@ -253,8 +257,10 @@ def register_to_tile(street_rgb: np.ndarray, tile_rgb: np.ndarray, yaw_deg: floa
             return _rejected(f"the photo shows (almost) no ground {opts.min_radius_m:g}-{opts.max_radius_m:g} m from "
                              f"the camera at pitch {photo.pitch_deg:g} deg and FOV {photo.camera.hfov_deg:g} deg; "
                              "check its pitch (or --photo-pitch) and its intrinsics (or --photo-fov)")
-    if not is_panorama(street) and opts.attitude_range_deg > 0:
-        photo = _attitude_search(street, tile_g, annulus, yaw_deg, camera_height_m, opts, photo)
+    if not is_panorama(street):
+        photo, search_range = _photo_attitude(street, photo, opts)
+        if search_range > 0:
+            photo = _attitude_search(street, tile_g, annulus, yaw_deg, camera_height_m, opts, photo, search_range)
     search = _YawSearch(street, tile_g, annulus, yaw_deg, camera_height_m, opts, photo)
     k, yaws, heights = search.run()
     shift_px, height, ratio, shape_cov = max(search.found.values(), key=lambda f: f[1])
@@ -324,17 +330,32 @@ class _YawSearch:
         return 1, fine, heights
 
 
+def _photo_attitude(street: np.ndarray, photo: PhotoGeometry, opts: SatelliteOptions) -> tuple[PhotoGeometry, float]:
+    """The photo's pitch and roll from its vertical lines (``attitude_from_lines``; the metadata's as the prior), and
+    how far (degrees) the correlation search should still look around them: three of the estimate's sigmas, within
+    ``attitude_range_deg``; 0 (no search) when that is below one search step. Measured on the synthetic photo city
+    (stored attitude ~1 deg off; 71 photos): registrations 0.82 m off at the median with the search alone, 0.25 m
+    with the lines, in a third of the time; the search then only serves photos without vertical structure."""
+    if not opts.attitude_from_lines:
+        return photo, opts.attitude_range_deg
+    tilt = image_attitude(street.astype(np.uint8), photo.camera, photo.pitch_deg, photo.roll_deg,
+                          opts.attitude_prior_sigma_deg)
+    reach = min(3.0 * max(tilt.sigma_deg), opts.attitude_range_deg)
+    return replace(photo, pitch_deg=tilt.pitch_deg, roll_deg=tilt.roll_deg), \
+        (reach if reach >= opts.attitude_step_deg else 0.0)
+
+
 def _attitude_search(street: np.ndarray, tile_g: np.ndarray, annulus: np.ndarray, yaw_deg: float,
-                     height_m: float, opts: SatelliteOptions, photo: PhotoGeometry) -> PhotoGeometry:
+                     height_m: float, opts: SatelliteOptions, photo: PhotoGeometry, range_deg: float) -> PhotoGeometry:
     """The photo's pitch and roll that make its ground projection correlate best with the tile, searched around the
-    metadata's (pitch, then roll, then pitch, each over +-``attitude_range_deg`` in ``attitude_step_deg``) at the
+    given ones (pitch, then roll, then pitch, each over +-``range_deg`` in ``attitude_step_deg``) at the
     best yaw of a first yaw search. Why: the ground 10-20 m ahead of a camera 2.5 m up is seen 7-14 deg below the
     horizon, so 1 deg of pitch error moves it 1.5-3 m (measured on the synthetic photo city, stored attitude 1 deg
     off: registrations 1.76 m off at the median; with the true attitude 0.14 m; with this search 0.68 m)."""
     first = _YawSearch(street, tile_g, annulus, yaw_deg, height_m, opts, photo)
     first.run()
     best_yaw = yaw_deg + float(max(first.found, key=lambda y: first.found[y][1]))
-    offsets = np.arange(-opts.attitude_range_deg, opts.attitude_range_deg + 1e-9, opts.attitude_step_deg)
+    offsets = np.arange(-range_deg, range_deg + 1e-9, opts.attitude_step_deg)
     for field in ("pitch_deg", "roll_deg", "pitch_deg"):
         base = getattr(photo, field)
         candidates = [replace(photo, **{field: base + float(o)}) for o in offsets]
