@@ -356,17 +356,31 @@ def triangulate_ml(obs: Observations, views: list[View], n_points: int, max_erro
 @dataclass(frozen=True)
 class PosePriors:
     """Metadata as priors on the poses of a bundle adjustment: per view a centre (3,) and a world-to-camera rotation
-    (3, 3) with 1-sigma errors ``sigma_center_m`` (per axis, metres) and ``sigma_rotation_deg`` (per axis)."""
+    (3, 3) with 1-sigma errors ``sigma_center_m`` (per axis, metres) and ``sigma_rotation_deg`` (the heading: the
+    rotation about the world's vertical, z). ``sigma_tilt_deg`` the tilt's (rotations about the horizontal axes:
+    pitch and roll), one value or one per view (V,); None: ``sigma_rotation_deg`` too. Why apart: a compass and an
+    accelerometer (or a photo's vertical lines) are different sensors, a degree apart in accuracy."""
 
     centers: np.ndarray          # (V, 3)
     rotations: np.ndarray        # (V, 3, 3)
     sigma_center_m: float
     sigma_rotation_deg: float
+    sigma_tilt_deg: np.ndarray | float | None = None
 
     def __post_init__(self) -> None:
-        if not (self.sigma_center_m > 0 and self.sigma_rotation_deg > 0):
+        tilt = self.tilt_sigmas_deg(len(np.asarray(self.centers).reshape(-1, 3)))
+        if not (self.sigma_center_m > 0 and self.sigma_rotation_deg > 0 and np.all(tilt > 0)):
             raise SolverInputError(f"prior sigmas must be positive, got {self.sigma_center_m} m, "
-                                   f"{self.sigma_rotation_deg} deg")
+                                   f"{self.sigma_rotation_deg} deg, tilt {self.sigma_tilt_deg} deg")
+
+    def tilt_sigmas_deg(self, n_views: int) -> np.ndarray:
+        """The tilt sigma of every view (V,), degrees."""
+        tilt = self.sigma_rotation_deg if self.sigma_tilt_deg is None else self.sigma_tilt_deg
+        out = np.broadcast_to(np.asarray(tilt, float), (n_views,)).copy() if np.ndim(tilt) == 0 else \
+            np.asarray(tilt, float).reshape(-1)
+        if len(out) != n_views:
+            raise SolverInputError(f"sigma_tilt_deg has {len(out)} values for {n_views} views")
+        return out
 
 
 def bundle_adjust_images(points: np.ndarray, obs: Observations, views: list[View], loss_scale_px: float = 1.0,
@@ -457,7 +471,12 @@ def _adjust_poses(points: np.ndarray, obs: Observations, cams: list, poses: list
     C0 = np.stack([p.center for p in poses])
     prior_R = np.asarray(priors.rotations, float).reshape(n_v, 3, 3)
     prior_C = np.asarray(priors.centers, float).reshape(n_v, 3)
-    s_c, s_r = float(priors.sigma_center_m), float(np.radians(priors.sigma_rotation_deg))
+    s_c = float(priors.sigma_center_m)
+    # The rotation prior in the world frame: Rp^T rotvec(R Rp^T) is the world-axis rotation taking the prior to R,
+    # its x, y the tilt and its z the heading, each in units of its own sigma (per view (V, 3), radians).
+    s_rot = np.radians(np.column_stack([priors.tilt_sigmas_deg(n_v), priors.tilt_sigmas_deg(n_v),
+                                        np.full(n_v, priors.sigma_rotation_deg)]))
+    to_world = np.transpose(prior_R, (0, 2, 1))
     X = points[obs.point]
 
     def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -469,12 +488,14 @@ def _adjust_poses(points: np.ndarray, obs: Observations, cams: list, poses: list
         t = -np.einsum("vij,vj->vi", R, C)
         r_px = _residuals(points, obs, intr, R, t, clamp=True).ravel() / scale_px
         r_c = ((C - prior_C) / s_c).ravel()
-        r_r = (Rotation.from_matrix(np.einsum("vij,vkj->vik", R, prior_R)).as_rotvec() / s_r).ravel()
+        w_cam = Rotation.from_matrix(np.einsum("vij,vkj->vik", R, prior_R)).as_rotvec()
+        r_r = (np.einsum("vij,vj->vi", to_world, w_cam) / s_rot).ravel()
         return np.concatenate([r_px, r_c, r_r])
 
     def jacobian(x: np.ndarray) -> np.ndarray:
         """d pixel / d (rotation increment, centre) with the small-angle rotation derivative d Xc / d w = -[Xc]x
-        (increments stay near a milliradian); the priors' derivatives are their inverse sigmas."""
+        (increments stay near a milliradian); the centre priors' derivatives are their inverse sigmas, the rotation
+        priors' the world-frame rotation Rp^T scaled by theirs."""
         R, C = unpack(x)
         Rv = R[obs.view]
         Xc = np.einsum("mij,mj->mi", Rv, X - C[obs.view])
@@ -495,7 +516,7 @@ def _adjust_poses(points: np.ndarray, obs: Observations, cams: list, poses: list
         for v in range(n_v):
             for b in range(3):
                 J[2 * m + 3 * v + b, 6 * v + 3 + b] = 1.0 / s_c
-                J[2 * m + 3 * n_v + 3 * v + b, 6 * v + b] = 1.0 / s_r
+            J[2 * m + 3 * n_v + 3 * v: 2 * m + 3 * n_v + 3 * v + 3, 6 * v: 6 * v + 3] = to_world[v] / s_rot[v][:, None]
         return J
 
     sol = least_squares(residuals, np.zeros(6 * n_v), jac=jacobian, loss=loss, f_scale=1.0, method="trf",

@@ -18,6 +18,7 @@ from peng_geo.imagery import camera_rotation, yaw_pitch_roll_deg
 from peng_geo.references.covisibility import frustum_overlap
 from peng_geo.references.views import ViewOptions, view_assumptions, views_of_node
 from solvers import Camera, Observations, Pose, PosePriors, bundle_adjust_with_priors, rotation_error_deg
+from solvers.errors import SolverInputError
 from solvers.tracks import query_only_tracks, refine_query, refine_query_pose
 
 
@@ -132,6 +133,37 @@ def test_bundle_adjustment_with_priors_corrects_a_wrong_rotation():
     assert rotation_error_deg(poses[1].R, truth[1].R) < 0.1
     assert max(np.linalg.norm(p.center - t.center) for p, t in zip(poses, truth)) < 0.02
     assert np.median(err) < 0.6
+
+
+def test_bundle_adjustment_priors_hold_the_tilt_and_the_heading_apart():
+    """Cameras pitched 12 deg up (so no camera axis is the world's vertical), one with its heading 0.6 deg off and
+    its tilt right; the pixels weighted down 30x (``scale_px``: weak image evidence, as an edge of few far points
+    gives) so that the priors decide. A tight tilt prior (0.05 deg, a photo's vertical lines) with a loose heading
+    prior (3 deg, a compass) lets the images correct the heading while the tilt stays put; one tight sigma on every
+    axis (the single-sigma prior) holds the wrong heading instead."""
+    from solvers import triangulate_ml
+
+    rng = np.random.default_rng(5)
+    cam = Camera.from_fov(80.0, 1000, 600)
+    truth = [Pose.from_center(camera_rotation(0.0, 12.0, 0.0), np.array([0.0, y, 1.65])) for y in (0.0, 4.0, 8.0)]
+    X = _scene(rng)
+    obs = _observe(X, [(cam, p) for p in truth], rng, 0.3)
+    meta = list(truth)
+    meta[1] = Pose.from_center(camera_rotation(0.6, 12.0, 0.0), truth[1].center)
+    X0, _, kept = triangulate_ml(obs, [(cam, p) for p in meta], len(X), 8.0, 0.0)
+    views = [(cam, p) for p in meta]
+    centres, rotations = np.stack([p.center for p in meta]), np.stack([p.R for p in meta])
+    split = PosePriors(centres, rotations, 0.005, 3.0, sigma_tilt_deg=np.full(3, 0.05))
+    _, poses, _ = bundle_adjust_with_priors(np.nan_to_num(X0), obs.subset(kept), views, split, scale_px=30.0)
+    yaw, pitch, roll = yaw_pitch_roll_deg(poses[1].R)
+    assert abs(yaw) < 0.2 and abs(pitch - 12.0) < 0.05 and abs(roll) < 0.05, (yaw, pitch, roll)
+    single = PosePriors(centres, rotations, 0.005, 0.05)
+    _, held, _ = bundle_adjust_with_priors(np.nan_to_num(X0), obs.subset(kept), views, single, scale_px=30.0)
+    assert abs(yaw_pitch_roll_deg(held[1].R)[0]) > 0.4
+    with pytest.raises(SolverInputError, match="3 views"):
+        PosePriors(centres, rotations, 0.005, 3.0, sigma_tilt_deg=np.full(2, 0.05))
+    with pytest.raises(SolverInputError, match="positive"):
+        PosePriors(centres, rotations, 0.005, 3.0, sigma_tilt_deg=0.0)
 
 
 def test_bundle_adjustment_from_images_removes_a_chain_drift():

@@ -299,21 +299,24 @@ def test_photos_register_with_their_own_cameras_and_an_attitude_from_their_lines
     correlation search over pitch and roll alone, which is itself closer than the stored attitude as given; and with
     their own cameras far more often than with one assumed camera (a 90 deg level pinhole). (Measured on the whole
     city: median 0.25 m with the lines, 0.84 m with the search alone; on these 24 nodes see the assertions.)"""
+    from peng_geo.refine.attitude import photo_attitude, with_line_attitudes
     from peng_geo.refine.satellite import PhotoGeometry
 
     city = load_synth_city(photo_dir)
     graph = load_graph(photo_dir / "graph.json")
-    ways = {"lines": (SatelliteOptions(), True), "search": (SatelliteOptions(attitude_from_lines=False), True),
-            "stored": (SatelliteOptions(attitude_from_lines=False, attitude_range_deg=0.0), True),
-            "assumed": (SatelliteOptions(attitude_from_lines=False), False)}
+    ways = {"lines": (SatelliteOptions(), True), "search": (SatelliteOptions(), True),
+            "stored": (SatelliteOptions(attitude_range_deg=0.0), True), "assumed": (SatelliteOptions(), False)}
     err: dict[str, list[float]] = {name: [] for name in ways}
     for n in city.nodes[::6]:
         street, tile = load_image(n.image), load_image(n.satellite)
         truth = n.pose.center[:2] - n.satellite_centre_xy
+        tilted = with_line_attitudes(graph, {n.index: photo_attitude(street, graph.cameras[n.index], 2.0)})
         for name, (opts, own_camera) in ways.items():
-            photo = PhotoGeometry.resolve(graph.cameras[n.index], street.shape[1::-1], opts) if own_camera else None
-            if photo is not None:
+            camera = (tilted if name == "lines" else graph).cameras[n.index]
+            photo = PhotoGeometry.resolve(camera, street.shape[1::-1], opts) if own_camera else None
+            if photo is not None and name != "lines":
                 assert photo.camera.size == (1024, 768) and np.isclose(photo.pitch_deg, n.stored_pitch_deg)
+                assert photo.attitude_sigma_deg is None       # unknown: the search covers attitude_range_deg
             r = register_to_tile(street, tile, n.stored_yaw_deg, 2.5, opts, photo)
             err[name].append(float(np.linalg.norm(r.offset_m - truth)) if r.accepted else np.inf)
     close = {name: int(np.sum(np.array(e) < 1.0)) for name, e in err.items()}
@@ -321,15 +324,16 @@ def test_photos_register_with_their_own_cameras_and_an_attitude_from_their_lines
     assert close["lines"] >= close["search"], close
     med = {name: float(np.median(e)) for name, e in err.items()}
     assert med["lines"] < 0.5 and med["lines"] < 0.6 * med["search"], med
-    med = {name: float(np.median(e)) for name, e in err.items()}
     assert med["search"] < 0.6 * med["stored"], med
 
 
 @pytest.mark.slow
-def test_a_refined_photo_city_keeps_its_cameras_and_cuts_the_references_error(photo_dir, tmp_path):  # noqa: F811
+def test_a_refined_photo_city_keeps_its_cameras_tilts_them_by_their_lines_and_cuts_the_errors(  # noqa: F811
+        photo_dir, tmp_path):
     """Refining a photo city without a store (satellite only) uses most registrations, writes a city that loads as a
-    synthetic city (the refined manifest keeps the photo fields), keeps the photos' posed cameras, and cuts the
-    references' position error against the truth. Two edges (29 nodes) of the photo city, not all 141: the
+    synthetic city (the refined manifest keeps the photo fields), keeps the photos' posed cameras (intrinsics,
+    height), replaces their stored pitch and roll (~1 deg off) by their lines' with a sigma that covers the truth,
+    and cuts the references' position error against the truth. Two edges (29 nodes) of the photo city, not all 141: the
     registrations are per node, so the whole city tells nothing more (measured: 17 of 29 used, median error 1.19 m ->
     0.49 m; the whole city: 101 of 141, 1.87 m -> 0.55 m, in 178 s instead of 31 s)."""
     from peng_geo.evaluate import reference_position_errors
@@ -342,7 +346,19 @@ def test_a_refined_photo_city_keeps_its_cameras_and_cuts_the_references_error(ph
     report = refine_city(part, out, RefineOptions(adjust=AdjustOptions(use_relative=False), colmap=False,
                                                   heading_check=False), workers=2, progress=False)
     assert report["satellite"]["used"] > 0.4 * graph.num_nodes
-    assert load_graph(out / "graph.json").cameras == graph.cameras     # photos stay posed cameras once refined
-    before = reference_position_errors(load_synth_city(part))
-    after = reference_position_errors(load_synth_city(out))          # the refined manifest keeps photo fields
+    refined = load_graph(out / "graph.json")
+    keep = ("fx", "fy", "cx", "cy", "width", "height", "height_m")
+    assert all([getattr(a, f) for f in keep] == [getattr(b, f) for f in keep]      # photos stay posed cameras
+               for a, b in zip(refined.cameras, graph.cameras))
+    tilted = [c.sources.get("pitch_deg") == "lines" and c.attitude_sigma_deg is not None for c in refined.cameras]
+    assert sum(tilted) >= 0.9 * graph.num_nodes and report["attitude"]["from_lines"] == sum(tilted)
+    city, out_city = load_synth_city(part), load_synth_city(out)
+    tilt_before = np.array([abs(n.stored_pitch_deg - n.pitch_deg) for n in city.nodes])
+    tilt_after = np.array([abs(c.pitch_deg - n.pitch_deg) for c, n in zip(refined.cameras, city.nodes)])
+    sigma = np.array([c.attitude_sigma_deg or np.inf for c in refined.cameras])
+    assert np.median(tilt_after) < 0.3 * np.median(tilt_before), (np.median(tilt_before), np.median(tilt_after))
+    assert np.mean(tilt_after <= 3 * sigma) >= 0.85
+    assert np.allclose([n.stored_pitch_deg for n in out_city.nodes], [c.pitch_deg for c in refined.cameras])
+    before = reference_position_errors(city)
+    after = reference_position_errors(out_city)          # the refined manifest keeps photo fields
     assert np.median(after) < 0.6 * np.median(before), (np.median(before), np.median(after))

@@ -41,8 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="perspective reference photos without a pitch in graph.json: tilt up, degrees (negative "
                    "looks down; default 0); photos with pitch/roll/height use their own")
     p.add_argument("--no-line-attitude", action="store_true",
-                   help="perspective photos: take pitch and roll from the metadata (and the correlation search) only, "
-                        "not first from the photo's vertical lines (its vertical vanishing point)")
+                   help="perspective photos: keep the metadata's pitch and roll (the registration then searches "
+                        "around them) instead of estimating them from each photo's vertical lines, which the refined "
+                        "graph would carry")
     p.add_argument("--orthophoto", type=Path, default=None, metavar="FILE_OR_DIR",
                    help="cut every node's satellite tile from this orthophoto instead of graph.json's tiles: a "
                    "GeoTIFF in any CRS, or a folder of XYZ (Web Mercator) tiles {z}/{x}/{y}.png|jpg; nodes outside "
@@ -82,13 +83,12 @@ def _run(args: argparse.Namespace) -> int:
     from peng_geo.scheduler import check_scheduler
     scheduler = check_scheduler(args.scheduler)     # a bad or silent address fails now, not after phase 0
     from peng_geo.refine import AdjustOptions, RefineOptions, SatelliteOptions, refine_city   # slow: after the checks
-    opts = RefineOptions(satellite=SatelliteOptions(photo_hfov_deg=args.photo_fov, photo_pitch_deg=args.photo_pitch,
-                                                    attitude_from_lines=not args.no_line_attitude),
+    opts = RefineOptions(satellite=SatelliteOptions(photo_hfov_deg=args.photo_fov, photo_pitch_deg=args.photo_pitch),
                          adjust=AdjustOptions(gnss_sigma_m=args.gnss_sigma, yaw_sigma_deg=args.yaw_sigma,
                                               use_relative=not args.no_relative, use_scale=not args.no_scale),
                          camera_height_m=args.camera_height, junctions=not args.no_junctions,
                          colmap=not args.no_colmap, heading_source=args.heading_source,
-                         heading_check=not args.no_heading_check)
+                         heading_check=not args.no_heading_check, attitude_from_lines=not args.no_line_attitude)
     from peng_geo.locks import exclusive_lock
     with exclusive_lock(out, "the refined city", flag="--out"):    # one writer per refined city
         r = refine_city(city, out, opts, store_dir=args.store, workers=args.workers, scheduler=scheduler,

@@ -35,6 +35,7 @@ class NodeCamera:
 
     pitch_deg: float | None = None
     roll_deg: float | None = None
+    attitude_sigma_deg: float | None = None   # 1-sigma of pitch_deg and roll_deg, when the source states it
     height_m: float | None = None
     fx: float | None = None
     fy: float | None = None
@@ -48,7 +49,8 @@ class NodeCamera:
     sources: dict = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
-        for f in ("pitch_deg", "roll_deg", "height_m", "fx", "fy", "cx", "cy", "hfov_deg", "k1", "k2"):
+        for f in ("pitch_deg", "roll_deg", "attitude_sigma_deg", "height_m", "fx", "fy", "cx", "cy", "hfov_deg",
+                  "k1", "k2"):
             v = getattr(self, f)
             if v is not None and not is_finite_number(v):
                 raise GraphError(f"camera {f} must be a finite number or None, got {v!r}")
@@ -56,6 +58,8 @@ class NodeCamera:
                 object.__setattr__(self, f, float(v))
         if self.pitch_deg is not None and not -90.0 <= self.pitch_deg <= 90.0:
             raise GraphError(f"camera pitch_deg must be in [-90, 90], got {self.pitch_deg}")
+        if self.attitude_sigma_deg is not None and self.attitude_sigma_deg <= 0:
+            raise GraphError(f"camera attitude_sigma_deg must be positive, got {self.attitude_sigma_deg}")
         if self.hfov_deg is not None and not 1.0 <= self.hfov_deg < 180.0:
             raise GraphError(f"camera hfov_deg must be in [1, 180), got {self.hfov_deg}")
         given = [getattr(self, f) is not None for f in ("fx", "fy", "cx", "cy")]
@@ -90,6 +94,8 @@ class NodeCamera:
         for f in ("pitch_deg", "roll_deg", "height_m"):
             if getattr(self, f) is None and getattr(other, f) is not None:
                 changes[f] = getattr(other, f)
+        if self.pitch_deg is None and self.roll_deg is None and self.attitude_sigma_deg is None:
+            changes["attitude_sigma_deg"] = other.attitude_sigma_deg     # the sigma travels with the tilt it is of
         if not self.has_intrinsics and self.hfov_deg is None and (other.has_intrinsics or other.hfov_deg is not None):
             for f in ("fx", "fy", "cx", "cy", "width", "height", "hfov_deg", "k1", "k2"):
                 changes[f] = getattr(other, f)

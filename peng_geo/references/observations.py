@@ -22,24 +22,33 @@ from solvers import Pose
 
 @dataclass(frozen=True)
 class MetadataAccuracy:
-    """1-sigma accuracy of the references' metadata: horizontal position (metres, per axis) and yaw (degrees). The
-    defaults are typical consumer GNSS and compass figures, used when neither the configuration nor the graph says.
-    Zero means exact metadata: nothing to adjust."""
+    """1-sigma accuracy of the references' metadata: horizontal position (metres, per axis), yaw (degrees) and the
+    photos' pitch and roll (``attitude_sigma_deg``; None: not stated, taken as the yaw's, :attr:`tilt_sigma_deg`; a
+    camera's own ``NodeCamera.attitude_sigma_deg`` overrides it). The defaults are typical consumer GNSS and compass
+    figures, used when neither the configuration nor the graph says. Zero means exact metadata: nothing to adjust."""
 
     position_sigma_m: float = 1.5
     yaw_sigma_deg: float = 2.0
+    attitude_sigma_deg: float | None = None
 
     @classmethod
     def resolve(cls, graph_metadata: Mapping[str, Any], position_sigma_m: float | None = None,
-                yaw_sigma_deg: float | None = None) -> "MetadataAccuracy":
+                yaw_sigma_deg: float | None = None, attitude_sigma_deg: float | None = None) -> "MetadataAccuracy":
         """The accuracy as configured (a non-None argument), else as the graph's metadata declares it
-        (``gnss_sigma_m``, ``yaw_sigma_deg``: a refined city declares its refined sigmas), else the defaults."""
+        (``gnss_sigma_m``, ``yaw_sigma_deg``, ``attitude_sigma_deg``: a refined city declares its refined sigmas),
+        else the defaults."""
         default = cls()
         xy = position_sigma_m if position_sigma_m is not None else graph_metadata.get("gnss_sigma_m",
                                                                                        default.position_sigma_m)
         yaw = yaw_sigma_deg if yaw_sigma_deg is not None else graph_metadata.get("yaw_sigma_deg",
                                                                                  default.yaw_sigma_deg)
-        return cls(float(xy), float(yaw))
+        tilt = attitude_sigma_deg if attitude_sigma_deg is not None else graph_metadata.get("attitude_sigma_deg")
+        return cls(float(xy), float(yaw), None if tilt is None else float(tilt))
+
+    @property
+    def tilt_sigma_deg(self) -> float:
+        """The pitch and roll sigma (degrees): as stated, else the yaw's."""
+        return self.yaw_sigma_deg if self.attitude_sigma_deg is None else self.attitude_sigma_deg
 
     @property
     def exact(self) -> bool:

@@ -550,9 +550,10 @@ def _clouds(views_by_dir: dict[str, list[View]], poses: dict[str, Pose], matches
 def adjust_photos(store: ReferenceStore, views_by_dir: dict[str, list[View]], poses: dict[str, Pose],
                   clouds: dict[str, EdgeCloud | None]) -> tuple[dict[str, Pose], dict[str, Any]]:
     """Bundle adjustment of the edge's photo references and their cloud, the metadata as priors
-    (``solvers.bundle_adjust_with_priors``): positions with the GNSS sigma, rotations with the compass sigma, each
-    floored (``ba_min_center_sigma_m``, ``ba_min_rotation_sigma_deg``) because no metadata is exact: "exact" positions
-    from a survey still carry centimetres, and an INS rotation can be half a degree off (measured on KITTI: 0.2-0.8
+    (``solvers.bundle_adjust_with_priors``): positions with the GNSS sigma, headings with the compass sigma, pitch
+    and roll with theirs (:func:`tilt_sigmas_deg`), each floored (``ba_min_center_sigma_m``,
+    ``ba_min_rotation_sigma_deg``) because no metadata is exact: "exact" positions from a survey still carry
+    centimetres, and an INS rotation can be half a degree off (measured on KITTI: 0.2-0.8
     deg between the ground-truth and the images' relative rotations over its first 16 frames). Returns the refined
     poses (every other pose unchanged) and a summary."""
     from solvers import PosePriors, bundle_adjust_with_priors, rotation_error_deg
@@ -565,8 +566,9 @@ def adjust_photos(store: ReferenceStore, views_by_dir: dict[str, list[View]], po
     if problem is None:
         return poses, {"adjusted": False, "reason": "no cloud to adjust"}
     cloud, views, names, obs, cams, before = problem
+    tilt = np.maximum(tilt_sigmas_deg(store, [views[n].node for n in names]), opts.ba_min_rotation_sigma_deg)
     priors = PosePriors(np.stack([views[n].pose.center for n in names]), np.stack([views[n].pose.R for n in names]),
-                        sigma_xy, sigma_rot)
+                        sigma_xy, sigma_rot, tilt)
     X, refined, err = bundle_adjust_with_priors(cloud.points3D, obs, cams, priors, scale_px=1.0)
     out = dict(poses)
     out.update({n: p for n, p in zip(names, refined)})
@@ -574,8 +576,21 @@ def adjust_photos(store: ReferenceStore, views_by_dir: dict[str, list[View]], po
     turns = [rotation_error_deg(p.R, views[n].pose.R) for n, p in zip(names, refined)]
     return out, {"adjusted": True, "method": "bundle adjustment with pose priors", "views": len(names),
                  "points": len(X), "sigma_center_m": sigma_xy, "sigma_rotation_deg": sigma_rot,
+                 "sigma_tilt_deg_median": float(np.median(tilt)),
                  "median_error_px_before": float(np.median(before)), "median_error_px_after": float(np.median(err)),
                  "max_shift_m": float(max(shifts)), "max_rotation_deg": float(max(turns))}
+
+
+def tilt_sigmas_deg(store: ReferenceStore, nodes: list[int]) -> np.ndarray:
+    """The pitch and roll sigma (degrees) of each node's photo (K,): as configured
+    (``PriorOptions.attitude_sigma_deg``), else its camera's own (``NodeCamera.attitude_sigma_deg``: e.g. refine's
+    estimate from its lines), else the graph's declared ``attitude_sigma_deg``, else the yaw's."""
+    opts = store.config.priors
+    accuracy = opts.accuracy(store.graph)
+    if opts.attitude_sigma_deg is not None:
+        return np.full(len(nodes), float(opts.attitude_sigma_deg))
+    own = [store.graph.cameras[n].attitude_sigma_deg if store.graph.cameras[n] is not None else None for n in nodes]
+    return np.array([accuracy.tilt_sigma_deg if s is None else s for s in own], float)
 
 
 def adjust_photos_from_images(store: ReferenceStore, views_by_dir: dict[str, list[View]], poses: dict[str, Pose],

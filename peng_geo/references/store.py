@@ -66,6 +66,8 @@ class PriorOptions:
                                      # refine's adjustment on the edge; its relative-pose accuracy is AdjustOptions')
     gnss_sigma_m: float | None = None   # sigma of the metadata positions and yaws; None: as the graph declares, else
     yaw_sigma_deg: float | None = None  # MetadataAccuracy's defaults (MetadataAccuracy.resolve, see accuracy())
+    attitude_sigma_deg: float | None = None   # photos' pitch and roll: this, else a camera's own sigma, else the
+                                              # graph's, else the yaw's (priors.adjust_photos)
     adjust_min_inliers: int = 30     # relative poses with fewer inliers are not used by the adjustment
     view_heading_tolerance_deg: float = 45.0   # a crop stands for its node along a road (priors.chain_views) or
                                      # across a junction (refine.relative.crossing_pairs) when it faces within this
@@ -83,7 +85,8 @@ class PriorOptions:
 
     def accuracy(self, graph: CityGraph) -> MetadataAccuracy:
         """The metadata accuracy of ``graph``'s references under these options."""
-        return MetadataAccuracy.resolve(graph.metadata, self.gnss_sigma_m, self.yaw_sigma_deg)
+        return MetadataAccuracy.resolve(graph.metadata, self.gnss_sigma_m, self.yaw_sigma_deg,
+                                       self.attitude_sigma_deg)
 
 
 @dataclass(frozen=True)

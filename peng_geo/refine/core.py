@@ -5,6 +5,9 @@ Phases (each task's cache file is its "done" marker, written atomically, so a ki
 0. the stored yaws of photos checked against their images (:mod:`peng_geo.graph.headings`; the evidence cached in
    ``OUT/cache/headings-<graph>.json``): under ``heading_source="auto"`` a heading the images contradict by more
    than 90 deg (a flipped compass) is replaced before any other phase uses it; ``report["heading_check"]``;
+1a. per photo, its pitch and roll from its vertical lines (:mod:`peng_geo.refine.attitude`) ->
+   ``OUT/cache/attitude-<config>/<node>.json``; the informed photos' cameras carry them from here on (and into the
+   refined graph, with ``attitude_sigma_deg``); ``report["attitude"]``;
 1. per node, :func:`~peng_geo.refine.satellite.register_to_tile` -> ``OUT/cache/satellite-<config>/<node>.json``;
    its tile is graph.json's, or with ``orthophoto`` one cut from it first (:mod:`peng_geo.refine.orthophoto`,
    ``OUT/cache/orthophoto-<digest>/<node>.png``; a node outside its coverage is a rejected registration);
@@ -17,7 +20,8 @@ The output folder is a complete city::
     OUT/graph.json          the refined graph (same schema; positions and yaws replaced; image paths source/...,
                             inside OUT like any city's); metadata["refine"] holds per node sigma_xy_m,
                             sigma_yaw_deg, covariance (3 x 3 of x, y m and yaw deg) and the tile centres (tiles stay centred on the original positions);
-                            metadata gnss_sigma_m / yaw_sigma_deg become the refined medians
+                            metadata gnss_sigma_m / yaw_sigma_deg become the refined medians, attitude_sigma_deg
+                            the source's tilt sigma (photos the lines informed carry their own in their camera)
     OUT/manifest.json       (synthetic cities only) the ground truth, image paths source/... as graph.json's, "stored"
                             values replaced by the refined ones, so ``load_synth_city(OUT)`` works
     OUT/colmap/             cameras.bin, images.bin, points3D.bin (see :mod:`peng_geo.refine.colmap_export`)
@@ -51,6 +55,8 @@ from peng_geo.imagery import load_image
 from peng_geo.references.adjustment import AdjustOptions, Problem, Solution
 from peng_geo.references.observations import RelativeObservation, ScaleObservation
 from peng_geo.references.store import safe_name
+from peng_geo.refine.attitude import (LINES_SOURCE, PhotoAttitude, attitude_report, attitude_task, prior_sigma_deg,
+                                      read_attitudes, with_line_attitudes)
 from peng_geo.refine.orthophoto import (OrthophotoSource, OrthophotoTiles, cut_orthophoto_tiles, open_orthophoto,
                                         rejected_registration)
 from peng_geo.refine.relative import edge_observations, edge_scale_observations, junction_observations
@@ -73,15 +79,23 @@ class RefineOptions:
     colmap: bool = True
     heading_source: str = "auto"    # photos' stored yaws checked against their images first (graph.headings)
     heading_check: bool = True      # False: phase 0 skipped, the stored yaws used unchecked
+    attitude_from_lines: bool = True     # phase 1a: photos' pitch and roll from their vertical lines (refine.attitude)
+    attitude_prior_sigma_deg: float = 2.0   # the stored tilt's sigma when neither its camera nor the graph says
 
     def __post_init__(self) -> None:
         if self.heading_source not in ("auto", "compass"):   # a graph keeps no direction of travel
             raise RefineError(f"heading_source must be 'auto' or 'compass', got {self.heading_source!r}")
+        if not (isinstance(self.attitude_prior_sigma_deg, (int, float)) and
+                0.0 < self.attitude_prior_sigma_deg <= 20.0):
+            raise RefineError(f"attitude_prior_sigma_deg must be in (0, 20] degrees, got "
+                              f"{self.attitude_prior_sigma_deg!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {"satellite": self.satellite.to_dict(), "adjust": self.adjust.to_dict(),
                 "camera_height_m": self.camera_height_m, "junctions": self.junctions, "colmap": self.colmap,
-                "heading_source": self.heading_source, "heading_check": self.heading_check}
+                "heading_source": self.heading_source, "heading_check": self.heading_check,
+                "attitude_from_lines": self.attitude_from_lines,
+                "attitude_prior_sigma_deg": self.attitude_prior_sigma_deg}
 
 
 # ---------------------------------------------------------------------------------------------------- tasks
@@ -219,12 +233,20 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
                        else (graph, {"skipped": True, "replaced": 0}))
     timings["headings_s"] = time.perf_counter() - t
 
+    # Phase 1a: the photos' pitch and roll from their vertical lines (registration and the store both need them).
+    t = time.perf_counter()
+    failures: dict[str, dict] = {"attitude": {}, "satellite": {}, "junctions": {}}
+    graph, attitudes = _line_attitudes(city, graph, out, sha, opts, workers, scheduler, progress, failures)
+    timings["attitude_s"] = time.perf_counter() - t
+
     # Phase 1: satellite registration per node (tiles from graph.json, or cut from the orthophoto first).
     t = time.perf_counter()
     ortho = _orthophoto_tiles(ortho_source, graph, out, opts, sha, workers, scheduler, progress)
     source_key = [ortho.digest] if ortho is not None else []      # graph.json's tiles: the key it always had
     if headings["replaced"]:                                        # yaws the check changed: their own registrations
         source_key.append(_digest(np.round(graph.yaw_deg, 6).tolist()))
+    if attitudes:                                                   # tilts the lines changed: their own registrations
+        source_key.append(_digest({str(i): a.to_dict() for i, a in sorted(attitudes.items())}))
     sat_dir = out / "cache" / f"satellite-{_digest([sha, opts.satellite.to_dict(), height, VERSION] + source_key)}"
     sat_dir.mkdir(parents=True, exist_ok=True)
     sat_files, sat_args, missing = {}, [], {}
@@ -244,7 +266,6 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
         else:
             sat_args.append((str(pano), str(tile), float(graph.yaw_deg[i]), height, opts.satellite.to_dict(),
                              str(sat_files[i]), i, graph.cameras[i]))
-    failures = {"satellite": {}, "junctions": {}}
     for _, node, _, err in run_tasks(satellite_task, sat_args, workers, scheduler, progress, "satellite"):
         if err:
             failures["satellite"][graph.node_ids[node]] = err
@@ -269,7 +290,7 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
     timings["adjust_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    refined = refined_graph(graph, solution, tiles, city, out)
+    refined = refined_graph(graph, solution, tiles, city, out, problem.opts.accuracy(graph).tilt_sigma_deg)
     from peng_geo.graph.io import save_graph
     save_graph(refined, out / "graph.json")
     if (city / "manifest.json").is_file():
@@ -283,6 +304,8 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
     report = _report(graph, solution, registrations, missing, problem, observations, failures, colmap, timings,
                      opts, height)
     report["heading_check"] = headings
+    report["attitude"] = attitude_report(attitudes, failures["attitude"]) if opts.attitude_from_lines else \
+        {"skipped": True}
     report["satellite_source"] = ortho.report() if ortho is not None else {"kind": "tiles",
                                                                            "from": "graph.json satellite_images"}
     atomic_write_json(out / "refine_report.json", report, indent=1)
@@ -310,6 +333,36 @@ def _checked_headings(city: Path, graph: CityGraph, out: Path, sha: str, heading
     if not replaced.any():
         return graph, report
     return graph.replace_nodes(yaw_deg=np.where(replaced, check.yaw_deg, graph.yaw_deg)), report
+
+
+def _line_attitudes(city: Path, graph: CityGraph, out: Path, sha: str, opts: RefineOptions, workers: int,
+                    scheduler: str | None, progress: bool, failures: dict) -> tuple[CityGraph, dict[int, PhotoAttitude]]:
+    """Phase 1a (:mod:`peng_geo.refine.attitude`): every street image's tilt from its lines, one cache file per node
+    (keyed by the source graph, the options and the stored headings), and the graph with the informed photos'
+    cameras tilted so. Skipped (graph as given, no estimates) without ``attitude_from_lines``."""
+    from peng_geo.tasks import run_tasks
+
+    if not opts.attitude_from_lines:
+        return graph, {}
+    fov = opts.satellite.photo_hfov_deg if opts.satellite.photo_hfov_deg is not None else 90.0
+    key = [sha, VERSION, opts.attitude_prior_sigma_deg, fov, opts.satellite.photo_pitch_deg]
+    folder = out / "cache" / f"attitude-{_digest(key)}"
+    folder.mkdir(parents=True, exist_ok=True)
+    files, args = {}, []
+    for i in range(graph.num_nodes):
+        image = _resolve(city, graph.street_images[i], f"node {graph.node_ids[i]!r} street_image")
+        if image is None:
+            continue
+        files[i] = folder / f"{safe_name(graph.node_ids[i])}.json"
+        if not files[i].is_file():
+            sigma = prior_sigma_deg(graph.cameras[i], graph.metadata, opts.attitude_prior_sigma_deg)
+            args.append((str(image), graph.cameras[i], sigma, fov, opts.satellite.photo_pitch_deg, str(files[i]), i))
+    for _, node, _, err in run_tasks(attitude_task, args, workers, scheduler, progress, "attitude"):
+        if err:     # that photo keeps its stored tilt; the report names it
+            failures["attitude"][graph.node_ids[node]] = err
+            files.pop(node, None)
+    attitudes = read_attitudes({i: p for i, p in files.items() if p.is_file()})
+    return with_line_attitudes(graph, attitudes), attitudes
 
 
 def _orthophoto_tiles(source: OrthophotoSource | None, graph: CityGraph, out: Path, opts: RefineOptions, sha: str,
@@ -372,10 +425,14 @@ def _junction_evidence(store, out: Path, opts: RefineOptions, workers: int, sche
 
 
 # ---------------------------------------------------------------------------------------------------- outputs
-def refined_graph(graph: CityGraph, sol: Solution, tiles: np.ndarray, city: Path, out: Path) -> CityGraph:
+def refined_graph(graph: CityGraph, sol: Solution, tiles: np.ndarray, city: Path, out: Path,
+                  tilt_sigma_deg: float) -> CityGraph:
     """The graph with refined positions and yaws, image paths inside ``out`` (``source/...``, links to the original
-    images), per-node sigmas in metadata; each node's camera metadata as it was (losing it would turn every photo
-    into an assumed level 90 deg pinhole)."""
+    images), per-node sigmas in metadata; each node's camera as ``graph`` holds it (the photos' tilts from their
+    lines, phase 1a; intrinsics and height as the source gave them: losing them would turn every photo into an
+    assumed level 90 deg pinhole). Metadata ``attitude_sigma_deg`` becomes ``tilt_sigma_deg``, the source's pitch and
+    roll sigma: refinement moves positions and yaws, so the refined yaw sigma says nothing of a tilt the lines did not
+    inform (a camera they did carries its own)."""
     xy = graph.xy + sol.dxy
     lat, lon = graph.frame.to_latlon(xy)
     tlat, tlon = graph.frame.to_latlon(tiles)
@@ -388,6 +445,7 @@ def refined_graph(graph: CityGraph, sol: Solution, tiles: np.ndarray, city: Path
     s_xy = float(np.median(sol.sigma_xy))
     s_yaw = float(np.median(sol.sigma_yaw))
     meta.update(gnss_sigma_m=max(round(s_xy, 4), 0.02), yaw_sigma_deg=max(round(s_yaw, 4), 0.02),
+                attitude_sigma_deg=float(tilt_sigma_deg),
                 refine={"sigma_xy_m": np.round(sol.sigma_xy, 4).tolist(),
                         "sigma_yaw_deg": np.round(sol.sigma_yaw, 4).tolist(),
                         "covariance": [[[float(f"{v:.6g}") for v in row] for row in c] for c in sol.covariance],
@@ -402,8 +460,7 @@ def refined_graph(graph: CityGraph, sol: Solution, tiles: np.ndarray, city: Path
                                  street_images=[None if r is None else linked[r] for r in graph.street_images],
                                  satellite_images=[None if r is None else linked[r] for r in graph.satellite_images],
                                  shapes_xy=shapes if any(s is not None for s in shapes) else None,
-                                 frame=graph.frame, metadata=meta, cameras=graph.cameras)   # intrinsics, pitch,
-                                                                                         # roll, height: unrefined
+                                 frame=graph.frame, metadata=meta, cameras=graph.cameras)
 
 
 def _write_manifest(city: Path, out: Path, refined: CityGraph) -> None:
@@ -418,9 +475,12 @@ def _write_manifest(city: Path, out: Path, refined: CityGraph) -> None:
     xy_true = None
     for n in man.get("nodes", []):
         i = n["index"]
-        # refinement moves positions and yaws; a photo's stored pitch and roll stay as they were
+        # refinement moves positions and yaws, and a photo's pitch and roll where its lines said (phase 1a)
+        cam = refined.cameras[i]
+        tilt = {k: getattr(cam, k) for k in ("pitch_deg", "roll_deg")
+                if cam is not None and cam.sources.get(k) == LINES_SOURCE and k in n["stored"]}
         n["stored"] = {**n["stored"], "lat": float(refined.lat[i]), "lon": float(refined.lon[i]),
-                       "yaw_deg": float(refined.yaw_deg[i])}
+                       "yaw_deg": float(refined.yaw_deg[i]), **tilt}
         xy_true = refined.frame.to_xy(n["lat"], n["lon"])
         n["error"] = {**n.get("error", {}), "east_m": float(refined.xy[i, 0] - xy_true[0]),
                       "north_m": float(refined.xy[i, 1] - xy_true[1]),

@@ -33,7 +33,6 @@ import numpy as np
 from peng_geo.errors import RefineError
 from peng_geo.geo import wrap_deg
 from peng_geo.graph.camera import NodeCamera, photo_camera
-from peng_geo.imagery import image_attitude
 from solvers import Camera
 
 
@@ -60,8 +59,6 @@ class SatelliteOptions:
     photo_pitch_deg: float = 0.0          # and tilt up, [-80, 30] deg (negative: looking down at the road)
     attitude_range_deg: float = 2.0       # photos: search the metadata's pitch, then roll, then pitch again, +- this
     attitude_step_deg: float = 0.5        # in these steps (0 range: no search; see register_to_tile)
-    attitude_from_lines: bool = True      # photos: pitch and roll from their vertical lines first (image_attitude),
-    attitude_prior_sigma_deg: float = 2.0  # the metadata's as a prior of this sigma
 
     def __post_init__(self) -> None:
         checks = {"m_per_px": self.m_per_px > 0, "max_radius_m": self.max_radius_m > self.min_radius_m >= 0,
@@ -72,8 +69,7 @@ class SatelliteOptions:
                   "photo_hfov_deg": self.photo_hfov_deg is None or 10.0 <= self.photo_hfov_deg <= 170.0,
                   "photo_pitch_deg": -80.0 <= self.photo_pitch_deg <= 30.0,
                   "attitude_range_deg": 0.0 <= self.attitude_range_deg <= 10.0,
-                  "attitude_step_deg": self.attitude_step_deg > 0,
-                  "attitude_prior_sigma_deg": 0.0 < self.attitude_prior_sigma_deg <= 20.0}
+                  "attitude_step_deg": self.attitude_step_deg > 0}
         ranges = {"photo_hfov_deg": " (allowed: 10 to 170 degrees, or None)",
                   "photo_pitch_deg": " (allowed: -80 to 30 degrees)"}
         for name, ok in checks.items():
@@ -117,11 +113,13 @@ class RegistrationResult:
 @dataclass(frozen=True)
 class PhotoGeometry:
     """A perspective photo's camera for its ground projection: ``camera`` the intrinsics, the tilt up ``pitch_deg``
-    and ``roll_deg`` (degrees, as ``imagery.camera_rotation`` takes them)."""
+    and ``roll_deg`` (degrees, as ``imagery.camera_rotation`` takes them) and its one-sigma error
+    ``attitude_sigma_deg`` when known (None: unknown, the registration searches the full ``attitude_range_deg``)."""
 
     camera: Camera
     pitch_deg: float = 0.0
     roll_deg: float = 0.0
+    attitude_sigma_deg: float | None = None
 
     @classmethod
     def resolve(cls, meta: NodeCamera | None, image_size: tuple[int, int], opts: "SatelliteOptions") -> \
@@ -132,7 +130,8 @@ class PhotoGeometry:
 
         pitch = meta.pitch_deg if meta is not None and meta.pitch_deg is not None else opts.photo_pitch_deg
         roll = meta.roll_deg if meta is not None and meta.roll_deg is not None else 0.0
-        return cls(photo_camera(meta, image_size, _photo_fov(opts)), float(pitch), float(roll))
+        sigma = meta.attitude_sigma_deg if meta is not None else None
+        return cls(photo_camera(meta, image_size, _photo_fov(opts)), float(pitch), float(roll), sigma)
 
 
 def grid_offsets_m(size_px: int, m_per_px: float) -> tuple[np.ndarray, np.ndarray]:
@@ -258,7 +257,7 @@ def register_to_tile(street_rgb: np.ndarray, tile_rgb: np.ndarray, yaw_deg: floa
                              f"the camera at pitch {photo.pitch_deg:g} deg and FOV {photo.camera.hfov_deg:g} deg; "
                              "check its pitch (or --photo-pitch) and its intrinsics (or --photo-fov)")
     if not is_panorama(street):
-        photo, search_range = _photo_attitude(street, photo, opts)
+        search_range = attitude_search_range(photo, opts)
         if search_range > 0:
             photo = _attitude_search(street, tile_g, annulus, yaw_deg, camera_height_m, opts, photo, search_range)
     search = _YawSearch(street, tile_g, annulus, yaw_deg, camera_height_m, opts, photo)
@@ -330,19 +329,16 @@ class _YawSearch:
         return 1, fine, heights
 
 
-def _photo_attitude(street: np.ndarray, photo: PhotoGeometry, opts: SatelliteOptions) -> tuple[PhotoGeometry, float]:
-    """The photo's pitch and roll from its vertical lines (``attitude_from_lines``; the metadata's as the prior), and
-    how far (degrees) the correlation search should still look around them: three of the estimate's sigmas, within
-    ``attitude_range_deg``; 0 (no search) when that is below one search step. Measured on the synthetic photo city
-    (stored attitude ~1 deg off; 71 photos): registrations 0.82 m off at the median with the search alone, 0.25 m
-    with the lines, in a third of the time; the search then only serves photos without vertical structure."""
-    if not opts.attitude_from_lines:
-        return photo, opts.attitude_range_deg
-    tilt = image_attitude(street.astype(np.uint8), photo.camera, photo.pitch_deg, photo.roll_deg,
-                          opts.attitude_prior_sigma_deg)
-    reach = min(3.0 * max(tilt.sigma_deg), opts.attitude_range_deg)
-    return replace(photo, pitch_deg=tilt.pitch_deg, roll_deg=tilt.roll_deg), \
-        (reach if reach >= opts.attitude_step_deg else 0.0)
+def attitude_search_range(photo: PhotoGeometry, opts: SatelliteOptions) -> float:
+    """How far (degrees) the correlation search looks around the photo's pitch and roll: ``attitude_range_deg`` when
+    their error is unknown, else three of its sigmas within that; 0 (no search) below one search step. Measured on
+    the synthetic photo city (stored attitude ~1 deg off; 141 photos): registrations 0.84 m off at the median with
+    the search alone, 0.25 m with the attitude from the photos' lines (refine.attitude), in half the time; the search
+    then only serves photos without vertical structure."""
+    if photo.attitude_sigma_deg is None:
+        return opts.attitude_range_deg
+    reach = min(3.0 * photo.attitude_sigma_deg, opts.attitude_range_deg)
+    return reach if reach >= opts.attitude_step_deg else 0.0
 
 
 def _attitude_search(street: np.ndarray, tile_g: np.ndarray, annulus: np.ndarray, yaw_deg: float,
