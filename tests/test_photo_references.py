@@ -32,6 +32,28 @@ def _line_graph(cameras: list[NodeCamera | None], metadata: dict | None = None) 
                                  metadata=metadata or {})
 
 
+def test_a_photos_tilt_sigma_is_configured_else_its_cameras_else_the_graphs_else_the_yaws():
+    """The bundle adjustment's pitch and roll prior (``priors.tilt_sigmas_deg``): a camera that states its own
+    (refine's estimate from the photo's lines) keeps it; the others take the graph's declaration, else the yaw's;
+    a configured value overrides all. The sigma travels with the tilt it is of when cameras merge, and a
+    non-positive one is refused."""
+    from peng_geo.errors import GraphError
+    from peng_geo.references.priors import tilt_sigmas_deg
+    from peng_geo.references.store import PriorOptions
+
+    own, bare = NodeCamera(pitch_deg=3.0, roll_deg=0.5, attitude_sigma_deg=0.12), NodeCamera(pitch_deg=2.0)
+    g = _line_graph([own, bare, None])
+    assert tilt_sigmas_deg(g, PriorOptions(), [0, 1, 2]).tolist() == [0.12, 2.0, 2.0]      # default yaw sigma
+    g = _line_graph([own, bare, None], {"yaw_sigma_deg": 5.0, "attitude_sigma_deg": 1.0})
+    assert tilt_sigmas_deg(g, PriorOptions(), [2, 1, 0]).tolist() == [1.0, 1.0, 0.12]
+    assert tilt_sigmas_deg(g, PriorOptions(attitude_sigma_deg=0.4), [0, 1]).tolist() == [0.4, 0.4]
+    assert NodeCamera(height_m=1.6).merged(own).attitude_sigma_deg == 0.12
+    assert NodeCamera(pitch_deg=1.0).merged(own).attitude_sigma_deg is None   # its own pitch, of unknown accuracy
+    assert NodeCamera.from_dict(own.to_dict()) == own
+    with pytest.raises(GraphError, match="attitude_sigma_deg"):
+        NodeCamera(pitch_deg=1.0, attitude_sigma_deg=0.0)
+
+
 def test_photo_view_is_the_metadata_camera():
     meta = NodeCamera(pitch_deg=8.0, roll_deg=-2.0, height_m=1.7, fx=800.0, fy=790.0, cx=410.0, cy=290.0,
                       width=800, height=600, k1=-0.1)

@@ -108,3 +108,25 @@ def test_bad_priors_and_options_are_named():
     # non-finite segments are dropped, not propagated
     est = vertical_attitude(np.array([[np.nan, 1.0, 2.0, 3.0]]), CAMERA, 1.0, 0.0)
     assert est.n_lines == 0 and est.pitch_deg == 1.0
+
+
+def test_a_photo_without_vertical_structure_keeps_its_stored_tilt_in_the_refined_graph():
+    """refine's phase 1a on a photo that shows nothing vertical (a smooth gradient): the estimate is the prior,
+    flagged uninformed, and the graph's camera stays as it was; an informed estimate replaces pitch and roll, adds
+    its sigma and names its source, keeping the intrinsics."""
+    from peng_geo.graph.camera import NodeCamera
+    from peng_geo.graph.model import CityGraph
+    from peng_geo.refine.attitude import PhotoAttitude, photo_attitude, with_line_attitudes
+
+    stored = NodeCamera(pitch_deg=4.0, roll_deg=-1.0, fx=500.0, fy=500.0, cx=320.0, cy=240.0, width=640, height=480)
+    smooth = np.repeat(np.linspace(40, 200, 640, dtype=np.uint8)[None, :, None], 480, axis=0).repeat(3, axis=2)
+    est = photo_attitude(smooth, stored, prior_sigma=2.0)
+    assert not est.informed and (est.pitch_deg, est.roll_deg) == pytest.approx((4.0, -1.0))
+    graph = CityGraph.from_chains(node_ids=["a", "b"], lat=np.array([48.0, 48.0001]), lon=np.array([11.0, 11.0]),
+                                  chains=[[0, 1]], yaw_deg=np.zeros(2), cameras=[stored, stored])
+    informed = PhotoAttitude(5.2, -0.3, 0.1, 40, 35, 4.0, -1.0, 2.0)
+    out = with_line_attitudes(graph, {0: informed, 1: est})
+    assert out.cameras[1] == stored
+    assert (out.cameras[0].pitch_deg, out.cameras[0].roll_deg, out.cameras[0].attitude_sigma_deg) == (5.2, -0.3, 0.1)
+    assert out.cameras[0].sources["pitch_deg"] == "lines" and out.cameras[0].fx == 500.0
+    assert informed.change_deg == pytest.approx(1.2)

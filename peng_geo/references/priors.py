@@ -55,7 +55,7 @@ from peng_geo.references.covisibility import frustum_overlap
 from peng_geo.references.edge_prior import (DIRECTIONS, EdgeCloud, EdgePrior, PairPrior,  # noqa: F401
                                             read_edge_prior, write_edge_prior)
 from peng_geo.references.observations import MetadataAccuracy, RelativeObservation
-from peng_geo.references.store import ReferenceStore
+from peng_geo.references.store import PriorOptions, ReferenceStore
 from peng_geo.references.views import View, closest_view
 from solvers import Pose, estimate_relative_pose, triangulate
 from solvers.tracks import PairLinks, build_tracks
@@ -566,7 +566,8 @@ def adjust_photos(store: ReferenceStore, views_by_dir: dict[str, list[View]], po
     if problem is None:
         return poses, {"adjusted": False, "reason": "no cloud to adjust"}
     cloud, views, names, obs, cams, before = problem
-    tilt = np.maximum(tilt_sigmas_deg(store, [views[n].node for n in names]), opts.ba_min_rotation_sigma_deg)
+    tilt = np.maximum(tilt_sigmas_deg(store.graph, opts, [views[n].node for n in names]),
+                      opts.ba_min_rotation_sigma_deg)
     priors = PosePriors(np.stack([views[n].pose.center for n in names]), np.stack([views[n].pose.R for n in names]),
                         sigma_xy, sigma_rot, tilt)
     X, refined, err = bundle_adjust_with_priors(cloud.points3D, obs, cams, priors, scale_px=1.0)
@@ -581,15 +582,14 @@ def adjust_photos(store: ReferenceStore, views_by_dir: dict[str, list[View]], po
                  "max_shift_m": float(max(shifts)), "max_rotation_deg": float(max(turns))}
 
 
-def tilt_sigmas_deg(store: ReferenceStore, nodes: list[int]) -> np.ndarray:
+def tilt_sigmas_deg(graph: CityGraph, opts: PriorOptions, nodes: list[int]) -> np.ndarray:
     """The pitch and roll sigma (degrees) of each node's photo (K,): as configured
     (``PriorOptions.attitude_sigma_deg``), else its camera's own (``NodeCamera.attitude_sigma_deg``: e.g. refine's
     estimate from its lines), else the graph's declared ``attitude_sigma_deg``, else the yaw's."""
-    opts = store.config.priors
-    accuracy = opts.accuracy(store.graph)
     if opts.attitude_sigma_deg is not None:
         return np.full(len(nodes), float(opts.attitude_sigma_deg))
-    own = [store.graph.cameras[n].attitude_sigma_deg if store.graph.cameras[n] is not None else None for n in nodes]
+    accuracy = opts.accuracy(graph)
+    own = [graph.cameras[n].attitude_sigma_deg if graph.cameras[n] is not None else None for n in nodes]
     return np.array([accuracy.tilt_sigma_deg if s is None else s for s in own], float)
 
 
