@@ -2,6 +2,8 @@
 3-D edges projected through a known camera, with pixel noise and non-vertical clutter."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -130,3 +132,19 @@ def test_a_photo_without_vertical_structure_keeps_its_stored_tilt_in_the_refined
     assert (out.cameras[0].pitch_deg, out.cameras[0].roll_deg, out.cameras[0].attitude_sigma_deg) == (5.2, -0.3, 0.1)
     assert out.cameras[0].sources["pitch_deg"] == "lines" and out.cameras[0].fx == 500.0
     assert informed.change_deg == pytest.approx(1.2)
+
+
+@pytest.mark.slow
+def test_the_attitude_benchmark_measures_the_photo_citys_tilts_against_the_truth(photo_dir, tmp_path, capsys):
+    """``python -m benchmarks.photo_attitude`` on every 12th photo of the photo city, without the registrations:
+    the lines' tilt errors (against the manifest's truth) are a fraction of the stored ones, and the figures it
+    prints are those it writes."""
+    from benchmarks.photo_attitude import main
+
+    out = tmp_path / "attitude.json"
+    assert main(["--city", str(photo_dir), "--every", "12", "--no-registration", "--out", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["photos"] == 12 and "registration" not in r
+    for axis in ("pitch", "roll"):
+        assert r["attitude"]["lines"][axis]["median"] < 0.3 * r["attitude"]["stored"][axis]["median"], r
+    assert f"{r['attitude']['lines']['pitch']['median']:.3f}" in capsys.readouterr().out
