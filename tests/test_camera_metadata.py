@@ -213,18 +213,18 @@ def _csv_drive(folder: Path, n: int = 4) -> list[tuple[float, float]]:
 
 def test_positions_csv_with_every_camera_column(tmp_path):
     ll = _csv_drive(tmp_path / "imgs")
-    rows = ["File,Lat,Lon,Heading,Pitch_Deg,Roll,Height_M,Alt,fx,fy,cx,cy,k1,k2,HFOV,Focal_35mm",
-            f"f0.jpg,{ll[0][0]:.9f},{ll[0][1]:.9f},12,-4.5,1.25,2.2,,50.5,51.5,30.25,22.75,-0.12,0.03,,",
-            f"f1.jpg,{ll[1][0]:.9f},{ll[1][1]:.9f},13,,,,,,,,,0.01,,70,24",      # fov wins over focal_35mm
-            f"f2.jpg,{ll[2][0]:.9f},{ll[2][1]:.9f},14,,,,50.0,,,,,,,,24",
-            f"f3.jpg,{ll[3][0]:.9f},{ll[3][1]:.9f},15,,,,50.4,,,,,,,,"]
+    rows = ["File,Lat,Lon,Heading,Pitch_Deg,Roll,Attitude_Sigma,Height_M,Alt,fx,fy,cx,cy,k1,k2,HFOV,Focal_35mm",
+            f"f0.jpg,{ll[0][0]:.9f},{ll[0][1]:.9f},12,-4.5,1.25,0.8,2.2,,50.5,51.5,30.25,22.75,-0.12,0.03,,",
+            f"f1.jpg,{ll[1][0]:.9f},{ll[1][1]:.9f},13,,,,,,,,,,0.01,,70,24",      # fov wins over focal_35mm
+            f"f2.jpg,{ll[2][0]:.9f},{ll[2][1]:.9f},14,,,,,50.0,,,,,,,,24",
+            f"f3.jpg,{ll[3][0]:.9f},{ll[3][1]:.9f},15,,,,,50.4,,,,,,,,"]
     (tmp_path / "pos.csv").write_text("\n".join(rows) + "\n")
     g = build_from_images(tmp_path / "imgs", positions=tmp_path / "pos.csv")
     c0, c1, c2, c3 = (camera_of(g, f"f{k}.jpg") for k in range(4))
-    assert c0 == NodeCamera(pitch_deg=-4.5, roll_deg=1.25, height_m=2.2, fx=50.5, fy=51.5, cx=30.25, cy=22.75,
-                            width=W, height=H, k1=-0.12, k2=0.03)
-    assert c0.sources == {"pitch_deg": "positions", "roll_deg": "positions", "height_m": "positions",
-                          "intrinsics": "positions"}
+    assert c0 == NodeCamera(pitch_deg=-4.5, roll_deg=1.25, attitude_sigma_deg=0.8, height_m=2.2, fx=50.5, fy=51.5,
+                            cx=30.25, cy=22.75, width=W, height=H, k1=-0.12, k2=0.03)
+    assert c0.sources == {"pitch_deg": "positions", "roll_deg": "positions", "attitude_sigma_deg": "positions",
+                          "height_m": "positions", "intrinsics": "positions"}
     assert c1 == NodeCamera(hfov_deg=70.0, k1=0.01)
     assert c2.hfov_deg == pytest.approx(math.degrees(2 * math.atan(18 / 24)), abs=1e-9)
     ground = (50.0 + 50.4) / 2 - 1.6              # the median of the two altitudes without a height
@@ -248,6 +248,7 @@ def test_geojson_third_coordinate_is_the_altitude(tmp_path):
 @pytest.mark.parametrize("header, values, message", [
     ("pitch", "nan", r"line 2: x.jpg: column 'pitch': 'nan' is not a finite number"),
     ("pitch_deg", "95", r"column 'pitch_deg': 95 is not in \[-90, 90\]"),
+    ("attitude_sigma", "0", r"column 'attitude_sigma': 0 is not in \(0, 90\] degrees"),
     ("roll", "abc", r"column 'roll': 'abc' is not a number"),
     ("fov", "0", r"column 'fov': 0 is not in \[1, 180\)"),
     ("hfov_deg", "180", r"column 'hfov_deg': 180 is not in \[1, 180\)"),

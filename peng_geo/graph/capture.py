@@ -46,6 +46,9 @@ sequence       sequence, sequence_id, sequence_uuid   capture-sequence id
 pitch          pitch, pitch_deg                       degrees in [-90, 90], positive looking up
 roll           roll, roll_deg                         degrees in [-180, 180], positive clockwise as the camera
                                                       sees it (its right side down)
+attitude_sigma attitude_sigma, attitude_sigma_deg,    1-sigma of pitch and roll, degrees (> 0): the bundle
+               tilt_sigma_deg                         adjustment holds the tilt with it (else the graph's, else
+                                                      the compass's sigma)
 height_m       height_m, height, camera_height_m      the camera centre's height above the local ground, metres
                                                       (``height`` is refused next to a ``width`` column: an
                                                       image size is not a camera height)
@@ -552,6 +555,7 @@ _COLUMNS = {"name": ("file", "filename", "file_name", "name", "image", "path"),
             "time": ("time", "timestamp", "datetime", "captured_at", "capture_time"),
             "sequence": ("sequence", "sequence_id", "sequence_uuid"),
             "pitch": ("pitch", "pitch_deg"), "roll": ("roll", "roll_deg"),
+            "attitude_sigma": ("attitude_sigma", "attitude_sigma_deg", "tilt_sigma_deg"),
             "height_m": ("height_m", "height", "camera_height_m"), "altitude": ("alt", "altitude", "altitude_m"),
             "fx": ("fx",), "fy": ("fy",), "cx": ("cx",), "cy": ("cy",),
             "fov": ("fov", "hfov", "hfov_deg", "fov_deg"), "focal_35mm": ("focal_35mm", "focal_length_35mm"),
@@ -560,6 +564,7 @@ _COLUMNS = {"name": ("file", "filename", "file_name", "name", "image", "path"),
 #: height and altitude bounds are loose on purpose: they catch unit mix-ups such as millimetres, nothing more).
 _CHECKS = {"pitch": (lambda x: -90.0 <= x <= 90.0, "in [-90, 90] degrees (positive looking up)"),
            "roll": (lambda x: -180.0 <= x <= 180.0, "in [-180, 180] degrees"),
+           "attitude_sigma": (lambda x: 0.0 < x <= 90.0, "in (0, 90] degrees"),
            "height_m": (lambda x: -1000.0 <= x <= 10000.0, "metres in [-1000, 10000]"),
            "altitude": (lambda x: -1000.0 <= x <= 10000.0, "metres in [-1000, 10000]"),
            "fx": (lambda x: x > 0, "a positive number of pixels"),
@@ -694,13 +699,15 @@ def _row_value(row: dict, column: str, where: str) -> float | None:
 
 
 def _row_camera(row: dict, where: str) -> NodeCamera | None:
-    """Pitch, roll and height of a sidecar row (intrinsics wait for the image size: :func:`_row_lens`)."""
+    """Pitch, roll (and their sigma) and height of a sidecar row (intrinsics wait for the image size:
+    :func:`_row_lens`)."""
     alias, _ = _pick_named(row, "height_m")
     if alias == "height" and row.get("width") not in (None, ""):
         raise GraphFormatError(f"{where}: columns 'width' and 'height' look like an image size, not a camera height; "
                                "name the camera's height above the ground 'height_m'")
     values = {f: v for f, v in (("pitch_deg", _row_value(row, "pitch", where)),
                                 ("roll_deg", _row_value(row, "roll", where)),
+                                ("attitude_sigma_deg", _row_value(row, "attitude_sigma", where)),
                                 ("height_m", _row_value(row, "height_m", where))) if v is not None}
     return NodeCamera(**values, sources={f: "positions" for f in values}) if values else None
 
