@@ -94,12 +94,14 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.city / "manifest.json").is_file():
         ap.error(f"{args.city} holds no manifest.json: give a city made by peng-geo synth --reference-photos")
     r = measure(args.city, max(1, args.every), not args.no_registration)
-    rows = [{"tilt": name, **{f"{axis}_{k}": v[axis][k] for axis in ("pitch", "roll") for k in ("median", "p90", "max")}}
+    rows = [{"tilt": name, **{f"{axis}_{k}": v[axis][k] for axis in ("pitch", "roll")
+                              for k in ("median", "p90", "max")}}
             for name, v in (("stored", r["attitude"]["stored"]), ("lines", r["attitude"]["lines"]))]
     cols = [("tilt", "tilt", "")] + [(f"{a} {k} deg", f"{a}_{k}", "{:.3f}") for a in ("pitch", "roll")
                                      for k in ("median", "p90", "max")]
+    inside = r["attitude"]["within_2_sigma"]
     print(f"{r['photos']} photos of {r['city']}; lines {r['seconds_per_photo']:.3f} s a photo; inside 2 sigma: pitch "
-          f"{100 * r['attitude']['within_2_sigma']['pitch']:.0f} %, roll {100 * r['attitude']['within_2_sigma']['roll']:.0f} %")
+          f"{100 * inside['pitch']:.0f} %, roll {100 * inside['roll']:.0f} %")
     print(markdown_table(rows, cols))
     if "registration" in r:
         print()

@@ -95,8 +95,11 @@ def _run(args: argparse.Namespace) -> int:
                         progress=not args.quiet, orthophoto=args.orthophoto)
     s, src = r["satellite"], r["satellite_source"]
     tiles = "graph.json's tiles" if src["kind"] == "tiles" else f"tiles cut from {src['kind']} {src['path']}"
-    print(f"wrote {out}: {r['nodes_total']} nodes refined in {r['timings']['total_s']:.1f} s; {tiles}; satellite used "
-          f"{s['used']}, rejected {s['rejected']}, outliers {s['outlier']}, missing {s['missing']}; relative poses "
+    att = r["attitude"]
+    tilt = "" if att.get("skipped") or not att["photos"] else \
+        f"tilt from the lines at {att['from_lines']} of {att['photos']} photos; "
+    print(f"wrote {out}: {r['nodes_total']} nodes refined in {r['timings']['total_s']:.1f} s; {tiles}; {tilt}"
+          f"satellite used {s['used']}, rejected {s['rejected']}, outliers {s['outlier']}, missing {s['missing']}; relative poses "
           f"{r['relative']['edge']} along edges + {r['relative']['junction']} across junctions, "
           f"{r['relative']['scale_ratios']} spacing ratios; shift median "
           f"{r['shift_m']['median']:.2f} m; sigma median {r['sigma_xy_m']['median']:.3f} m / "

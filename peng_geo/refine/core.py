@@ -336,7 +336,8 @@ def _checked_headings(city: Path, graph: CityGraph, out: Path, sha: str, heading
 
 
 def _line_attitudes(city: Path, graph: CityGraph, out: Path, sha: str, opts: RefineOptions, workers: int,
-                    scheduler: str | None, progress: bool, failures: dict) -> tuple[CityGraph, dict[int, PhotoAttitude]]:
+                    scheduler: str | None, progress: bool,
+                    failures: dict) -> tuple[CityGraph, dict[int, PhotoAttitude]]:
     """Phase 1a (:mod:`peng_geo.refine.attitude`): every street image's tilt from its lines, one cache file per node
     (keyed by the source graph, the options and the stored headings), and the graph with the informed photos'
     cameras tilted so. Skipped (graph as given, no estimates) without ``attitude_from_lines``."""
