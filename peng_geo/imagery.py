@@ -170,6 +170,14 @@ def perspective_crop(pano: np.ndarray, pano_yaw_deg: float, hfov_deg: float | No
 LINE_DETECTION_MAX_SIDE = 1600
 
 
+def undistort_photo(image: np.ndarray, camera: Camera, k1: float, k2: float) -> np.ndarray:
+    """The photo (H, W[, 3]) with its radial distortion (OpenCV k1, k2) removed, keeping ``camera``'s pinhole K (of
+    the photo's size): every later step then sees an ideal pinhole camera. The photo itself without distortion."""
+    if k1 == 0.0 and k2 == 0.0:
+        return image
+    return cv2.undistort(image, camera.K, np.array([k1, k2, 0.0, 0.0]), None, camera.K)
+
+
 def line_segments(gray: np.ndarray) -> np.ndarray:
     """Straight line segments (N, 4) ``x1, y1, x2, y2`` in the pixels of ``gray`` (H, W) uint8 (OpenCV's LSD
     detector, on a copy shrunk to :data:`LINE_DETECTION_MAX_SIDE` when larger)."""

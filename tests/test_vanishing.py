@@ -148,3 +148,48 @@ def test_the_attitude_benchmark_measures_the_photo_citys_tilts_against_the_truth
     for axis in ("pitch", "roll"):
         assert r["attitude"]["lines"][axis]["median"] < 0.3 * r["attitude"]["stored"][axis]["median"], r
     assert f"{r['attitude']['lines']['pitch']['median']:.3f}" in capsys.readouterr().out
+
+
+def _distorted(pinhole: np.ndarray, camera: Camera, k1: float) -> np.ndarray:
+    """What a lens with radial distortion ``k1`` makes of the ideal pinhole image (H, W, 3) of ``camera``: each
+    output pixel samples the pinhole image where its undistorted ray lands (OpenCV's model, inverted by
+    ``cv2.undistortPoints``)."""
+    import cv2
+
+    h, w = pinhole.shape[:2]
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+    ideal = cv2.undistortPoints(pts, camera.K, np.array([k1, 0.0, 0.0, 0.0]), P=camera.K).reshape(h, w, 2)
+    return cv2.remap(pinhole, ideal[..., 0], ideal[..., 1], cv2.INTER_LINEAR, borderValue=(255, 255, 255))
+
+
+def test_a_distorted_photos_tilt_is_read_from_its_undistorted_lines():
+    """Vertical poles on one side of the street drawn through an ideal pinhole pitched 6 deg up and rolled -2 deg,
+    then bent by a k1 = -0.1 lens: with its distortion stated (NodeCamera k1) the lines give the tilt the ideal
+    image gives (itself within 0.35 deg of the truth: the drawn poles' own pixels); read as a pinhole, the curved
+    edges give one more than a degree off."""
+    import cv2
+
+    from peng_geo.graph.camera import NodeCamera
+    from peng_geo.refine.attitude import photo_attitude
+
+    cam = Camera.from_fov(90.0, 800, 600)
+    R = camera_rotation(0.0, 6.0, -2.0)
+    image = np.full((600, 800, 3), 255, np.uint8)
+    for x in np.linspace(3.0, 14.0, 8):                # poles 10 and 16 m ahead, 3-14 m to the right, 8.5 m tall
+        for depth in (10.0, 16.0):
+            pts = np.array([[x, depth, z] for z in np.linspace(-2.5, 6.0, 30)]) @ R.T
+            px = cam.project(pts)
+            ok = np.all(np.isfinite(px), axis=1) & (pts[:, 2] > 0)
+            cv2.polylines(image, [np.round(px[ok]).astype(np.int32).reshape(-1, 1, 2)], False, (0, 0, 0), 3)
+    given = dict(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=800, height=600, pitch_deg=0.0, roll_deg=0.0)
+    ideal = photo_attitude(image, NodeCamera(**given), prior_sigma=5.0)
+    bent = _distorted(image, cam, -0.1)
+    stated = photo_attitude(bent, NodeCamera(**given, k1=-0.1), prior_sigma=5.0)
+    ignored = photo_attitude(bent, NodeCamera(**given), prior_sigma=5.0)
+
+    def error(a):
+        return abs(a.pitch_deg - 6.0) + abs(a.roll_deg + 2.0)
+    assert stated.informed and error(ideal) < 0.35 and error(stated) < 0.35, (ideal, stated)
+    assert abs(stated.pitch_deg - ideal.pitch_deg) + abs(stated.roll_deg - ideal.roll_deg) < 0.1
+    assert error(ignored) > 1.0, ignored

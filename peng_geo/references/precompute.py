@@ -112,12 +112,8 @@ def compute_node(store: ReferenceStore, matcher: Any, node: int) -> None:
 def undistorted(image: np.ndarray, view: Any) -> np.ndarray:
     """The photo with its radial distortion (OpenCV k1, k2) removed, keeping the view's pinhole K: the features and
     every later step then see an ideal pinhole camera. The photo itself when it has no distortion."""
-    k1, k2 = view.distortion
-    if k1 == 0.0 and k2 == 0.0:
-        return image
-    import cv2
-    K = view.camera.K
-    return cv2.undistort(image, K, np.array([k1, k2, 0.0, 0.0]), None, K)
+    from peng_geo.imagery import undistort_photo
+    return undistort_photo(image, view.camera, *view.distortion)
 
 
 # ---------------------------------------------------------------------------------------------------- the job

@@ -27,7 +27,7 @@ from peng_geo.errors import RefineError
 from peng_geo.fileio import atomic_write_json
 from peng_geo.graph.camera import NodeCamera
 from peng_geo.graph.model import CityGraph
-from peng_geo.imagery import image_attitude, load_image
+from peng_geo.imagery import image_attitude, load_image, undistort_photo
 
 #: The source name the refined cameras' pitch and roll carry (``NodeCamera.sources``).
 LINES_SOURCE = "lines"
@@ -79,11 +79,13 @@ def photo_attitude(rgb: np.ndarray, camera: NodeCamera | None, prior_sigma: floa
                    photo_pitch_deg: float = 0.0) -> PhotoAttitude:
     """One perspective photo's (H, W, 3) tilt from its lines, around its stored one of sigma ``prior_sigma``
     (degrees). The photo's camera is its metadata's (``refine.satellite.PhotoGeometry.resolve``: what it lacks, a
-    centred pinhole of ``photo_hfov_deg`` pitched ``photo_pitch_deg``, level)."""
+    centred pinhole of ``photo_hfov_deg`` pitched ``photo_pitch_deg``, level), its radial distortion removed first."""
     from peng_geo.refine.satellite import PhotoGeometry, SatelliteOptions
 
     photo = PhotoGeometry.resolve(camera, rgb.shape[1::-1],
                                   SatelliteOptions(photo_hfov_deg=photo_hfov_deg, photo_pitch_deg=photo_pitch_deg))
+    if camera is not None:      # a distorted photo's straight edges are curves: its lines are read undistorted
+        rgb = undistort_photo(rgb, photo.camera, camera.k1, camera.k2)
     est = image_attitude(rgb, photo.camera, photo.pitch_deg, photo.roll_deg, prior_sigma)
     return PhotoAttitude(est.pitch_deg, est.roll_deg, max(est.sigma_deg), est.n_lines, est.n_inliers,
                          photo.pitch_deg, photo.roll_deg, prior_sigma)

@@ -51,7 +51,7 @@ from peng_geo.graph.camera import NodeCamera
 from peng_geo.graph.headings import ImageEvidence, graph_evidence, graph_heading_check
 from peng_geo.graph.io import load_graph
 from peng_geo.graph.model import CityGraph
-from peng_geo.imagery import load_image
+from peng_geo.imagery import load_image, undistort_photo
 from peng_geo.references.adjustment import AdjustOptions, Problem, Solution
 from peng_geo.references.observations import RelativeObservation, ScaleObservation
 from peng_geo.references.store import safe_name
@@ -60,7 +60,8 @@ from peng_geo.refine.attitude import (LINES_SOURCE, PhotoAttitude, attitude_repo
 from peng_geo.refine.orthophoto import (OrthophotoSource, OrthophotoTiles, cut_orthophoto_tiles, open_orthophoto,
                                         rejected_registration)
 from peng_geo.refine.relative import edge_observations, edge_scale_observations, junction_observations
-from peng_geo.refine.satellite import PhotoGeometry, RegistrationResult, SatelliteOptions, register_to_tile
+from peng_geo.refine.satellite import (PhotoGeometry, RegistrationResult, SatelliteOptions, is_panorama,
+                                      register_to_tile)
 
 FORMAT = "peng-geo/refine"
 VERSION = 2                 # 2: photos registered with their own cameras (intrinsics, pitch, roll, height)
@@ -117,6 +118,8 @@ def satellite_task(pano: str, tile: str, yaw_deg: float, height_m: float, opts: 
         else:
             street, sat_opts = load_image(pano), SatelliteOptions(**opts)
             photo = PhotoGeometry.resolve(camera, street.shape[1::-1], sat_opts)
+            if camera is not None and not is_panorama(street):   # projected as the pinhole it is once undistorted
+                street = undistort_photo(street, photo.camera, camera.k1, camera.k2)
             if camera is not None and camera.height_m is not None:
                 height_m = camera.height_m
             result = register_to_tile(street, tile_rgb, yaw_deg, height_m, sat_opts, photo)
