@@ -64,7 +64,8 @@ from peng_geo.refine.satellite import (PhotoGeometry, RegistrationResult, Satell
                                       register_to_tile)
 
 FORMAT = "peng-geo/refine"
-VERSION = 2                 # 2: photos registered with their own cameras (intrinsics, pitch, roll, height)
+VERSION = 3                 # 2: photos registered with their own cameras (intrinsics, pitch, roll, height); 3: and
+                            # undistorted (k1, k2) first, their tilt from their lines (phase 1a)
 
 
 @dataclass(frozen=True)
