@@ -352,6 +352,12 @@ def test_a_refined_photo_city_keeps_its_cameras_tilts_them_by_their_lines_and_cu
                for a, b in zip(refined.cameras, graph.cameras))
     tilted = [c.sources.get("pitch_deg") == "lines" and c.attitude_sigma_deg is not None for c in refined.cameras]
     assert sum(tilted) >= 0.9 * graph.num_nodes and report["attitude"]["from_lines"] == sum(tilted)
+    # nothing states the stored tilt's accuracy here: the assumed 2 deg is used and announced
+    from peng_geo.refine.attitude import assumed_prior_warning
+    assert report["attitude"]["prior_sigma_from"] == {"camera": 0, "graph": 0, "configured": 0,
+                                                      "assumed": graph.num_nodes}
+    warning = assumed_prior_warning(report["attitude"])
+    assert f"of {graph.num_nodes} photo(s) state no accuracy: 2 deg assumed" in warning
     city, out_city = load_synth_city(part), load_synth_city(out)
     tilt_before = np.array([abs(n.stored_pitch_deg - n.pitch_deg) for n in city.nodes])
     tilt_after = np.array([abs(c.pitch_deg - n.pitch_deg) for c, n in zip(refined.cameras, city.nodes)])

@@ -34,6 +34,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="prior sigma of the stored positions, metres (default: graph metadata, else 1.5)")
     p.add_argument("--yaw-sigma", type=float_type(minimum=0, exclusive=True), default=None,
                    help="prior sigma of the stored yaws, degrees (default: graph metadata, else 2)")
+    p.add_argument("--tilt-sigma", type=float_type(minimum=0, maximum=20, exclusive=True), default=None,
+                   help="prior sigma of the photos' stored pitch and roll, degrees, where neither their camera nor the "
+                        "graph states one (default 2, announced when used)")
     p.add_argument("--photo-fov", type=float_type(minimum=10, maximum=170), default=None,
                    help="perspective reference photos without intrinsics in graph.json: horizontal field of view, "
                    "degrees (default: the store's photo FOV, else 90); photos with intrinsics use their own")
@@ -88,7 +91,8 @@ def _run(args: argparse.Namespace) -> int:
                                               use_relative=not args.no_relative, use_scale=not args.no_scale),
                          camera_height_m=args.camera_height, junctions=not args.no_junctions,
                          colmap=not args.no_colmap, heading_source=args.heading_source,
-                         heading_check=not args.no_heading_check, attitude_from_lines=not args.no_line_attitude)
+                         heading_check=not args.no_heading_check, attitude_from_lines=not args.no_line_attitude,
+                         attitude_prior_sigma_deg=args.tilt_sigma)
     from peng_geo.locks import exclusive_lock
     with exclusive_lock(out, "the refined city", flag="--out"):    # one writer per refined city
         r = refine_city(city, out, opts, store_dir=args.store, workers=args.workers, scheduler=scheduler,
@@ -99,11 +103,15 @@ def _run(args: argparse.Namespace) -> int:
     tilt = "" if att.get("skipped") or not att["photos"] else \
         f"tilt from the lines at {att['from_lines']} of {att['photos']} photos; "
     print(f"wrote {out}: {r['nodes_total']} nodes refined in {r['timings']['total_s']:.1f} s; {tiles}; {tilt}"
-          f"satellite used {s['used']}, rejected {s['rejected']}, outliers {s['outlier']}, missing {s['missing']}; relative poses "
-          f"{r['relative']['edge']} along edges + {r['relative']['junction']} across junctions, "
+          f"satellite used {s['used']}, rejected {s['rejected']}, outliers {s['outlier']}, missing {s['missing']}; "
+          f"relative poses {r['relative']['edge']} along edges + {r['relative']['junction']} across junctions, "
           f"{r['relative']['scale_ratios']} spacing ratios; shift median "
           f"{r['shift_m']['median']:.2f} m; sigma median {r['sigma_xy_m']['median']:.3f} m / "
           f"{r['sigma_yaw_deg']['median']:.3f} deg")
+    from peng_geo.refine.attitude import assumed_prior_warning
+    assumed = None if att.get("skipped") else assumed_prior_warning(att)
+    if assumed:
+        print(f"peng-geo: warning: {assumed}", file=sys.stderr)
     text = warning_text(r.get("heading_check"), out / "refine_report.json")
     if text:
         print(f"peng-geo: warning: {text}", file=sys.stderr)

@@ -66,13 +66,24 @@ class PhotoAttitude:
         return cls(**{k: d[k] for k in cls.__dataclass_fields__})
 
 
-def prior_sigma_deg(camera: NodeCamera | None, graph_metadata: dict, default_deg: float) -> float:
-    """The stored tilt's sigma: the camera's own (``attitude_sigma_deg``), else the graph's declared
-    ``attitude_sigma_deg``, else ``default_deg`` (RefineOptions.attitude_prior_sigma_deg)."""
+#: The stored tilt's sigma assumed where neither the photo's camera, the graph nor the options state one (degrees;
+#: a phone's accelerometer or a rig's INS is about a degree off: twice that keeps the lines in charge).
+ASSUMED_PRIOR_SIGMA_DEG = 2.0
+
+
+def prior_sigma_deg(camera: NodeCamera | None, graph_metadata: dict,
+                    configured_deg: float | None) -> tuple[float, str]:
+    """The stored tilt's sigma and where it came from: the camera's own (``attitude_sigma_deg``: "camera"), else the
+    graph's declared ``attitude_sigma_deg`` ("graph"), else ``configured_deg`` (RefineOptions.attitude_prior_sigma_deg,
+    ``--tilt-sigma``: "configured"), else :data:`ASSUMED_PRIOR_SIGMA_DEG` ("assumed", which refine announces)."""
     if camera is not None and camera.attitude_sigma_deg is not None:
-        return float(camera.attitude_sigma_deg)
+        return float(camera.attitude_sigma_deg), "camera"
     declared = graph_metadata.get("attitude_sigma_deg")
-    return float(declared) if declared is not None else float(default_deg)
+    if declared is not None:
+        return float(declared), "graph"
+    if configured_deg is not None:
+        return float(configured_deg), "configured"
+    return ASSUMED_PRIOR_SIGMA_DEG, "assumed"
 
 
 def photo_attitude(rgb: np.ndarray, camera: NodeCamera | None, prior_sigma: float, photo_hfov_deg: float = 90.0,
@@ -134,13 +145,29 @@ def with_line_attitudes(graph: CityGraph, attitudes: dict[int, PhotoAttitude]) -
     return graph.replace_nodes(cameras=cameras)
 
 
-def attitude_report(attitudes: dict[int, PhotoAttitude], failures: dict[str, str]) -> dict[str, Any]:
-    """Phase 1a in refine_report.json: how many photos the lines informed, the median sigma and change."""
+def attitude_report(attitudes: dict[int, PhotoAttitude], failures: dict[str, str],
+                    prior_sources: dict[int, str]) -> dict[str, Any]:
+    """Phase 1a in refine_report.json: how many photos the lines informed, the median sigma and change, and where
+    each photo's prior sigma came from (``prior_sigma_from``: camera / graph / configured / assumed, the assumed
+    one being ``assumed_sigma_deg``)."""
     informed = [a for a in attitudes.values() if a.informed]
+    sources = [prior_sources[i] for i in attitudes if i in prior_sources]
     def med(xs: list[float]) -> float | None:
         return float(np.median(xs)) if xs else None
 
     return {"photos": len(attitudes), "from_lines": len(informed), "kept_stored": len(attitudes) - len(informed),
             "failed": len(failures), "median_sigma_deg": med([a.sigma_deg for a in informed]),
             "median_change_deg": med([a.change_deg for a in informed]),
-            "max_change_deg": max((a.change_deg for a in informed), default=None)}
+            "max_change_deg": max((a.change_deg for a in informed), default=None),
+            "prior_sigma_from": {k: sources.count(k) for k in ("camera", "graph", "configured", "assumed")},
+            "assumed_sigma_deg": ASSUMED_PRIOR_SIGMA_DEG}
+
+
+def assumed_prior_warning(report: dict[str, Any]) -> str | None:
+    """The one-line warning when some photos' stored tilt had no stated accuracy (the assumed sigma was used)."""
+    n = (report.get("prior_sigma_from") or {}).get("assumed", 0)
+    if not n:
+        return None
+    return (f"the stored pitch and roll of {n} photo(s) state no accuracy: {report['assumed_sigma_deg']:g} deg "
+            "assumed as the prior of their lines' estimate (--tilt-sigma, a sidecar attitude_sigma column or the "
+            "graph's attitude_sigma_deg to say otherwise)")

@@ -82,13 +82,14 @@ class RefineOptions:
     heading_source: str = "auto"    # photos' stored yaws checked against their images first (graph.headings)
     heading_check: bool = True      # False: phase 0 skipped, the stored yaws used unchecked
     attitude_from_lines: bool = True     # phase 1a: photos' pitch and roll from their vertical lines (refine.attitude)
-    attitude_prior_sigma_deg: float = 2.0   # the stored tilt's sigma when neither its camera nor the graph says
+    attitude_prior_sigma_deg: float | None = None   # the stored tilt's sigma when neither its camera nor the graph
+                                                    # says; None: refine.attitude.ASSUMED_PRIOR_SIGMA_DEG, announced
 
     def __post_init__(self) -> None:
         if self.heading_source not in ("auto", "compass"):   # a graph keeps no direction of travel
             raise RefineError(f"heading_source must be 'auto' or 'compass', got {self.heading_source!r}")
-        if not (isinstance(self.attitude_prior_sigma_deg, (int, float)) and
-                0.0 < self.attitude_prior_sigma_deg <= 20.0):
+        sigma = self.attitude_prior_sigma_deg
+        if sigma is not None and not (isinstance(sigma, (int, float)) and 0.0 < sigma <= 20.0):
             raise RefineError(f"attitude_prior_sigma_deg must be in (0, 20] degrees, got "
                               f"{self.attitude_prior_sigma_deg!r}")
 
@@ -240,7 +241,9 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
     # Phase 1a: the photos' pitch and roll from their vertical lines (registration and the store both need them).
     t = time.perf_counter()
     failures: dict[str, dict] = {"attitude": {}, "satellite": {}, "junctions": {}}
-    graph, attitudes = _line_attitudes(city, graph, out, sha, opts, workers, scheduler, progress, failures)
+    prior_sources: dict[int, str] = {}
+    graph, attitudes = _line_attitudes(city, graph, out, sha, opts, workers, scheduler, progress, failures,
+                                       prior_sources)
     timings["attitude_s"] = time.perf_counter() - t
 
     # Phase 1: satellite registration per node (tiles from graph.json, or cut from the orthophoto first).
@@ -308,8 +311,8 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
     report = _report(graph, solution, registrations, missing, problem, observations, failures, colmap, timings,
                      opts, height)
     report["heading_check"] = headings
-    report["attitude"] = attitude_report(attitudes, failures["attitude"]) if opts.attitude_from_lines else \
-        {"skipped": True}
+    report["attitude"] = (attitude_report(attitudes, failures["attitude"], prior_sources)
+                          if opts.attitude_from_lines else {"skipped": True})
     report["satellite_source"] = ortho.report() if ortho is not None else {"kind": "tiles",
                                                                            "from": "graph.json satellite_images"}
     atomic_write_json(out / "refine_report.json", report, indent=1)
@@ -340,11 +343,12 @@ def _checked_headings(city: Path, graph: CityGraph, out: Path, sha: str, heading
 
 
 def _line_attitudes(city: Path, graph: CityGraph, out: Path, sha: str, opts: RefineOptions, workers: int,
-                    scheduler: str | None, progress: bool,
-                    failures: dict) -> tuple[CityGraph, dict[int, PhotoAttitude]]:
+                    scheduler: str | None, progress: bool, failures: dict,
+                    prior_sources: dict[int, str]) -> tuple[CityGraph, dict[int, PhotoAttitude]]:
     """Phase 1a (:mod:`peng_geo.refine.attitude`): every street image's tilt from its lines, one cache file per node
     (keyed by the source graph, the options and the stored headings), and the graph with the informed photos'
-    cameras tilted so. Skipped (graph as given, no estimates) without ``attitude_from_lines``."""
+    cameras tilted so; ``prior_sources`` receives where each node's prior sigma came from. Skipped (graph as given,
+    no estimates) without ``attitude_from_lines``."""
     from peng_geo.tasks import run_tasks
 
     if not opts.attitude_from_lines:
@@ -359,8 +363,8 @@ def _line_attitudes(city: Path, graph: CityGraph, out: Path, sha: str, opts: Ref
         if image is None:
             continue
         files[i] = folder / f"{safe_name(graph.node_ids[i])}.json"
+        sigma, prior_sources[i] = prior_sigma_deg(graph.cameras[i], graph.metadata, opts.attitude_prior_sigma_deg)
         if not files[i].is_file():
-            sigma = prior_sigma_deg(graph.cameras[i], graph.metadata, opts.attitude_prior_sigma_deg)
             args.append((str(image), graph.cameras[i], sigma, fov, opts.satellite.photo_pitch_deg, str(files[i]), i))
     for _, node, _, err in run_tasks(attitude_task, args, workers, scheduler, progress, "attitude"):
         if err:     # that photo keeps its stored tilt; the report names it
