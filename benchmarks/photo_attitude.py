@@ -28,11 +28,9 @@ from peng_geo.evaluate import markdown_table
 from peng_geo.fileio import atomic_write_json
 from peng_geo.graph.io import load_graph
 from peng_geo.imagery import load_image
-from peng_geo.refine.attitude import photo_attitude, with_line_attitudes
+from peng_geo.refine.attitude import ASSUMED_PRIOR_SIGMA_DEG, photo_attitude, with_line_attitudes
 from peng_geo.refine.satellite import PhotoGeometry, SatelliteOptions, register_to_tile
 from peng_geo.synth import load_synth_city
-
-PRIOR_SIGMA_DEG = 2.0
 
 
 def _stats(errors: np.ndarray) -> dict[str, float]:
@@ -49,7 +47,7 @@ def measure(city_dir: Path, every: int = 1, registration: bool = True) -> dict:
     for n in nodes:
         street = load_image(n.image)
         t = time.perf_counter()
-        est = photo_attitude(street, graph.cameras[n.index], PRIOR_SIGMA_DEG)
+        est = photo_attitude(street, graph.cameras[n.index], ASSUMED_PRIOR_SIGMA_DEG)
         seconds.append(time.perf_counter() - t)
         stored_err.append((abs(n.stored_pitch_deg - n.pitch_deg), abs(n.stored_roll_deg - n.roll_deg)))
         lines_err.append((abs(est.pitch_deg - n.pitch_deg), abs(est.roll_deg - n.roll_deg)))

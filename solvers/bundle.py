@@ -376,8 +376,7 @@ class PosePriors:
     def tilt_sigmas_deg(self, n_views: int) -> np.ndarray:
         """The tilt sigma of every view (V,), degrees."""
         tilt = self.sigma_rotation_deg if self.sigma_tilt_deg is None else self.sigma_tilt_deg
-        out = np.broadcast_to(np.asarray(tilt, float), (n_views,)).copy() if np.ndim(tilt) == 0 else \
-            np.asarray(tilt, float).reshape(-1)
+        out = np.full(n_views, float(tilt)) if np.ndim(tilt) == 0 else np.asarray(tilt, float).reshape(-1)
         if len(out) != n_views:
             raise SolverInputError(f"sigma_tilt_deg has {len(out)} values for {n_views} views")
         return out
@@ -474,8 +473,8 @@ def _adjust_poses(points: np.ndarray, obs: Observations, cams: list, poses: list
     s_c = float(priors.sigma_center_m)
     # The rotation prior in the world frame: Rp^T rotvec(R Rp^T) is the world-axis rotation taking the prior to R,
     # its x, y the tilt and its z the heading, each in units of its own sigma (per view (V, 3), radians).
-    s_rot = np.radians(np.column_stack([priors.tilt_sigmas_deg(n_v), priors.tilt_sigmas_deg(n_v),
-                                        np.full(n_v, priors.sigma_rotation_deg)]))
+    tilt = priors.tilt_sigmas_deg(n_v)
+    s_rot = np.radians(np.column_stack([tilt, tilt, np.full(n_v, priors.sigma_rotation_deg)]))
     to_world = np.transpose(prior_R, (0, 2, 1))
     X = points[obs.point]
 

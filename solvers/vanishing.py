@@ -11,8 +11,8 @@ the camera's yaw. A segment of ``L`` pixels whose end points are ``sigma_px`` un
 
 The estimate is a MAP over (pitch, roll): the segments' angles under a Cauchy loss (a window's frame or a shadow
 that is not vertical gets little say) plus the prior ``(pitch - pitch0) / sigma0``, ``(roll - roll0) / sigma0``,
-solved by ``scipy.optimize.least_squares``; its covariance is the Gauss-Newton one at the optimum, scaled up by the
-inliers' residual spread when that exceeds the model's. A photo with no vertical structure returns the prior, and
+solved by ``scipy.optimize.least_squares``; its covariance is the Gauss-Newton one at the optimum, the lines' part
+rescaled by the inliers' measured residual spread (sharper or blurrier edges than the model's pixel). A photo with no vertical structure returns the prior, and
 its covariance says so (the prior's). Only segments that the prior already calls near-vertical take part
 (``max_angle_deg`` plus three prior sigmas), so horizontal edges, which constrain nothing, cost nothing.
 
@@ -90,7 +90,8 @@ def vertical_attitude(segments: np.ndarray, camera: Camera, prior_pitch_deg: flo
                                f"{sigma_px!r}, {max_angle_deg!r}, {min_length_px!r}")
     seg = seg[np.all(np.isfinite(seg), axis=1)]
     length_px = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
-    seg, length_px = seg[length_px >= max(min_length_px, 1e-6)], length_px[length_px >= max(min_length_px, 1e-6)]
+    long_enough = length_px >= max(min_length_px, 1e-6)
+    seg, length_px = seg[long_enough], length_px[long_enough]
     normals, _ = segment_plane_normals(seg, camera)
     gate = np.radians(max_angle_deg + 3.0 * prior_sigma_deg)
     near = np.abs(normals @ up_direction(*prior)) < np.sin(gate)

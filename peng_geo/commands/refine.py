@@ -109,7 +109,7 @@ def _run(args: argparse.Namespace) -> int:
           f"{r['shift_m']['median']:.2f} m; sigma median {r['sigma_xy_m']['median']:.3f} m / "
           f"{r['sigma_yaw_deg']['median']:.3f} deg")
     from peng_geo.refine.attitude import assumed_prior_warning
-    assumed = None if att.get("skipped") else assumed_prior_warning(att)
+    assumed = assumed_prior_warning(att)
     if assumed:
         print(f"peng-geo: warning: {assumed}", file=sys.stderr)
     text = warning_text(r.get("heading_check"), out / "refine_report.json")

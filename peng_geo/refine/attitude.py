@@ -152,9 +152,9 @@ def attitude_report(attitudes: dict[int, PhotoAttitude], failures: dict[str, str
     one being ``assumed_sigma_deg``)."""
     informed = [a for a in attitudes.values() if a.informed]
     sources = [prior_sources[i] for i in attitudes if i in prior_sources]
+
     def med(xs: list[float]) -> float | None:
         return float(np.median(xs)) if xs else None
-
     return {"photos": len(attitudes), "from_lines": len(informed), "kept_stored": len(attitudes) - len(informed),
             "failed": len(failures), "median_sigma_deg": med([a.sigma_deg for a in informed]),
             "median_change_deg": med([a.change_deg for a in informed]),

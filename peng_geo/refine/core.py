@@ -241,9 +241,8 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
     # Phase 1a: the photos' pitch and roll from their vertical lines (registration and the store both need them).
     t = time.perf_counter()
     failures: dict[str, dict] = {"attitude": {}, "satellite": {}, "junctions": {}}
-    prior_sources: dict[int, str] = {}
-    graph, attitudes = _line_attitudes(city, graph, out, sha, opts, workers, scheduler, progress, failures,
-                                       prior_sources)
+    graph, attitudes, prior_sources = _line_attitudes(city, graph, out, sha, opts, workers, scheduler, progress,
+                                                      failures)
     timings["attitude_s"] = time.perf_counter() - t
 
     # Phase 1: satellite registration per node (tiles from graph.json, or cut from the orthophoto first).
@@ -343,21 +342,21 @@ def _checked_headings(city: Path, graph: CityGraph, out: Path, sha: str, heading
 
 
 def _line_attitudes(city: Path, graph: CityGraph, out: Path, sha: str, opts: RefineOptions, workers: int,
-                    scheduler: str | None, progress: bool, failures: dict,
-                    prior_sources: dict[int, str]) -> tuple[CityGraph, dict[int, PhotoAttitude]]:
+                    scheduler: str | None, progress: bool,
+                    failures: dict) -> tuple[CityGraph, dict[int, PhotoAttitude], dict[int, str]]:
     """Phase 1a (:mod:`peng_geo.refine.attitude`): every street image's tilt from its lines, one cache file per node
-    (keyed by the source graph, the options and the stored headings), and the graph with the informed photos'
-    cameras tilted so; ``prior_sources`` receives where each node's prior sigma came from. Skipped (graph as given,
-    no estimates) without ``attitude_from_lines``."""
+    (keyed by the source graph and the options), the graph with the informed photos' cameras tilted so, and where
+    each node's prior sigma came from (``prior_sigma_deg``'s source). Skipped (graph as given, nothing estimated)
+    without ``attitude_from_lines``."""
     from peng_geo.tasks import run_tasks
 
     if not opts.attitude_from_lines:
-        return graph, {}
+        return graph, {}, {}
     fov = opts.satellite.photo_hfov_deg if opts.satellite.photo_hfov_deg is not None else 90.0
     key = [sha, VERSION, opts.attitude_prior_sigma_deg, fov, opts.satellite.photo_pitch_deg]
     folder = out / "cache" / f"attitude-{_digest(key)}"
     folder.mkdir(parents=True, exist_ok=True)
-    files, args = {}, []
+    files, args, prior_sources = {}, [], {}
     for i in range(graph.num_nodes):
         image = _resolve(city, graph.street_images[i], f"node {graph.node_ids[i]!r} street_image")
         if image is None:
@@ -371,7 +370,7 @@ def _line_attitudes(city: Path, graph: CityGraph, out: Path, sha: str, opts: Ref
             failures["attitude"][graph.node_ids[node]] = err
             files.pop(node, None)
     attitudes = read_attitudes({i: p for i, p in files.items() if p.is_file()})
-    return with_line_attitudes(graph, attitudes), attitudes
+    return with_line_attitudes(graph, attitudes), attitudes, prior_sources
 
 
 def _orthophoto_tiles(source: OrthophotoSource | None, graph: CityGraph, out: Path, opts: RefineOptions, sha: str,
