@@ -270,6 +270,7 @@ ABLATION_RUNS: tuple[tuple[str, dict[str, Any]], ...] = (
     ("2 Pose", {"use_priors": False}),
     ("Pose Priors", {}),
     ("Pose Priors, paper's relative RPE", {"refine": "relative"}),
+    ("Pose Priors, no single-view poses", {"single_view_fallback": False}),
 )
 
 

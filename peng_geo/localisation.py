@@ -123,7 +123,9 @@ class EdgeEstimate:
     taken to face along the edge ("forward", "backward"; "" where the path does not say); ``inliers``: the
     correspondences the pose stands on (the PnP's inliers against an edge cloud, or the joint refinement's refined
     points where it ran), on the paths that solve against an edge cloud (what a tracker's next frame follows:
-    :mod:`peng_geo.localise.follow`), else None.
+    :mod:`peng_geo.localise.follow`), else None. ``pose_method``: how the edge-cloud path found the pose: "pnp"
+    (a PnP on the cloud points) or "single-view" (one reference's relative pose, placed along it by a few cloud
+    points: :func:`peng_geo.localise.edge._single_view_pose`); "" on the other paths.
     """
 
     edge: int
@@ -143,6 +145,7 @@ class EdgeEstimate:
     reference_covariance_en: np.ndarray | None = None
     direction: str = ""
     inliers: Correspondences | None = None
+    pose_method: str = ""
 
     @property
     def position(self) -> np.ndarray | None:

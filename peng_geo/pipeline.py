@@ -287,7 +287,7 @@ class PEnG:
         timings["stage2_s"] = measured_s if self.cache is not None else time.perf_counter() - t2
         successes = [e for e in tried if e.success]
         if chosen is None and successes:
-            chosen = max(successes, key=lambda e: e.fused_confidence)
+            chosen = max(successes, key=lambda e: (e.pose_method != "single-view", e.fused_confidence))
         if chosen is None:
             reasons = "; ".join(f"edge {e.edge}: {e.reason}" for e in tried[:4])
             return failed(query.id, f"stage 2 found no pose on {len(tried)} candidate edge(s): {reasons}",
@@ -457,7 +457,11 @@ def _capped_variant(matcher: Any, max_side: int | None) -> Any:
 
 
 def _accepted(est: EdgeEstimate, cfg: PipelineConfig, query: Query) -> bool:
-    if not est.success:
+    """Whether ``est`` ends the search over candidate edges. A single-view pose never does: it stands on one
+    reference's relative pose and a few points, and a PnP on another edge's cloud is the better answer when there
+    is one (measured: the tiny photo city's refined references, two queries fixed 0.3-0.4 m by a later edge's PnP
+    were 0.5-3.4 m off when the first edge's single-view pose stopped the search)."""
+    if not est.success or est.pose_method == "single-view":
         return False
     if cfg.stage2 == "coarse":
         return est.num_inliers >= cfg.accept_inliers

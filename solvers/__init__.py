@@ -10,6 +10,7 @@ from solvers.geometry import (LiftedMatches, LiftSource, angle_diff_deg, camera_
                               link_by_votes, rotation_mean, triangulate_pair, wrap_deg, yaw_pitch_roll_deg)
 from solvers.pose import (PENG_ROTATION_WEIGHTS, Pose, rotation_error_deg, rotation_to_pitch_roll_yaw_deg,
                           translation_direction_error_deg, weighted_rotation_error_deg)
+from solvers.ray_scale import RayScale, scale_along_ray
 from solvers.relative import RELATIVE_METHODS, estimate_relative_pose
 from solvers.results import AbsolutePoseResult, RelativePoseResult
 from solvers.triangulation import reprojection_errors_px, triangulate, triangulation_angles_deg
@@ -24,5 +25,5 @@ __all__ = ["Camera", "Pose", "SolverInputError", "PENG_ROTATION_WEIGHTS", "rotat
            "triangulate_ml", "triangulate_tracks",
            "wrap_deg", "angle_diff_deg", "camera_rotation", "yaw_pitch_roll_deg", "rotation_mean", "intersect_rays",
            "triangulate_pair", "LiftSource", "LiftedMatches", "lift_matches", "link_by_votes",
-           "AttitudeEstimate", "vertical_attitude",
+           "AttitudeEstimate", "vertical_attitude", "RayScale", "scale_along_ray",
            "make_colmap_camera", "to_colmap_pixels"]  # COLMAP export: a pycolmap camera, pixels in its convention

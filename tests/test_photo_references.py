@@ -300,10 +300,12 @@ def test_precompute_announces_assumptions_once_and_records_them(tmp_path, photo_
 @pytest.mark.slow
 def test_stage2_on_photo_references_with_exact_metadata(photo_dir, tmp_path):
     """Photos facing either way along the road or its side, pitched, rolled, with varied FOV and principal point:
-    with exact metadata nearly every query is fixed to centimetres against the manifest's truth, and a query that
-    shares too little with the photos fails with its reason instead of being placed wrongly. (Measured: 10 of the
-    tiny city's 12 queries fixed, median 4 cm, max 13 cm; the two failures face a stretch whose nearest photo facing
-    their way is 17-22 m off, the photos between facing the side.)"""
+    with exact metadata nearly every query is fixed against the manifest's truth, to centimetres by a PnP on the
+    edge's cloud; a query whose one photo facing its way shares too little with the others to carry cloud points
+    is fixed by that photo's relative pose and the few points it does see (a single-view pose: within a metre);
+    a query that shares too little with the photos fails with its reason instead of being placed wrongly.
+    (Measured: 11 of the tiny city's 12 queries fixed, 10 by PnP (median 4 cm, max 14 cm), one single-view at
+    0.70 m (its photo 3 m away: a short baseline); without single-view poses that one fails.)"""
     from peng_geo import PEnG, PipelineConfig
     from peng_geo.evaluate import exact_metadata_city, synth_queries
     from peng_geo.references.precompute import precompute
@@ -313,16 +315,25 @@ def test_stage2_on_photo_references_with_exact_metadata(photo_dir, tmp_path):
     city = load_synth_city(photo_dir)
     queries = synth_queries(city, limit=30)
     assert len(queries) >= 10
-    peng = PEnG(exact, PipelineConfig(retrieval="oracle"))
-    errors = []
-    for q in queries:
-        fix = peng.localise_query(q)
-        errors.append(np.linalg.norm(fix.position[:2] - q.truth.position[:2]) if fix.success else math.inf)
-    errors = np.array(errors)
-    fixed = errors[np.isfinite(errors)]
-    assert len(fixed) >= 9, np.round(errors, 2)
-    assert np.all(fixed < 0.25), np.round(errors, 2)          # no fix is placed wrongly
-    assert np.median(fixed) < 0.08
+
+    def run(**options):
+        peng = PEnG(exact, PipelineConfig(retrieval="oracle", **options))
+        errors, methods = [], []
+        for q in queries:
+            fix = peng.localise_query(q)
+            errors.append(np.linalg.norm(fix.position[:2] - q.truth.position[:2]) if fix.success else math.inf)
+            chosen = [e for e in fix.estimates if e.success and e.edge == fix.edge]
+            methods.append(chosen[0].pose_method if fix.success else "")
+        return np.array(errors), np.array(methods)
+
+    errors, methods = run()
+    pnp, single = errors[methods == "pnp"], errors[methods == "single-view"]
+    assert len(pnp) + len(single) >= 10 and len(single) >= 1, (np.round(errors, 2), methods)
+    assert np.all(pnp < 0.25) and np.median(pnp) < 0.08, np.round(errors, 2)    # no fix is placed wrongly
+    assert np.all(single < 1.0), np.round(errors, 2)
+    without, _ = run(single_view_fallback=False)
+    assert np.all(np.isinf(without[methods == "single-view"]))               # only a single-view pose fixes them
+    np.testing.assert_allclose(without[methods == "pnp"], pnp, atol=1e-9)     # and the PnP fixes are untouched
 
 
 @pytest.mark.slow

@@ -83,6 +83,19 @@ class PipelineConfig:
     joint_scale_px: float = 1.0
     joint_max_shift_m: float = 2.0
     min_inliers: int = 12
+    # When the cloud links are too few for a PnP: the pose from the best-verified reference's relative pose (five
+    # degrees of freedom from its many 2D-2D matches), placed along it by at least this many cloud points
+    # (``solvers.scale_along_ray``). For photo references that share little with each other (a photo facing the
+    # query's way whose neighbours face elsewhere carries few cloud points).
+    single_view_fallback: bool = True
+    single_view_min_points: int = 4
+    # ... and only from a reference whose relative pose has this many inliers: measured on the exact-metadata tiny
+    # photo city, every single-view pose from fewer (18-26) was on the wrong references, 8-40 m off.
+    single_view_min_matches: int = 30
+    # ... the points being the cloud links and, for the reference's matches below its horizon, where their rays meet
+    # the ground (the store frame's z = 0, the references standing at their height above it) within this distance:
+    # the ground is taken as flat that far.
+    single_view_ground_m: float = 30.0
     # Following a tracked frame's points into the next frame (``peng_geo.localise.follow``): the Lucas-Kanade window
     # (px, odd), its pyramid levels above full resolution, and the largest forward-backward round-trip error (px) of
     # a point kept.
@@ -114,7 +127,8 @@ class PipelineConfig:
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         for name in ("top_k", "max_edges", "coarse_verify", "verify_iterations", "min_verified_inliers",
-                     "min_inliers", "accept_inliers", "hloc_top_k", "follow_window_px"):
+                     "min_inliers", "accept_inliers", "hloc_top_k", "follow_window_px", "single_view_min_points",
+                     "single_view_min_matches"):
             value = getattr(self, name)
             if not is_integer(value) or value < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {value!r}")
@@ -136,7 +150,7 @@ class PipelineConfig:
                      "joint_scale_px", "joint_max_shift_m", "triangulation_max_error_px",
                      "triangulation_min_angle_deg", "triangulation_min_depth_m", "relative_max_error_px",
                      "relative_prior_weight", "follow_max_fb_px", "follow_max_error_px",
-                     "hloc_partner_heading_deg"):
+                     "hloc_partner_heading_deg", "single_view_ground_m"):
             value = getattr(self, name)
             if not is_finite_number(value) or not value > 0:
                 raise ConfigError(f"{name} must be a positive number, got {value!r}")

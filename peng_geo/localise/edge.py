@@ -37,7 +37,7 @@ from peng_geo.references.views import View
 from peng_geo.retrieval.base import QueryFeatures
 from solvers import (Camera, LiftSource, Pose, angle_diff_deg, camera_rotation, estimate_absolute_pose,
                      estimate_relative_pose, intersect_rays, lift_matches, link_by_votes, rotation_mean,
-                     triangulate_pair, weighted_rotation_error_deg, yaw_pitch_roll_deg)
+                     scale_along_ray, triangulate_pair, weighted_rotation_error_deg, yaw_pitch_roll_deg)
 from solvers.tracks import query_only_tracks, refine_query
 
 
@@ -176,7 +176,7 @@ def _pnp_search(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, 
     cloud = prior.clouds.get(direction)
     ranked = [int(k) for k in np.argsort(-sims, kind="stable")[:cfg.coarse_verify]]
     base = dict(coarse_node=views[ranked[0]].node, coarse_position=prior.poses[views[ranked[0]].name].center,
-                timings={})
+                timings={}, pose_method="pnp")
     if cloud is None or len(cloud.points3D) < cfg.min_inliers:
         return EdgeEstimate(edge, False, reason=f"edge {edge} has no usable point cloud facing {direction} "
                             f"({0 if cloud is None else len(cloud.points3D)} points)", **base)
@@ -199,6 +199,21 @@ def _pnp_search(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, 
             if pose2 is not None:
                 pose, n_in, inliers, links, window = pose2, n2, inl2, near_links, near
                 refs = tuple(views[j].name for j in near)
+    placed_by: Correspondences | None = None
+    if pose is None and cfg.single_view_fallback:
+        # Too few cloud points for a PnP: a reference photo that faces the query's way may share many matches with
+        # it and few with any other reference (so few cloud points): its relative pose gives 5 degrees of freedom,
+        # the handful of cloud points the distance along it (solvers.scale_along_ray).
+        single = _single_view_pose(ctx, prior, views, sorted(set(ranked) | set(window)), links)
+        if single.pose is not None:
+            pose, n_in, inliers, window = single.pose, single.n_inliers, single.inliers, single.window
+            refs = tuple(views[j].name for j in window)
+            base["pose_method"] = "single-view"
+            # what placed it: the cloud and ground points that fixed the distance (what its covariance is from:
+            # the joint refinement's query-only points were triangulated with this very pose)
+            placed_by = Correspondences(single.pixels, single.points)
+        else:
+            reason = f"{reason}; {single.reason}"
     photos = any(not views[j].is_crop for j in window)
     if pose is not None and (cfg.joint_refinement == "always" or (cfg.joint_refinement == "photos" and photos)):
         pose, structure = joint_refinement(ctx, cloud, prior, [views[j] for j in window], links, inliers, pose)
@@ -207,17 +222,86 @@ def _pnp_search(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, 
     base["timings"]["refine_s"] = time.perf_counter() - t0
     if pose is not None:
         used = [views[j] for j in window]
-        base.setdefault("inliers", Correspondences(links.pixels[inliers], links.points[inliers]))
-        base.update(_uncertainty(ctx, pose, links.pixels[inliers], links.points[inliers],
+        if placed_by is None:
+            placed_by = Correspondences(links.pixels[inliers], links.points[inliers])
+        base.setdefault("inliers", placed_by)
+        base.update(_uncertainty(ctx, pose, placed_by.pixels, placed_by.points,
                                  [prior.node_covariance[v.node] for v in used],
                                  [prior.poses[v.name].center[:2] for v in used]))
     if pose is None:
         return EdgeEstimate(edge, False, reason=f"no pose on edge {edge} from {len(refs)} reference view(s): {reason}",
                             num_inliers=n_in, references=refs, **base)
-    gate = gate_pose(ctx.store, edge, pose, prior.poses[views[ranked[0]].name].center[2], cfg)
+    gate = gate_pose(ctx.store, edge, pose, prior.poses[views[ranked[0]].name].center[2], cfg,
+                     tuple(views[j].node for j in window))
     if gate:
         return EdgeEstimate(edge, False, reason=gate, num_inliers=n_in, references=refs, **base)
     return _scored(ctx, edge, direction, prior, pose, n_in, refs, base, t0)
+
+
+@dataclass(frozen=True)
+class SingleViewPose:
+    """A pose from one reference's relative pose plus the distance along it (:func:`_single_view_pose`): the pose
+    (None on failure, with ``reason``), the 2D-3D inliers that fixed the distance (mask (N,) of the links), their
+    count plus the relative pose's, and the chain indices of the views it stands on (the reference first)."""
+
+    pose: Pose | None
+    n_inliers: int = 0
+    inliers: np.ndarray | None = None
+    window: list[int] = field(default_factory=list)
+    reason: str = ""
+    pixels: np.ndarray | None = None      # (K, 2) the query pixels of every point that fixed the distance
+    points: np.ndarray | None = None      # (K, 3) those points: cloud points and ground points
+
+
+def _single_view_pose(ctx: QueryContext, prior: EdgePrior, views: list[View], candidates: list[int],
+                      links: CloudLinks) -> SingleViewPose:
+    """The query's pose from the candidate view (chain index) it verifies best against: their relative pose (the
+    query's rotation and the direction from the view's adjusted centre towards it), placed along that direction by
+    the query's cloud links (``links``, through any view) with :func:`solvers.scale_along_ray` at
+    ``pnp_max_error_px``, at least ``single_view_min_points`` of them."""
+    cfg = ctx.config
+    verified = {j: ctx.match(views[j])[1] for j in candidates}
+    best = max(candidates, key=lambda j: (verified[j], -j))
+    if verified[best] < cfg.min_verified_inliers:
+        return SingleViewPose(None, reason=f"no single view verifies against the query ({verified[best]} inliers, "
+                              f"{cfg.min_verified_inliers} needed)")
+    m, _ = ctx.match(views[best])
+    rel = estimate_relative_pose(m.keypoints1, m.keypoints0, views[best].camera, ctx.camera,
+                                 method=cfg.relative_method, max_error_px=cfg.relative_max_error_px,
+                                 min_inliers=cfg.min_verified_inliers, seed=0)
+    if not rel.success or rel.num_inliers < cfg.single_view_min_matches:
+        why = rel.reason if not rel.success else f"{rel.num_inliers} inliers ({cfg.single_view_min_matches} needed)"
+        return SingleViewPose(None, reason=f"relative pose to {views[best].name} for a single-view pose: {why}")
+    ref = prior.poses[views[best].name]
+    R = rel.pose.R @ ref.R                                            # world -> query camera
+    direction = ref.R.T @ (-(rel.pose.R.T @ rel.pose.t))              # from the reference towards the query
+    inl = np.asarray(rel.inliers, bool)
+    ground = ground_points(views[best].camera, ref, m.keypoints1[inl], cfg.single_view_ground_m)
+    ok = np.all(np.isfinite(ground), axis=1)
+    pixels = np.concatenate([links.pixels, m.keypoints0[inl][ok]])
+    points = np.concatenate([links.points, ground[ok]])
+    fit = scale_along_ray(R, ref.center, direction, pixels, points, ctx.camera,
+                          max_error_px=cfg.pnp_max_error_px, min_inliers=cfg.single_view_min_points)
+    if not fit.success:
+        return SingleViewPose(None, reason=f"single view {views[best].name} ({rel.num_inliers} inliers): {fit.reason}")
+    window = [best] + [j for j in candidates if j != best]
+    return SingleViewPose(fit.pose, fit.num_inliers + rel.num_inliers, fit.inliers[:len(links.pixels)], window,
+                          pixels=pixels[fit.inliers], points=points[fit.inliers])
+
+
+def ground_points(camera: Camera, pose: Pose, pixels: np.ndarray, max_distance_m: float) -> np.ndarray:
+    """Where the rays of ``pixels`` (N, 2) of a posed reference meet the ground: the plane z = 0 of the store's frame
+    (references are placed at their height above the ground), within ``max_distance_m`` of the reference
+    horizontally; (N, 3) with NaN rows for rays that miss it (above the horizon, or farther)."""
+    rays = camera.unproject(pixels) @ pose.R                          # camera rays in the world frame (rows)
+    C = pose.center
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -C[2] / rays[:, 2]
+    X = C + t[:, None] * rays
+    far = np.hypot(X[:, 0] - C[0], X[:, 1] - C[1])
+    bad = ~(np.isfinite(t) & (t > 0) & (far <= max_distance_m))
+    X[bad] = np.nan
+    return X
 
 
 def _nearest_views(views: list[View], cloud: EdgeCloud, prior: EdgePrior, center: np.ndarray, k: int) -> list[int]:
@@ -306,6 +390,7 @@ def joint_refinement(ctx: QueryContext, cloud: EdgeCloud, prior: EdgePrior, near
     names, track_obs = store.cloud_observations(cloud, local)
     if not len(track_obs):
         return pose0, None
+    names += [v.name for v in near if v.name not in names]   # a near view may observe no cloud point (single view)
     views = [(store.view(n).camera, prior.poses[n]) for n in names]
     col = {n: k for k, n in enumerate(names)}
     q = len(views)
@@ -422,16 +507,22 @@ def stop_threshold_deg(config: PipelineConfig, query: Query) -> float:
     return config.max_rotation_error_deg + config.no_compass_yaw_allowance_deg
 
 
-def gate_pose(store: ReferenceStore, edge: int, pose: Pose, ref_height: float, cfg: PipelineConfig) -> str:
+def gate_pose(store: ReferenceStore, edge: int, pose: Pose, ref_height: float, cfg: PipelineConfig,
+              reference_nodes: tuple[int, ...] = ()) -> str:
     """Why ``pose`` is not a camera on ``edge`` (its height off the references' by more than ``max_height_diff_m``,
-    or farther than ``max_edge_distance_m`` from the edge), or "" when it passes."""
+    or farther than ``max_edge_distance_m`` from the edge), or "" when it passes. ``reference_nodes``: the nodes
+    whose views placed it; a junction among them adds its other roads (a junction's photo may look down a road
+    other than the edge tried, and a query it places there is on that road)."""
     c = pose.center
     if abs(c[2] - ref_height) > cfg.max_height_diff_m:
         return (f"pose rejected: camera {c[2] - ref_height:+.1f} m above the references' height (more than "
                 f"{cfg.max_height_diff_m} m: not a camera on this road)")
-    d = float(np.linalg.norm(store.graph.project_on_edge(edge, c[:2])[0] - c[:2]))
+    g = store.graph
+    roads = {edge} | {e.index for n in reference_nodes if g.is_primary[n] for e in g.edges_at(n)}
+    d = min(float(np.linalg.norm(g.project_on_edge(k, c[:2])[0] - c[:2])) for k in sorted(roads))
     if d > cfg.max_edge_distance_m:
-        return f"pose rejected: {d:.1f} m from edge {edge} (more than {cfg.max_edge_distance_m} m)"
+        where = f"edge {edge}" if len(roads) == 1 else f"edges {sorted(roads)}"
+        return f"pose rejected: {d:.1f} m from {where} (more than {cfg.max_edge_distance_m} m)"
     return ""
 
 
