@@ -227,14 +227,14 @@ class PEnG:
                              f"{width}x{height}")
         return camera
 
-    def _estimate(self, ctx: QueryContext, edge: int, direction: str, near_xy: np.ndarray | None = None) -> \
-            EdgeEstimate:
+    def _estimate(self, ctx: QueryContext, edge: int, direction: str, near_xy: np.ndarray | None = None,
+                  single_view: bool = False) -> EdgeEstimate:
         if near_xy is not None:        # a tracker's hint: another estimate than the search's (not shared)
-            return localise_on_edge(ctx, edge, direction, near_xy)
-        key = (_query_key(ctx.query), edge, direction, self._stage2_key)
+            return localise_on_edge(ctx, edge, direction, near_xy, single_view)
+        key = (_query_key(ctx.query), edge, direction, single_view, self._stage2_key)
         if self.cache is not None and key in self.cache.estimates:
             return self.cache.estimates[key]
-        est = localise_on_edge(ctx, edge, direction)
+        est = localise_on_edge(ctx, edge, direction, single_view=single_view)
         if self.cache is not None:
             self.cache.estimates[key] = est
         return est
@@ -267,27 +267,35 @@ class PEnG:
     def _stage2(self, ctx: QueryContext, candidates: tuple[Candidate, ...], edges: list[CandidateEdge],
                 timings: dict, near_xy: np.ndarray | None = None) -> Localisation:
         """Stage 2 on ``edges`` in order (each facing the way(s) the compass allows): stop at the first accepted
-        estimate, else keep the successful one with the best fused confidence. ``near_xy``: see
+        estimate, else keep the successful one with the best fused confidence. When no edge gives a pose and
+        ``single_view_fallback`` is on, a second pass tries every edge again allowing single-view poses
+        (:func:`peng_geo.localise.edge.localise_on_edge`); its estimates are the ones reported. ``near_xy``: see
         :func:`peng_geo.localise.edge.localise_on_edge`."""
         cfg, query = self.config, ctx.query
         t2 = time.perf_counter()
         tried: list[EdgeEstimate] = []
         measured_s = 0.0
         chosen = None
-        for ce in edges:
-            for direction in self._directions(ce.edge, query):
-                est = _fused(self._estimate(ctx, ce.edge, direction, near_xy), ce)
-                measured_s += est.timings["stage2_s"]
-                tried.append(est)
-                if _accepted(est, cfg, query):
-                    chosen = est
+        for single_view in (False, True) if cfg.single_view_fallback else (False,):
+            if single_view and any(e.success for e in tried):
+                break
+            tried = []
+            for ce in edges:
+                for direction in self._directions(ce.edge, query):
+                    est = _fused(self._estimate(ctx, ce.edge, direction, near_xy, single_view), ce)
+                    measured_s += est.timings["stage2_s"]
+                    tried.append(est)
+                    if _accepted(est, cfg, query):
+                        chosen = est
+                        break
+                if chosen is not None:
                     break
             if chosen is not None:
                 break
         timings["stage2_s"] = measured_s if self.cache is not None else time.perf_counter() - t2
         successes = [e for e in tried if e.success]
         if chosen is None and successes:
-            chosen = max(successes, key=lambda e: (e.pose_method != "single-view", e.fused_confidence))
+            chosen = max(successes, key=lambda e: e.fused_confidence)
         if chosen is None:
             reasons = "; ".join(f"edge {e.edge}: {e.reason}" for e in tried[:4])
             return failed(query.id, f"stage 2 found no pose on {len(tried)} candidate edge(s): {reasons}",
@@ -458,9 +466,8 @@ def _capped_variant(matcher: Any, max_side: int | None) -> Any:
 
 def _accepted(est: EdgeEstimate, cfg: PipelineConfig, query: Query) -> bool:
     """Whether ``est`` ends the search over candidate edges. A single-view pose never does: it stands on one
-    reference's relative pose and a few points, and a PnP on another edge's cloud is the better answer when there
-    is one (measured: the tiny photo city's refined references, two queries fixed 0.3-0.4 m by a later edge's PnP
-    were 0.5-3.4 m off when the first edge's single-view pose stopped the search)."""
+    reference's relative pose and a few points, so the second pass compares every edge's (by fused confidence)
+    rather than taking the first."""
     if not est.success or est.pose_method == "single-view":
         return False
     if cfg.stage2 == "coarse":

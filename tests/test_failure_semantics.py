@@ -115,10 +115,10 @@ def _plant(monkeypatch, victim: str, exc: BaseException) -> None:
     """Make stage 2 raise ``exc`` for the query ``victim`` only (at the pipeline's call of localise_on_edge)."""
     real = pipeline.localise_on_edge
 
-    def planted(ctx, edge, direction):
+    def planted(ctx, edge, direction, *args, **kwargs):
         if ctx.query.id == victim:
             raise exc
-        return real(ctx, edge, direction)
+        return real(ctx, edge, direction, *args, **kwargs)
 
     monkeypatch.setattr(pipeline, "localise_on_edge", planted)
 

@@ -104,20 +104,22 @@ def expected_rotation(prior: EdgePrior, direction: str, heading_deg: float | Non
     return prior.median_rotation.get(direction)
 
 
-def localise_on_edge(ctx: QueryContext, edge: int, direction: str, near_xy: np.ndarray | None = None) -> EdgeEstimate:
+def localise_on_edge(ctx: QueryContext, edge: int, direction: str, near_xy: np.ndarray | None = None,
+                     single_view: bool = False) -> EdgeEstimate:
     """Stage 2 on ``edge`` for a query facing ``direction`` (see the module docstring). Never raises for a bad
     match: a failure is an estimate with ``success`` False and its reason. ``timings["stage2_s"]`` is its cost.
 
     ``near_xy`` (2,): where the query is already known to be (a tracker's prediction): the PnP goes straight to the
     references nearest it, skipping the search among the views most similar in appearance (one PnP instead of
-    two)."""
+    two). ``single_view``: where the edge cloud gives no PnP pose, try a single-view pose
+    (:func:`_single_view_pose`; the pipeline's second pass, when no candidate edge gave a PnP pose)."""
     t0 = time.perf_counter()
-    est = _localise_on_edge(ctx, edge, direction, t0, near_xy)
+    est = _localise_on_edge(ctx, edge, direction, t0, near_xy, single_view)
     return dataclasses.replace(est, timings={**est.timings, "stage2_s": time.perf_counter() - t0})
 
 
 def _localise_on_edge(ctx: QueryContext, edge: int, direction: str, t0: float,
-                      near_xy: np.ndarray | None = None) -> EdgeEstimate:
+                      near_xy: np.ndarray | None = None, single_view: bool = False) -> EdgeEstimate:
     cfg, store = ctx.config, ctx.store
     prior = store.edge_prior(edge)
     names = [] if prior is None else prior.chain_views[direction]
@@ -128,7 +130,7 @@ def _localise_on_edge(ctx: QueryContext, edge: int, direction: str, t0: float,
     sims = store.index.similarity(ctx.features.vlad, names)
     sims = np.nan_to_num(sims, nan=-1.0)
     if cfg.stage2 == "refine" and cfg.refine == "pnp" and cfg.use_priors:
-        return _pnp_search(ctx, edge, direction, prior, views, sims, t0, near_xy)
+        return _pnp_search(ctx, edge, direction, prior, views, sims, t0, near_xy, single_view)
     ranked = list(np.argsort(-sims, kind="stable")[:cfg.coarse_verify])
     inliers = {int(k): ctx.match(views[k])[1] for k in ranked}
     best = int(max(ranked, key=lambda k: (inliers[int(k)], sims[k])))
@@ -165,7 +167,7 @@ def _localise_on_edge(ctx: QueryContext, edge: int, direction: str, t0: float,
 
 
 def _pnp_search(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, views: list[View], sims: np.ndarray,
-                t0: float, near_xy: np.ndarray | None = None) -> EdgeEstimate:
+                t0: float, near_xy: np.ndarray | None = None, single_view: bool = False) -> EdgeEstimate:
     """Coarse and refined at once, on the edge's consistent cloud: the ``coarse_verify`` views most similar to the
     query and their ``pnp_window`` neighbours along the chain each match the query against only their keypoints that
     observe a cloud point; a query keypoint takes the point most of its matches vote for (a point one query keypoint
@@ -199,8 +201,13 @@ def _pnp_search(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, 
             if pose2 is not None:
                 pose, n_in, inliers, links, window = pose2, n2, inl2, near_links, near
                 refs = tuple(views[j].name for j in near)
+    ref_height = prior.poses[views[ranked[0]].name].center[2]
+    if pose is not None and single_view:
+        gate = gate_pose(ctx.store, edge, pose, ref_height, cfg, tuple(views[j].node for j in window))
+        if gate:                # a PnP on too few true links lands off the road: the single view may do better
+            pose, reason = None, gate
     placed_by: Correspondences | None = None
-    if pose is None and cfg.single_view_fallback:
+    if pose is None and single_view:
         # Too few cloud points for a PnP: a reference photo that faces the query's way may share many matches with
         # it and few with any other reference (so few cloud points): its relative pose gives 5 degrees of freedom,
         # the handful of cloud points the distance along it (solvers.scale_along_ray).
@@ -231,8 +238,7 @@ def _pnp_search(ctx: QueryContext, edge: int, direction: str, prior: EdgePrior, 
     if pose is None:
         return EdgeEstimate(edge, False, reason=f"no pose on edge {edge} from {len(refs)} reference view(s): {reason}",
                             num_inliers=n_in, references=refs, **base)
-    gate = gate_pose(ctx.store, edge, pose, prior.poses[views[ranked[0]].name].center[2], cfg,
-                     tuple(views[j].node for j in window))
+    gate = gate_pose(ctx.store, edge, pose, ref_height, cfg, tuple(views[j].node for j in window))
     if gate:
         return EdgeEstimate(edge, False, reason=gate, num_inliers=n_in, references=refs, **base)
     return _scored(ctx, edge, direction, prior, pose, n_in, refs, base, t0)
