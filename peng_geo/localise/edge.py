@@ -9,13 +9,19 @@
     "relative": the paper's variant: the relative pose to each reference gives a ray from each towards the query; the
     position is where they meet (regularised towards the coarse position, since on a straight road both rays run along
     it), clamped to the edge's limits.
+    "single view" (the pipeline's second pass, when no candidate edge gave a PnP pose): the best-verified
+    reference's relative pose gives the query's rotation and its direction from that reference; the distance along
+    it comes from the few cloud points the query does see and from the reference's matches on the ground (the plane
+    z = 0 of the store's frame: flat within ``single_view_ground_m``): :func:`solvers.scale_along_ray`. It reaches
+    the query whose one photo facing its way shares too little with the other photos to carry cloud points.
 (c) Scoring: the paper's weighted rotational error of the estimate against the expected rotation: with a compass, a
     level camera facing the compass heading (``camera_rotation(heading)``; the edge's median rotation is not read:
     it would carry the references' pitch and roll, which a query's need not share); without one, the edge's median
     rotation for the direction tried (the paper's score).
 
 Sanity gates, which a spurious PnP on a wrong edge rarely passes: the camera within ``max_height_diff_m`` of the
-references' height and within ``max_edge_distance_m`` of the edge.
+references' height and within ``max_edge_distance_m`` of the edge (or of another road at a junction whose views
+placed it).
 """
 from __future__ import annotations
 
@@ -262,9 +268,11 @@ class SingleViewPose:
 def _single_view_pose(ctx: QueryContext, prior: EdgePrior, views: list[View], candidates: list[int],
                       links: CloudLinks) -> SingleViewPose:
     """The query's pose from the candidate view (chain index) it verifies best against: their relative pose (the
-    query's rotation and the direction from the view's adjusted centre towards it), placed along that direction by
-    the query's cloud links (``links``, through any view) with :func:`solvers.scale_along_ray` at
-    ``pnp_max_error_px``, at least ``single_view_min_points`` of them."""
+    query's rotation and the direction from the view's adjusted centre towards it; ``single_view_min_matches``
+    inliers at least), placed along that direction (:func:`solvers.scale_along_ray` at ``pnp_max_error_px``, at
+    least ``single_view_min_points`` inliers) by metric points: the query's cloud links (``links``, through any
+    view) and the view's inlier matches whose rays meet the ground within ``single_view_ground_m``
+    (:func:`ground_points`)."""
     cfg = ctx.config
     verified = {j: ctx.match(views[j])[1] for j in candidates}
     best = max(candidates, key=lambda j: (verified[j], -j))
