@@ -81,6 +81,8 @@ def record(result: Localisation, query: Query) -> dict[str, Any]:
     rec["mahalanobis"] = None
     if result.tracking:
         rec["tracking"] = result.tracking
+    if result.pose_method:
+        rec["pose_method"] = result.pose_method
     if result.success and query.truth is not None:
         rec["error_m"] = float(np.linalg.norm(result.position[:2] - query.truth.position[:2]))
         if result.covariance_en is not None:

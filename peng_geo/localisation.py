@@ -180,6 +180,9 @@ class Localisation:
         tracking: "" for a single-image localisation; in a sequence (:mod:`peng_geo.sequential`) "fix" (a frame
             whose own image was localised and fused with the track), "predicted" (bridged by the prediction alone:
             the frame's image gave no accepted fix) or "lost" (no track: the frame is a failure).
+        pose_method: how the chosen estimate's pose was found (``EdgeEstimate.pose_method``: "pnp", or
+            "single-view" for a fix that stands on one reference's relative pose and a few points); "" where the
+            path does not say, and without a fix.
     """
 
     query_id: str
@@ -200,6 +203,7 @@ class Localisation:
     covariance_en: np.ndarray | None = None
     yaw_sigma_deg: float = math.nan
     tracking: str = ""
+    pose_method: str = ""
     reference_covariance_en: np.ndarray | None = None
 
     @property
@@ -221,12 +225,13 @@ class Localisation:
                                "num_inliers": e.num_inliers,
                                "rotation_error_deg": None if math.isinf(e.rotation_error_deg)
                                else e.rotation_error_deg, "confidence": e.confidence,
-                               "fused_confidence": e.fused_confidence, "references": list(e.references)}
+                               "fused_confidence": e.fused_confidence, "references": list(e.references),
+                               "pose_method": e.pose_method or None}
                               for e in self.estimates],
                 "covariance_en": None if self.covariance_en is None
                 else [[float(v) for v in row] for row in self.covariance_en],
                 "yaw_sigma_deg": None if math.isnan(self.yaw_sigma_deg) else self.yaw_sigma_deg,
-                "tracking": self.tracking or None,
+                "tracking": self.tracking or None, "pose_method": self.pose_method or None,
                 "timings": dict(self.timings), "assumed": list(self.assumed),
                 "error_traceback": self.error_traceback or None}
 

@@ -388,7 +388,8 @@ class PEnG:
                             edge=None if chosen is None else chosen.edge, candidates=candidates, estimates=estimates,
                             timings=timings, covariance_en=None if source is None else source.covariance_en,
                             yaw_sigma_deg=math.nan if source is None else source.yaw_sigma_deg,
-                            reference_covariance_en=None if source is None else source.reference_covariance_en)
+                            reference_covariance_en=None if source is None else source.reference_covariance_en,
+                            pose_method="" if chosen is None else chosen.pose_method)
 
     # ------------------------------------------------------------------ hloc-style mode (the peer)
     def _hloc(self, ctx: QueryContext) -> Localisation:

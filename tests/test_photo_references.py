@@ -322,8 +322,8 @@ def test_stage2_on_photo_references_with_exact_metadata(photo_dir, tmp_path):
         for q in queries:
             fix = peng.localise_query(q)
             errors.append(np.linalg.norm(fix.position[:2] - q.truth.position[:2]) if fix.success else math.inf)
-            chosen = [e for e in fix.estimates if e.success and e.edge == fix.edge]
-            methods.append(chosen[0].pose_method if fix.success else "")
+            methods.append(fix.pose_method)
+            assert fix.to_dict()["pose_method"] == (fix.pose_method or None)
         return np.array(errors), np.array(methods)
 
     errors, methods = run()

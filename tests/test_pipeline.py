@@ -152,6 +152,7 @@ def test_localise_command_writes_geojson_and_maps(tiny_store, tmp_path, capsys):
     assert doc["type"] == "FeatureCollection" and len(doc["features"]) == 2
     ok, bad = doc["features"]
     assert ok["properties"]["success"] and ok["properties"]["error_m"] < 5.0
+    assert ok["properties"]["pose_method"] == "pnp" and bad["properties"]["pose_method"] is None
     lon, lat = ok["geometry"]["coordinates"]
     assert np.linalg.norm(city.graph.frame.to_xy(lat, lon) - q.truth.position[:2]) < 5.0
     assert not bad["properties"]["success"] and bad["geometry"] is None and "broken.jpg" in bad["properties"]["reason"]

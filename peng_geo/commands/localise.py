@@ -163,7 +163,7 @@ def _synth_truth(city: Path) -> dict:
 def _feature(fix, image: Path, truth_xyz) -> dict:
     props = {"image": str(image), "success": fix.success, "reason": fix.reason, "confidence": fix.confidence,
              "yaw_deg": None if math.isnan(fix.yaw_deg) else fix.yaw_deg, "edge": fix.edge,
-             "assumed": list(fix.assumed),
+             "pose_method": fix.pose_method or None, "assumed": list(fix.assumed),
              "sigma_m": None if fix.covariance_en is None else fix.horizontal_sigma_m,
              "covariance_en": None if fix.covariance_en is None else [[float(v) for v in r] for r in fix.covariance_en],
              "yaw_sigma_deg": None if math.isnan(fix.yaw_sigma_deg) else fix.yaw_sigma_deg,
