@@ -48,6 +48,7 @@ from peng_geo.errors import RefineError
 from peng_geo.graph.model import CityGraph
 from peng_geo.references.observations import (MetadataAccuracy, RelativeAccuracy, RelativeObservation,
                                               ScaleObservation)
+from solvers import camera_rotation
 
 
 class Registration(Protocol):
@@ -132,6 +133,15 @@ def _rotations(yaw_deg: np.ndarray) -> np.ndarray:
     return R
 
 
+def _tilts(pitch_roll_deg: list[tuple[float, float]]) -> np.ndarray:
+    """Per view the camera-frame rotation (K, 3, 3) that tilts a level camera by its (pitch, roll):
+    ``camera_rotation(yaw, pitch, roll) = T @ camera_rotation(yaw)`` for every yaw (pitch turns about the camera's x
+    axis, roll about its z axis, both after the yaw). The identity, exactly, for a level view."""
+    level = camera_rotation(0.0)
+    return np.array([np.eye(3) if p == 0.0 and r == 0.0 else camera_rotation(0.0, p, r) @ level.T
+                     for p, r in pitch_roll_deg]).reshape(-1, 3, 3)
+
+
 def gnss_prior_operator(graph: CityGraph, correlation_m: float) -> sparse.csr_matrix:
     """The whitening (N, N) of the GNSS prior (times sigma): rows r with ``r @ d / sigma`` standard normal."""
     n = graph.num_nodes
@@ -156,11 +166,15 @@ class Problem:
 
     ``tile_xy`` (graph N, 2): the local position each node's tile is centred on; ``registrations``: graph node ->
     accepted registration; ``camera_height_m``: the cameras' height, one for all or one per unknown node (n,);
-    ``scales``: the spacing ratios (used when ``opts.use_relative`` and ``opts.use_scale``)."""
+    ``scales``: the spacing ratios (used when ``opts.use_relative`` and ``opts.use_scale``); ``view_tilts_deg``:
+    view name -> (pitch, roll) degrees of a view that is not level (a photo), held fixed: its relative poses are
+    predicted with its camera's own tilt (a view not listed is a level camera; taken as level, a photo pitched a few
+    degrees makes every relative pose it is in look tens of sigmas off, and the robust loss drops them all)."""
 
     def __init__(self, graph: CityGraph, tile_xy: np.ndarray | None, registrations: Mapping[int, Registration],
                  observations: list[RelativeObservation], camera_height_m: float | np.ndarray, opts: AdjustOptions,
-                 scales: list[ScaleObservation] | None = None, nodes: Sequence[int] | None = None) -> None:
+                 scales: list[ScaleObservation] | None = None, nodes: Sequence[int] | None = None,
+                 view_tilts_deg: Mapping[str, tuple[float, float]] | None = None) -> None:
         self.graph, self.opts = graph, opts
         self.nodes = np.arange(graph.num_nodes) if nodes is None else np.asarray(nodes, int)
         col = np.full(graph.num_nodes, -1)          # graph node -> unknown's index (-1: not an unknown)
@@ -192,6 +206,9 @@ class Problem:
         self.b = col[np.array([o.node_b for o in obs], int)]
         self.ha = np.array([o.heading_a for o in obs], float)
         self.hb = np.array([o.heading_b for o in obs], float)
+        tilts = view_tilts_deg or {}
+        self.Ta = _tilts([tilts.get(o.view_a, (0.0, 0.0)) for o in obs])
+        self.Tb = _tilts([tilts.get(o.view_b, (0.0, 0.0)) for o in obs])
         self.Rm = np.array([o.R for o in obs]).reshape(-1, 3, 3)
         self.dm = np.array([o.direction for o in obs]).reshape(-1, 3)
         self.rot_sigma0, self.dir_sigma0 = opts.relative.sigmas(np.array([o.inliers for o in obs], float))
@@ -252,7 +269,8 @@ class Problem:
 
     def _relative(self, c: np.ndarray) -> np.ndarray:
         """(K, 6): rotation error (degrees / sigma) and direction difference (/ sigma) per observation."""
-        Ra, Rb = _rotations(self.ha + c[self.a, 2]), _rotations(self.hb + c[self.b, 2])
+        Ra = self.Ta @ _rotations(self.ha + c[self.a, 2])
+        Rb = self.Tb @ _rotations(self.hb + c[self.b, 2])
         pred = np.einsum("kij,klj->kil", Rb, Ra)                 # R_b R_a^T
         E = np.einsum("kij,klj->kil", self.Rm, pred)             # R_m pred^T: identity when they agree
         rot = np.degrees(0.5 * np.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0],

@@ -291,7 +291,8 @@ def refine_city(city: str | Path, out_dir: str | Path, options: RefineOptions | 
     t = time.perf_counter()
     tiles = tile_centres_xy(graph)
     accepted = {i: r for i, r in registrations.items() if r.accepted}
-    problem = Problem(graph, tiles, accepted, observations, height, opts.adjust, scales)
+    problem = Problem(graph, tiles, accepted, observations, height, opts.adjust, scales,
+                      view_tilts_deg=photo_view_tilts(store, graph, observations))
     solution = problem.solve()
     timings["adjust_s"] = time.perf_counter() - t
 
@@ -395,6 +396,26 @@ def _open_store(city: Path, store_dir: str | Path | None, opts: RefineOptions):
         raise RefineError(f"{exc}", hint="or refine without relative poses and COLMAP export: "
                           "RefineOptions(adjust=AdjustOptions(use_relative=False), colmap=False)",
                           cli_hint="or pass --no-relative --no-colmap") from None
+
+
+def photo_view_tilts(store, graph: CityGraph, observations: list[RelativeObservation]) -> dict[str, tuple[float, float]]:
+    """(pitch, roll) degrees of every photo view in ``observations``: its camera's in ``graph`` (after phase 1a,
+    the tilt read from its lines), else its view's own; panorama crops are level and not listed."""
+    from solvers import yaw_pitch_roll_deg
+
+    out: dict[str, tuple[float, float]] = {}
+    for o in observations:
+        for name, node in ((o.view_a, o.node_a), (o.view_b, o.node_b)):
+            if name in out:
+                continue
+            view = store.view(name)
+            if view.is_crop:
+                continue
+            cam = graph.cameras[node]
+            _, pitch, roll = yaw_pitch_roll_deg(view.pose.R)
+            out[name] = (cam.pitch_deg if cam is not None and cam.pitch_deg is not None else pitch,
+                         cam.roll_deg if cam is not None and cam.roll_deg is not None else roll)
+    return out
 
 
 def _edge_evidence(store, opts: RefineOptions) -> tuple[list[RelativeObservation], list[ScaleObservation]]:
