@@ -410,3 +410,36 @@ def test_exact_metadata_is_not_adjusted():
     store.graph.metadata["gnss_sigma_m"] = 1.0
     store.config.priors = replace(store.config.priors, adjust=False)
     assert not adjust_edge(store, views, measured)[2]["adjusted"]
+
+
+def test_photos_relative_poses_are_predicted_with_their_own_tilt():
+    """Photos pitched 4-9 deg and rolled up to 3 deg (the references of the hand-made edge, their yaws 2 deg off):
+    their true relative poses fit the problem only when each view's (pitch, roll) is given (``view_tilts_deg``):
+    then every observation keeps its full weight and the yaws are recovered; taken as level cameras, the same
+    observations look many sigmas off and the robust loss drops most of them (what refine did to every photo)."""
+    from dataclasses import replace
+
+    from peng_geo.references.adjustment import Problem
+    from peng_geo.references.priors import edge_adjust_options
+
+    rng = np.random.default_rng(3)
+    yaw_error = rng.normal(0.0, 2.0, 7)
+    store, views, measured, nodes, true_xy, true_yaw = _hand_made_edge(yaw_error, np.zeros((7, 2)))
+    pitch, roll = rng.uniform(4.0, 9.0, 7), rng.uniform(-3.0, 3.0, 7)
+    tilts = {v.name: (float(p), float(r)) for v, p, r in zip(views, pitch, roll)}
+    truth = [Pose.from_center(camera_rotation(float(y), float(p), float(r)), np.array([x[0], x[1], 2.5]))
+             for x, y, p, r in zip(true_xy, true_yaw, pitch, roll)]
+    index = {v.name: k for k, v in enumerate(views)}
+    obs = []
+    for m in measured:
+        o = m.observation
+        a, b = index[o.view_a], index[o.view_b]
+        rel = truth[b] @ truth[a].inverse()
+        obs.append(replace(o, R=rel.R, direction=-(rel.R.T @ rel.t) / np.linalg.norm(rel.t)))
+    opts = edge_adjust_options(store.config.priors.accuracy(store.graph))
+    tilted = Problem(store.graph, None, {}, obs, np.full(7, 2.5), opts, nodes=nodes, view_tilts_deg=tilts).solve()
+    level = Problem(store.graph, None, {}, obs, np.full(7, 2.5), opts, nodes=nodes).solve()
+    assert tilted.relative_weight.min() > 0.9, tilted.relative_weight
+    assert np.median(level.relative_weight) < 0.25, level.relative_weight
+    yaw_after = store.graph.yaw_deg[nodes] + tilted.dyaw - true_yaw
+    assert np.abs(yaw_after - yaw_after.mean()).max() < 0.1      # the relative yaws, to the priors' pull
