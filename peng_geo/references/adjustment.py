@@ -15,7 +15,9 @@ each in units of its own standard deviation:
 * **Satellite** (robust, optional): the registered camera position (whitened with its 2 x 2 covariance) and, where
   measured, its yaw correction.
 * **Relative poses** (robust): per observation, the rotation error of the predicted relative rotation (3 components,
-  degrees) and the difference of the predicted and measured unit directions (3 components); sigmas from
+  degrees) and the difference of the predicted and measured unit directions (3 components); each view's rotation is
+  its yaw (the unknown) with its own fixed pitch and roll: level for panorama crops, the photo's for a photo
+  (``Problem(view_tilts_deg=...)``, refine passes the tilt phase 1a read from the lines); sigmas from
   :class:`~peng_geo.references.observations.RelativeAccuracy`, growing when fewer inliers support a pose.
 * **Scale ratios** (robust, optional): per consecutive triplet (a, b, c) of an edge, ``log|C_c - C_b| - log|C_b -
   C_a|`` against the measured log ratio, over its sigma times ``scale_sigma_factor``; the metric link along a straight
