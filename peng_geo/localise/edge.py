@@ -279,16 +279,12 @@ def _single_view_pose(ctx: QueryContext, prior: EdgePrior, views: list[View], ca
     if verified[best] < cfg.min_verified_inliers:
         return SingleViewPose(None, reason=f"no single view verifies against the query ({verified[best]} inliers, "
                               f"{cfg.min_verified_inliers} needed)")
-    m, _ = ctx.match(views[best])
-    rel = estimate_relative_pose(m.keypoints1, m.keypoints0, views[best].camera, ctx.camera,
-                                 method=cfg.relative_method, max_error_px=cfg.relative_max_error_px,
-                                 min_inliers=cfg.min_verified_inliers, seed=0)
+    ref = prior.poses[views[best].name]
+    rel, R, direction = _relative_to_query(ctx, views[best], ref, min_inliers=cfg.min_verified_inliers)
     if not rel.success or rel.num_inliers < cfg.single_view_min_matches:
         why = rel.reason if not rel.success else f"{rel.num_inliers} inliers ({cfg.single_view_min_matches} needed)"
         return SingleViewPose(None, reason=f"relative pose to {views[best].name} for a single-view pose: {why}")
-    ref = prior.poses[views[best].name]
-    R = rel.pose.R @ ref.R                                            # world -> query camera
-    direction = ref.R.T @ (-(rel.pose.R.T @ rel.pose.t))              # from the reference towards the query
+    m, _ = ctx.match(views[best])
     inl = np.asarray(rel.inliers, bool)
     ground = ground_points(views[best].camera, ref, m.keypoints1[inl], cfg.single_view_ground_m)
     ok = np.all(np.isfinite(ground), axis=1)
@@ -568,6 +564,20 @@ def _refine_pnp(ctx: QueryContext, views: list[View], poses: dict[str, Pose], a:
                                      [poses[views[k].name].center[:2] for k in (a, b)])
 
 
+def _relative_to_query(ctx: QueryContext, view: View, ref: Pose, **options: Any) -> \
+        tuple[Any, np.ndarray | None, np.ndarray | None]:
+    """The query's relative pose to reference ``view`` placed at ``ref`` (their matches; ``relative_method`` at
+    ``relative_max_error_px``; ``options`` for the solver): (the solver's result, the query's world-to-camera
+    rotation (3, 3), the unit direction (3,) from the reference's centre towards the query), the last two None when
+    it fails."""
+    m, _ = ctx.match(view)
+    rel = estimate_relative_pose(m.keypoints1, m.keypoints0, view.camera, ctx.camera, method=ctx.config.relative_method,
+                                 max_error_px=ctx.config.relative_max_error_px, seed=0, **options)
+    if not rel.success:
+        return rel, None, None
+    return rel, rel.pose.R @ ref.R, ref.R.T @ (-(rel.pose.R.T @ rel.pose.t))
+
+
 def _refine_relative(ctx: QueryContext, edge: int, views: list[View], poses: dict[str, Pose], a: int, b: int,
                      coarse_c: np.ndarray) -> tuple[Pose | None, int, str]:
     """The paper's "relative" refinement: the relative pose to each of references a and b gives the query's
@@ -577,16 +587,13 @@ def _refine_relative(ctx: QueryContext, edge: int, views: list[View], poses: dic
     coarse height; the rotation is the chordal mean of the two. (pose or None, summed inliers, reason)."""
     centres, directions, rotations, total = [], [], [], 0
     for k in (a, b):
-        m, _ = ctx.match(views[k])
-        rel = estimate_relative_pose(m.keypoints1, m.keypoints0, views[k].camera, ctx.camera,
-                                     method=ctx.config.relative_method, max_error_px=ctx.config.relative_max_error_px,
-                                     seed=0)
+        ref = poses[views[k].name]
+        rel, R, direction = _relative_to_query(ctx, views[k], ref)
         if not rel.success:
             continue
-        ref = poses[views[k].name]
-        rotations.append(rel.pose.R @ ref.R)                          # world -> query camera
+        rotations.append(R)
         centres.append(ref.center)
-        directions.append(ref.R.T @ (-(rel.pose.R.T @ rel.pose.t)))   # direction from the reference to the query
+        directions.append(direction)
         total += rel.num_inliers
     if not rotations:
         return None, 0, f"relative pose to {views[a].name} and {views[b].name} failed"

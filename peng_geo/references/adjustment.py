@@ -138,10 +138,10 @@ def _rotations(yaw_deg: np.ndarray) -> np.ndarray:
 def _tilts(pitch_roll_deg: list[tuple[float, float]]) -> np.ndarray:
     """Per view the camera-frame rotation (K, 3, 3) that tilts a level camera by its (pitch, roll):
     ``camera_rotation(yaw, pitch, roll) = T @ camera_rotation(yaw)`` for every yaw (pitch turns about the camera's x
-    axis, roll about its z axis, both after the yaw). The identity, exactly, for a level view."""
+    axis, roll about its z axis, both after the yaw). The identity, exactly, for a level view (its entries are 0 and
+    1: panorama cities' problem is unchanged to the bit)."""
     level = camera_rotation(0.0)
-    return np.array([np.eye(3) if p == 0.0 and r == 0.0 else camera_rotation(0.0, p, r) @ level.T
-                     for p, r in pitch_roll_deg]).reshape(-1, 3, 3)
+    return np.array([camera_rotation(0.0, p, r) @ level.T for p, r in pitch_roll_deg]).reshape(-1, 3, 3)
 
 
 def gnss_prior_operator(graph: CityGraph, correlation_m: float) -> sparse.csr_matrix:
