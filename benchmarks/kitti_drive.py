@@ -67,7 +67,8 @@ def drive(ds, city_frame, seed: int = 0) -> list:
             d = float(np.linalg.norm((pose.center - prev.center)[:2]))
             odo = Odometry(distance_m=max(d * scale + rng.normal(0.0, DISTANCE_SIGMA_M), 0.0),
                            yaw_change_deg=float(wrap_deg(yaw_of(pose) - yaw_of(prev))) + rng.normal(0, YAW_SIGMA_DEG),
-                           distance_sigma_m=SCALE_SIGMA * d + DISTANCE_SIGMA_M, yaw_sigma_deg=YAW_SIGMA_DEG)
+                           distance_sigma_m=SCALE_SIGMA * d + DISTANCE_SIGMA_M, yaw_sigma_deg=YAW_SIGMA_DEG,
+                           distance_scale_sigma=SCALE_SIGMA)
         frames.append(Frame(query, odo, float(k) / 10.0))        # KITTI odometry runs at 10 Hz
         prev = pose
     return frames

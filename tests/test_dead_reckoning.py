@@ -91,3 +91,95 @@ def test_particles_drive_on_past_a_dead_end():
     f.predict(12.0, 0.0, distance_sigma_m=0.01, yaw_sigma_deg=0.1, compass_deg=0.0, compass_sigma_deg=2.0)
     est = f.estimate()
     assert est.xy[1] == pytest.approx(57.0, abs=0.2) and abs(est.xy[0]) < 0.5
+
+
+def _scaled_drive(rng, dr, scale_error: float, frames: int, fix_every: int, fix_sigma: float, white: float,
+                  scale_sigma: float | None):
+    """A straight drive north, 3.6 m steps, whose odometry reports (1 + scale_error) x the true step + N(0, white);
+    every ``fix_every`` frames a fix (truth + N(0, fix_sigma^2 I)). Returns the true position at the last frame."""
+    y = 0.0
+    dr.reset(np.zeros(2), np.eye(2) * fix_sigma ** 2, 0.0, 0.1)
+    for k in range(1, frames + 1):
+        step = 3.6
+        y += step
+        reported = step * (1.0 + scale_error) + rng.normal(0.0, white)
+        stated = white if scale_sigma is None else white + scale_sigma * reported
+        white_part = stated - (0.0 if scale_sigma is None else scale_sigma * reported)
+        dr.predict(reported, 0.0, white_part, 0.0, scale_sigma=scale_sigma)
+        if k % fix_every == 0 and k < frames:
+            dr.update(np.array([0.0, y]) + rng.normal(0.0, fix_sigma, 2), np.eye(2) * fix_sigma ** 2)
+    return np.array([0.0, y])
+
+
+def test_the_odometry_scale_is_estimated_from_the_fixes():
+    """A drive whose odometry is 3 % long (prior sigma 1 %: a three-sigma wheel), 5 cm fixes every 4 frames over
+    180 m: the scale is recovered within 0.2 % (its stated sigma agrees), and 3 frames after the last fix the
+    prediction is within 10 cm where a 3 % scale taken as 1 would be 32 cm off."""
+    rng = np.random.default_rng(3)
+    dr = DeadReckoning()
+    truth = _scaled_drive(rng, dr, 0.03, 52, 4, 0.05, 0.02, 0.01)
+    assert 1.0 / dr.scale - 1.0 == pytest.approx(0.03, abs=0.002)
+    assert dr.scale_sigma < 0.002 and abs(1.0 / dr.scale - 1.03) < 3 * dr.scale_sigma
+    assert np.linalg.norm(dr.xy - truth) < 0.10
+
+
+def test_without_a_scale_part_the_filter_keeps_the_scale_at_one():
+    dr = DeadReckoning()
+    _scaled_drive(np.random.default_rng(0), dr, 0.0, 20, 4, 0.05, 0.05, None)
+    assert dr.scale == 1.0 and dr.scale_sigma == 0.0
+
+
+def test_monte_carlo_coverage_with_a_scale_error_per_drive():
+    """300 drives, each with its own scale error drawn from the stated 1 % prior, 2 cm white noise, 5 cm fixes every
+    4 frames: the truth is inside the predicted 2-sigma region (95.45 %) at the last frame (3 frames after a fix) for
+    92-99 % of them; the same drives with the scale taken as per-frame noise (the sigma stated linearly, no scale
+    state) are no tighter: the estimated scale's prediction is both honest and sharper."""
+    rng = np.random.default_rng(1)
+    inside, sharper = 0, 0
+    for _ in range(300):
+        err = rng.normal(0.0, 0.01)
+        seed = int(rng.integers(1 << 30))
+        dr = DeadReckoning()
+        truth = _scaled_drive(np.random.default_rng(seed), dr, err, 40, 4, 0.05, 0.02, 0.01)
+        e = truth - dr.xy
+        inside += float(e @ np.linalg.solve(dr.cov_xy, e)) <= 2.486 ** 2
+        plain = DeadReckoning()
+        rng_plain = np.random.default_rng(seed)
+        y = 0.0
+        plain.reset(np.zeros(2), np.eye(2) * 0.05 ** 2, 0.0, 0.1)
+        for k in range(1, 41):
+            y += 3.6
+            reported = 3.6 * (1.0 + err) + rng_plain.normal(0.0, 0.02)
+            plain.predict(reported, 0.0, 0.02 + 0.01 * reported, 0.0)
+            if k % 4 == 0 and k < 40:
+                plain.update(np.array([0.0, y]) + rng_plain.normal(0.0, 0.05, 2), np.eye(2) * 0.05 ** 2)
+        sharper += np.trace(dr.cov_xy) < np.trace(plain.cov_xy)
+    assert 0.92 <= inside / 300 <= 0.99, inside / 300
+    assert sharper == 300
+
+
+def test_a_reset_keeps_the_vehicles_scale():
+    dr = DeadReckoning()
+    _scaled_drive(np.random.default_rng(5), dr, 0.02, 40, 4, 0.05, 0.02, 0.01)
+    k, sk = dr.scale, dr.scale_sigma
+    dr.reset(np.array([10.0, 5.0]), np.eye(2) * 0.01, 90.0, 1.0)
+    assert dr.scale == k and dr.scale_sigma == sk
+    np.testing.assert_allclose(dr.P[3:, :3], 0.0)
+
+
+def test_a_camera_mounted_off_the_cars_axis_is_estimated_from_the_fixes():
+    """A car driving due north whose camera points 1.5 deg right of its travel (the camera's yaw, which the fixes
+    give, is 1.5 deg; the car moves along 0 deg), 5 cm fixes every 4 frames: with the offset estimated (prior 2 deg)
+    it is recovered within 0.3 deg and the prediction 3 frames after the last fix is within 8 cm; taken as white
+    noise of the same 2 deg it would be 28 cm off sideways (3 steps of 3.6 m at 1.5 deg)."""
+    rng = np.random.default_rng(4)
+    dr = DeadReckoning()
+    dr.reset(np.zeros(2), np.eye(2) * 0.05 ** 2, 1.5, 0.1)
+    y = 0.0
+    for k in range(1, 41):
+        y += 3.6
+        dr.predict(3.6 + rng.normal(0, 0.02), 0.0, 0.02, 0.05, mount_sigma_deg=0.2, mount_offset_sigma_deg=2.0)
+        if k % 4 == 0 and k < 40:
+            dr.update(np.array([0.0, y]) + rng.normal(0.0, 0.05, 2), np.eye(2) * 0.05 ** 2, 1.5, 0.1)
+    assert dr.mount_offset_deg == pytest.approx(1.5, abs=0.3) and dr.mount_offset_sigma_deg < 0.3
+    assert np.linalg.norm(dr.xy - [0.0, y]) < 0.08

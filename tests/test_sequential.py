@@ -274,7 +274,24 @@ def test_odometry_csv_gives_the_frames_and_bad_rows_name_file_and_line(tmp_path)
         assert str(csv) in str(info.value)
 
 
+def test_odometry_csv_gives_the_scale_part_of_the_distance_sigma(tmp_path):
+    for name in ("f1.png", "f2.png"):
+        _png(tmp_path / name)
+    csv = tmp_path / "odo.csv"
+    csv.write_text("image,time_s,distance_m,yaw_change_deg,distance_sigma_m,distance_scale_sigma\n"
+                   "f1.png,0,0,0,0.02,0.01\nf2.png,1,4.0,0,0.06,0.01\n")
+    odo = read_sequence(tmp_path, csv).frames[1].odometry
+    assert odo.distance_scale_sigma == 0.01 and odo.white_distance_sigma_m == pytest.approx(0.02)
+    csv.write_text("image,time_s,distance_m,yaw_change_deg,distance_sigma_m,distance_scale_sigma\n"
+                   "f1.png,0,0,0,0.02,0.01\nf2.png,1,4.0,0,0.03,0.01\n")
+    with pytest.raises(QueryError, match="line 3.*exceeds distance_sigma_m"):
+        read_sequence(tmp_path, csv)
+
+
 def test_odometry_is_validated():
+    with pytest.raises(QueryError, match="give distance_sigma_m too"):
+        Odometry(1.0, 0.0, distance_scale_sigma=0.01)
+    assert Odometry(1.0, 0.0, 0.2).white_distance_sigma_m == 0.2
     with pytest.raises(QueryError):
         Odometry(-1.0, 0.0)
     with pytest.raises(QueryError):

@@ -83,9 +83,14 @@ class TrackerOptions:
             announced): the dead reckoning moves the car along the camera's yaw less this. (Reading it from the
             particles' heading offset was tried: at junctions it swung to a quarter turn and sent the prediction
             sideways, 3-5 m per frame.)
-        mount_sigma_deg: 1-sigma of the direction of travel about the camera's yaw less its mount (mounting error,
-            side-slip, a road's camber): KITTI's camera axis and its motion differ by a degree or two, which with
-            no such noise left the dead reckoning 2-5 cm off a 1 cm fix for frames on end.
+        mount_offset_sigma_deg: prior 1-sigma of the camera's constant yaw off the direction of travel beyond
+            ``camera_mount_deg`` (a camera bolted on a degree or two off the car's axis: KITTI's camera axis and its
+            motion differ by that, which unmodelled left the dead reckoning 2-5 cm off a 1 cm fix for frames on end);
+            the dead reckoning estimates it from the fixes (:mod:`peng_geo.sequential.dead_reckoning`; 0: not
+            estimated).
+        mount_sigma_deg: per-frame 1-sigma of the direction of travel about the camera's yaw on top of that (side-slip,
+            the car's sway, a road's camber). (Before the offset was estimated this was 2 deg white, which per 3.6 m
+            step spread the prediction 13 cm sideways and had vision run on every frame of the refined drives.)
         near_hint_sigma_m: a tracked frame whose prediction's 1-sigma (the filter's own, without the references')
             is within this is localised against the references nearest the prediction
             (``PEnG.localise_on_edges(near_xy=...)``: one PnP, no search by appearance); else by appearance.
@@ -122,7 +127,8 @@ class TrackerOptions:
     localise_growth: float = 0.25
     localise_every_m: float = 12.0
     camera_mount_deg: float = 0.0
-    mount_sigma_deg: float = 2.0
+    mount_offset_sigma_deg: float = 2.0
+    mount_sigma_deg: float = 0.5
     near_mass: float = 0.05
     max_edges: int = 3
     snap_radius_m: float = 10.0

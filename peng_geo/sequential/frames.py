@@ -8,7 +8,9 @@ Odometry CSV (``peng-geo localise CITY --sequence DIR --odometry FILE.csv``): th
 (:mod:`peng_geo.query_metadata`: a header, comma/semicolon/tab, ``#`` comments, names case-insensitive), one row per
 image of the folder, columns ``image`` (the file name in the folder), ``time_s``, ``distance_m`` (metres travelled
 since the previous frame, >= 0), ``yaw_change_deg`` (its change of heading, degrees clockwise) -- all required --,
-and optionally ``distance_sigma_m``, ``yaw_sigma_deg`` (their 1-sigma), ``heading``, ``heading_sigma_deg``,
+and optionally ``distance_sigma_m``, ``yaw_sigma_deg`` (their 1-sigma), ``distance_scale_sigma`` (the part of
+``distance_sigma_m``, a fraction of ``distance_m``, that is a scale error common to the sequence:
+:class:`~peng_geo.odometry.Odometry`), ``heading``, ``heading_sigma_deg``,
 ``lat``, ``lon``, ``gnss_sigma_m``, ``fov``. With a CSV the frames are ordered by ``time_s``. A row naming no image
 of the folder, an image without a row, a missing column or a bad number is a :class:`~peng_geo.errors.QueryError`
 naming the file and line.
@@ -26,7 +28,7 @@ from peng_geo.odometry import Odometry
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 ODOMETRY_COLUMNS = ("image", "time_s", "distance_m", "yaw_change_deg", "distance_sigma_m", "yaw_sigma_deg",
-                    "heading", "heading_sigma_deg", "lat", "lon", "gnss_sigma_m", "fov")
+                    "distance_scale_sigma", "heading", "heading_sigma_deg", "lat", "lon", "gnss_sigma_m", "fov")
 ODOMETRY_REQUIRED = ("image", "time_s", "distance_m", "yaw_change_deg")
 
 
@@ -150,7 +152,11 @@ def read_sequence(folder: str | Path, odometry_csv: str | Path | None = None, *,
             values[column] = value
         dsig = row.number("distance_sigma_m", minimum=0.0)
         ysig = row.number("yaw_sigma_deg", minimum=0.0)
-        odo = Odometry(values["distance_m"], values["yaw_change_deg"], dsig, ysig)
+        scale = row.number("distance_scale_sigma", minimum=0.0)
+        try:
+            odo = Odometry(values["distance_m"], values["yaw_change_deg"], dsig, ysig, scale)
+        except QueryError as exc:
+            raise row.error("distance_scale_sigma" if scale is not None else None, str(exc)) from None
         path = by_name[name]
         hd = row.number("heading")
         hs = row.number("heading_sigma_deg", minimum=0.0)

@@ -19,10 +19,15 @@ Per frame (:meth:`Tracker.track`):
 **What fixes share.** A fix's covariance has two parts (:mod:`peng_geo.localise.uncertainty`): the pose solver's,
 independent from frame to frame, and the references' (``reference_covariance_en``), which consecutive fixes on the
 same references share: averaging ten fixes does not average their references' error away. So the filter fuses each
-fix with its pose part only, tracking the fixes' own frame (the truth plus the references' error, which moves
-with the camera like a Gauss-Markov process of ``reference_correlation_m``: process noise as it drives, all of it
-again when a fix comes from another edge's references), and every frame reports the filter's covariance *plus* the
-references' covariance of the last fix. Without that, a sequence on metre-off references would claim centimetres.
+fix with its pose part only, tracking the fixes' own frame (the truth plus the references' error), and every frame
+reports the filter's covariance *plus* the references' covariance of the last fix. Without that, a sequence on
+metre-off references would claim centimetres. The references' error changes as the camera moves on, like a
+Gauss-Markov process of ``reference_correlation_m``: the next fix stands on an error that has moved by
+``2 var (1 - exp(-d / L))`` since the last fix ``d`` metres back, which widens that fix's innovation (how much the
+filter trusts it against the prediction) but not the prediction of the truth: a predicted frame still carries the
+last fix's reference error, which the reported covariance already holds once. (Adding it as process noise, as the
+first version did, counted it twice on every predicted frame.) All of it again when a fix comes from another edge's
+references.
 
 The tracker uses only the pipeline's interface (``localise_query``, ``localise_on_edges``, ``follow``,
 ``followable``, ``config``, ``store.graph``, ``store.camera_height_m``, ``strict``), never imports
@@ -70,6 +75,7 @@ class Tracker:
         self._bias_edge: int | None = None
         self._fix_sigma = 0.0                          # the reported 1-sigma (m) of the last fixed frame
         self._since_vision_m = 0.0                     # metres driven since vision last ran
+        self._since_fix_m = 0.0                        # metres driven since the last accepted fix
         self._points: Any = None                       # what the next frame may follow (FollowedPoints)
         self._points_m = 0.0                           # metres driven since those points' frame
         self._anchor: tuple[str, np.ndarray] | None = None   # (id, covariance) of the fix the last fix followed
@@ -164,7 +170,7 @@ class Tracker:
                 self.filter.diffuse(math.sqrt(0.5 * max(float(np.trace(part)), 0.0)))
                 self.motion.P[:2, :2] += part
             self._anchor = None
-            fused_cov = self.filter.fix_covariance(cov)
+            fused_cov = self.filter.fix_covariance(cov) + self._drift_cov(notes)
             m2 = self.motion.mahalanobis2(xy, fused_cov)
             timings["filter_s"] += time.perf_counter() - t
             if m2 <= self._gate:
@@ -179,6 +185,7 @@ class Tracker:
                 timings["filter_s"] += time.perf_counter() - t
                 timings["total_s"] = timings.get("total_s", 0.0) + time.perf_counter() - t
                 self.misses = 0
+                self._since_fix_m = 0.0
                 self._bias, self._bias_edge = _reference_cov(fix), fix.edge
                 self._set_points(following if following is not None else self.peng.followable(query, fix))
                 reason = ""
@@ -224,7 +231,8 @@ class Tracker:
         if fix.covariance_en is None:
             return True
         own = self._fix_cov(fix, [])
-        m2 = self.motion.mahalanobis2(np.asarray(fix.position[:2], float), self.filter.fix_covariance(own))
+        m2 = self.motion.mahalanobis2(np.asarray(fix.position[:2], float),
+                                      self.filter.fix_covariance(own) + self._drift_cov([]))
         return m2 <= self._gate
 
     def _set_points(self, points: Any) -> None:
@@ -251,22 +259,30 @@ class Tracker:
         self.filter.predict(odo.distance_m, odo.yaw_change_deg, distance_sigma_m=odo.distance_sigma_m,
                             yaw_sigma_deg=odo.yaw_sigma_deg, compass_deg=compass,
                             compass_sigma_deg=q.heading_sigma_deg)
-        drift = self._drift_references(odo.distance_m, notes)
+        self._drift_references(odo.distance_m)
         self._since_vision_m += odo.distance_m
+        self._since_fix_m += odo.distance_m
         self._points_m += odo.distance_m
-        d_sigma = odo.distance_sigma_m if odo.distance_sigma_m is not None else \
+        # the odometry's scale is estimated where the odometry says which part of its sigma is one (the module
+        # docstring of dead_reckoning); the rest is the per-frame noise
+        d_sigma = odo.white_distance_sigma_m if odo.distance_sigma_m is not None else \
             o.distance_sigma_m + o.distance_scale_sigma * odo.distance_m
         y_sigma = odo.yaw_sigma_deg if odo.yaw_sigma_deg is not None else o.yaw_rate_sigma_deg
-        self.motion.predict(odo.distance_m, odo.yaw_change_deg, d_sigma, y_sigma, drift, self._mount(notes),
-                            o.mount_sigma_deg)
+        self.motion.predict(odo.distance_m, odo.yaw_change_deg, d_sigma, y_sigma, 0.0, self._mount(notes),
+                            o.mount_sigma_deg, scale_sigma=odo.distance_scale_sigma,
+                            mount_offset_sigma_deg=o.mount_offset_sigma_deg)
         self._compass(q)
 
     def _mount(self, notes: list[str]) -> float:
         """The camera's yaw from the direction of travel (``TrackerOptions.camera_mount_deg``), announced once per
         track: the odometry gives the car's motion, the fixes the camera's yaw."""
         mount = self.options.camera_mount_deg
+        o = self.options
         self._announce(notes, f"camera mount: the camera faces {mount:g} deg from the direction of travel "
-                              "(TrackerOptions.camera_mount_deg)")
+                              f"(TrackerOptions.camera_mount_deg), give or take a constant offset of "
+                              f"{o.mount_offset_sigma_deg:g} deg (1 sigma, estimated from the fixes: "
+                              f"mount_offset_sigma_deg) and {o.mount_sigma_deg:g} deg of sway per frame "
+                              "(mount_sigma_deg)")
         return mount
 
     def _compass(self, query: Query) -> None:
@@ -274,19 +290,25 @@ class Tracker:
         if query.heading_deg is not None and query.heading_sigma_deg > 0:
             self.motion.update_yaw(query.heading_deg, query.heading_sigma_deg)
 
-    def _drift_references(self, distance_m: float, notes: list[str]) -> float:
-        """Process noise (1 sigma, m) of the references' error changing over ``distance_m`` metres driven: the
-        variance of a Gauss-Markov difference, 2 var (1 - exp(-d / L)), per axis (see the module docstring); the
-        particles are spread by it too."""
+    def _drift_references(self, distance_m: float) -> None:
+        """Spread the particles by the references' error changing over ``distance_m`` metres driven (the variance
+        of a Gauss-Markov difference, 2 var (1 - exp(-d / L)), per axis: the module docstring): which edge and where
+        on it the next fix may land."""
+        var, L = 0.5 * float(np.trace(self._bias)), self.options.reference_correlation_m
+        if var > 0 and distance_m > 0:
+            self.filter.diffuse(math.sqrt(2.0 * var * (1.0 - math.exp(-abs(distance_m) / L))))
+
+    def _drift_cov(self, notes: list[str]) -> np.ndarray:
+        """How far (2, 2; m^2) the references' error under the next fix may have moved from the last fix's, which
+        the filter's state carries: 2 var (1 - exp(-d / L)) per axis for the ``d`` metres since the last fix (the
+        module docstring)."""
         var = 0.5 * float(np.trace(self._bias))
-        if var <= 0 or distance_m <= 0:
-            return 0.0
+        if var <= 0 or self._since_fix_m <= 0:
+            return np.zeros((2, 2))
         L = self.options.reference_correlation_m
         self._announce(notes, f"reference error correlation along the road: {L:g} m "
                               "(TrackerOptions.reference_correlation_m)")
-        sigma = math.sqrt(2.0 * var * (1.0 - math.exp(-abs(distance_m) / L)))
-        self.filter.diffuse(sigma)
-        return sigma
+        return np.eye(2) * 2.0 * var * (1.0 - math.exp(-self._since_fix_m / L))
 
     def _fix_cov(self, fix: Localisation, notes: list[str]) -> np.ndarray | None:
         """What the filter fuses a fix with: the part of its covariance that is its own (the pose solver's; the
@@ -340,6 +362,7 @@ class Tracker:
         timings["total_s"] += time.perf_counter() - t
         self.tracking = True
         self.misses = 0
+        self._since_fix_m = 0.0
         if relocalisation:
             self.counts["relocalisations"] += 1
         reason = f"relocalised ({why})" if relocalisation else ""

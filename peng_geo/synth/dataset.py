@@ -801,7 +801,8 @@ def _frame_truth(root: Path, f: dict, model: OdometryModel, previous_time_s: flo
     if f["odometry"] is not None:
         d_sigma, y_sigma = model.frame_sigmas(f["odometry"]["distance_m"], f["time_s"] - previous_time_s)
         odo = Odometry(distance_m=f["odometry"]["distance_m"], yaw_change_deg=f["odometry"]["yaw_change_deg"],
-                       distance_sigma_m=d_sigma, yaw_sigma_deg=y_sigma)
+                       distance_sigma_m=d_sigma, yaw_sigma_deg=y_sigma,
+                       distance_scale_sigma=model.distance_scale_sigma)
     true = f["true_motion"]
     return FrameTruth(id=f["id"], image=_in_city(root, f["image"], f"frame {f['id']!r} image"), time_s=f["time_s"],
                       lat=f["lat"], lon=f["lon"], yaw_deg=f["yaw_deg"], pose=Pose(np.array(f["R"]), np.array(f["t"])),

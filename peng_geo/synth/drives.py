@@ -593,15 +593,16 @@ ODOMETRY_CSV = "odometry.csv"
 def odometry_csv(drive: DrivePlan, hfov_deg: float, model: OdometryModel = ODOMETRY_MODEL) -> str:
     """The drive's readings as the odometry CSV of ``peng_geo.sequential.read_sequence`` (one row per frame:
     ``image`` (file name in the drive's folder), ``time_s``, ``distance_m``, ``yaw_change_deg``, their sigmas from
-    ``model``, the compass as ``heading`` / ``heading_sigma_deg``, ``fov``), so that ``drives/<id>/`` is a sequence
+    ``model`` (and the distance sigma's scale part, ``distance_scale_sigma``), the compass as ``heading`` / ``heading_sigma_deg``, ``fov``), so that ``drives/<id>/`` is a sequence
     folder as a user would bring one. The first frame has no previous one: its distance and yaw change are 0."""
-    rows = ["image,time_s,distance_m,yaw_change_deg,distance_sigma_m,yaw_sigma_deg,heading,heading_sigma_deg,fov"]
+    rows = ["image,time_s,distance_m,yaw_change_deg,distance_sigma_m,yaw_sigma_deg,distance_scale_sigma,heading,"
+            "heading_sigma_deg,fov"]
     previous = None
     for f in drive.frames:
         d, y = (0.0, 0.0) if f.odometry is None else (f.odometry.distance_m, f.odometry.yaw_change_deg)
         ds, ys = model.frame_sigmas(d, 0.0 if previous is None else f.time_s - previous)
-        rows.append(f"{f.id}.jpg,{f.time_s!r},{d!r},{y!r},{ds!r},{ys!r},{f.compass_deg!r},{COMPASS_SIGMA_DEG!r},"
-                    f"{hfov_deg!r}")
+        rows.append(f"{f.id}.jpg,{f.time_s!r},{d!r},{y!r},{ds!r},{ys!r},{model.distance_scale_sigma!r},"
+                    f"{f.compass_deg!r},{COMPASS_SIGMA_DEG!r},{hfov_deg!r}")
         previous = f.time_s
     return "\n".join(rows) + "\n"
 
