@@ -50,7 +50,7 @@ def test_a_tracked_drive_bridges_its_bad_frames_and_loses_nothing(drive_rows):
 
 @pytest.mark.slow
 def test_tracking_is_no_worse_than_single_images_and_its_covariance_holds(drive_rows):
-    """Same frames: the tracked median error within 10 % (+2 cm) of the single images' (measured 0.77 against 0.82 m:
+    """Same frames: the tracked median error within 10 % (+2 cm) of the single images' (measured 0.79 against 0.81 m:
     a 60 m drive on metre-off references, whose shared error dominates both), and the truth inside the tracked 3-sigma regions for
     at least 80 % of the frames (the covariance adds the references' part to the filter's: without it the track
     would claim centimetres)."""

@@ -87,7 +87,10 @@ class TrackerOptions:
             ``camera_mount_deg`` (a camera bolted on a degree or two off the car's axis: KITTI's camera axis and its
             motion differ by that, which unmodelled left the dead reckoning 2-5 cm off a 1 cm fix for frames on end);
             the dead reckoning estimates it from the fixes (:mod:`peng_geo.sequential.dead_reckoning`; 0: not
-            estimated).
+            estimated). 0.5 deg: a wider prior lets a metre-off references' error that changes along the road pass
+            for a mount offset (the tiny city's 60 m drive on stored metadata, vision on every frame: tracked median
+            0.79 m with 0.5 deg, 0.96 with 1, 1.07 with 2, against 0.81 m single), while KITTI's degree is found with
+            0.5 as with 2 (1.07 against 1.08 cm median).
         mount_sigma_deg: per-frame 1-sigma of the direction of travel about the camera's yaw on top of that (side-slip,
             the car's sway, a road's camber). (Before the offset was estimated this was 2 deg white, which per 3.6 m
             step spread the prediction 13 cm sideways and had vision run on every frame of the refined drives.)
@@ -127,7 +130,7 @@ class TrackerOptions:
     localise_growth: float = 0.25
     localise_every_m: float = 12.0
     camera_mount_deg: float = 0.0
-    mount_offset_sigma_deg: float = 2.0
+    mount_offset_sigma_deg: float = 0.5
     mount_sigma_deg: float = 0.5
     near_mass: float = 0.05
     max_edges: int = 3
