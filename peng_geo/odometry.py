@@ -27,7 +27,7 @@ class Odometry:
     def __post_init__(self) -> None:
         for name in ("distance_m", "yaw_change_deg", "distance_sigma_m", "yaw_sigma_deg", "distance_scale_sigma"):
             value = getattr(self, name)
-            if value is None and name != "distance_m" and name != "yaw_change_deg":
+            if value is None and name not in ("distance_m", "yaw_change_deg"):     # the optional ones
                 continue
             if not is_real_number(value):          # a bool or a string is a mistake, not a distance
                 raise QueryError(f"odometry {name} must be a number, got {value!r}")

@@ -273,25 +273,10 @@ class PEnG:
         :func:`peng_geo.localise.edge.localise_on_edge`."""
         cfg, query = self.config, ctx.query
         t2 = time.perf_counter()
-        tried: list[EdgeEstimate] = []
-        measured_s = 0.0
-        chosen = None
-        for single_view in (False, True) if cfg.single_view_fallback else (False,):
-            if single_view and any(e.success for e in tried):
-                break
-            tried = []
-            for ce in edges:
-                for direction in self._directions(ce.edge, query):
-                    est = _fused(self._estimate(ctx, ce.edge, direction, near_xy, single_view), ce)
-                    measured_s += est.timings["stage2_s"]
-                    tried.append(est)
-                    if _accepted(est, cfg, query):
-                        chosen = est
-                        break
-                if chosen is not None:
-                    break
-            if chosen is not None:
-                break
+        tried, chosen, measured_s = self._stage2_pass(ctx, edges, near_xy, single_view=False)
+        if cfg.single_view_fallback and not any(e.success for e in tried):
+            tried, chosen, second_s = self._stage2_pass(ctx, edges, near_xy, single_view=True)
+            measured_s += second_s
         timings["stage2_s"] = measured_s if self.cache is not None else time.perf_counter() - t2
         successes = [e for e in tried if e.success]
         if chosen is None and successes:
@@ -302,6 +287,21 @@ class PEnG:
                           candidates=candidates, estimates=tuple(tried), timings=timings)
         return self._fix(query, candidates, tuple(tried), chosen, chosen.pose.center, chosen.fused_confidence,
                          None, timings, pose=chosen.pose)
+
+    def _stage2_pass(self, ctx: QueryContext, edges: list[CandidateEdge], near_xy: np.ndarray | None,
+                     single_view: bool) -> tuple[list[EdgeEstimate], EdgeEstimate | None, float]:
+        """One pass of :meth:`_stage2` over ``edges`` and their directions, stopping at the first accepted
+        estimate: (the estimates tried, the accepted one or None, their measured stage-2 seconds)."""
+        tried: list[EdgeEstimate] = []
+        measured_s = 0.0
+        for ce in edges:
+            for direction in self._directions(ce.edge, ctx.query):
+                est = _fused(self._estimate(ctx, ce.edge, direction, near_xy, single_view), ce)
+                measured_s += est.timings["stage2_s"]
+                tried.append(est)
+                if _accepted(est, self.config, ctx.query):
+                    return tried, est, measured_s
+        return tried, None, measured_s
 
     def localise_on_edges(self, query: Query, edges: Iterable[CandidateEdge],
                           near_xy: np.ndarray | None = None) -> Localisation:

@@ -398,16 +398,19 @@ def _open_store(city: Path, store_dir: str | Path | None, opts: RefineOptions):
                           cli_hint="or pass --no-relative --no-colmap") from None
 
 
-def photo_view_tilts(store, graph: CityGraph, observations: list[RelativeObservation]) -> dict[str, tuple[float, float]]:
+def photo_view_tilts(store, graph: CityGraph,
+                     observations: list[RelativeObservation]) -> dict[str, tuple[float, float]]:
     """(pitch, roll) degrees of every photo view in ``observations``: its camera's in ``graph`` (after phase 1a,
     the tilt read from its lines), else its view's own; panorama crops are level and not listed."""
     from solvers import yaw_pitch_roll_deg
 
     out: dict[str, tuple[float, float]] = {}
+    seen: set[str] = set()                 # each view read once (most views are in several observations)
     for o in observations:
         for name, node in ((o.view_a, o.node_a), (o.view_b, o.node_b)):
-            if name in out:
+            if name in seen:
                 continue
+            seen.add(name)
             view = store.view(name)
             if view.is_crop:
                 continue

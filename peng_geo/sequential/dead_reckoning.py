@@ -1,6 +1,7 @@
 """The metric half of the tracker: an extended Kalman filter on the camera's (x, y, yaw) and the vehicle's odometry
-scale and camera mount, driven by the odometry and corrected by the fixes (the particle filter on the graph, :mod:`peng_geo.sequential.filter`, is the other half: which
-edge, which branch at a junction, which edges stage 2 tries).
+scale and camera mount, driven by the odometry and corrected by the fixes (the particle filter on the graph,
+:mod:`peng_geo.sequential.filter`, is the other half: which edge, which branch at a junction, which edges stage 2
+tries).
 
 Why two: the particles live on the edges' centrelines with a lateral offset, which is the right state for the
 topology (a junction splits them into branches the compass and the fixes prune), but a car's path is not the

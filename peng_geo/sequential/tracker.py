@@ -276,8 +276,8 @@ class Tracker:
     def _mount(self, notes: list[str]) -> float:
         """The camera's yaw from the direction of travel (``TrackerOptions.camera_mount_deg``), announced once per
         track: the odometry gives the car's motion, the fixes the camera's yaw."""
-        mount = self.options.camera_mount_deg
         o = self.options
+        mount = o.camera_mount_deg
         self._announce(notes, f"camera mount: the camera faces {mount:g} deg from the direction of travel "
                               f"(TrackerOptions.camera_mount_deg), give or take a constant offset of "
                               f"{o.mount_offset_sigma_deg:g} deg (1 sigma, estimated from the fixes: "
@@ -290,25 +290,30 @@ class Tracker:
         if query.heading_deg is not None and query.heading_sigma_deg > 0:
             self.motion.update_yaw(query.heading_deg, query.heading_sigma_deg)
 
+    def _drift_variance(self, distance_m: float) -> float:
+        """Per axis (m^2), how far the references' error (the last fix's) may move over ``distance_m`` metres: the
+        variance of a Gauss-Markov difference, 2 var (1 - exp(-d / L)) (the module docstring)."""
+        var = 0.5 * float(np.trace(self._bias))
+        if var <= 0 or distance_m <= 0:
+            return 0.0
+        return 2.0 * var * (1.0 - math.exp(-distance_m / self.options.reference_correlation_m))
+
     def _drift_references(self, distance_m: float) -> None:
-        """Spread the particles by the references' error changing over ``distance_m`` metres driven (the variance
-        of a Gauss-Markov difference, 2 var (1 - exp(-d / L)), per axis: the module docstring): which edge and where
-        on it the next fix may land."""
-        var, L = 0.5 * float(np.trace(self._bias)), self.options.reference_correlation_m
-        if var > 0 and distance_m > 0:
-            self.filter.diffuse(math.sqrt(2.0 * var * (1.0 - math.exp(-abs(distance_m) / L))))
+        """Spread the particles by the references' error changing over ``distance_m`` metres driven: which edge and
+        where on it the next fix may land."""
+        drift = self._drift_variance(distance_m)
+        if drift > 0:
+            self.filter.diffuse(math.sqrt(drift))
 
     def _drift_cov(self, notes: list[str]) -> np.ndarray:
         """How far (2, 2; m^2) the references' error under the next fix may have moved from the last fix's, which
-        the filter's state carries: 2 var (1 - exp(-d / L)) per axis for the ``d`` metres since the last fix (the
-        module docstring)."""
-        var = 0.5 * float(np.trace(self._bias))
-        if var <= 0 or self._since_fix_m <= 0:
-            return np.zeros((2, 2))
-        L = self.options.reference_correlation_m
-        self._announce(notes, f"reference error correlation along the road: {L:g} m "
-                              "(TrackerOptions.reference_correlation_m)")
-        return np.eye(2) * 2.0 * var * (1.0 - math.exp(-self._since_fix_m / L))
+        the filter's state carries: :meth:`_drift_variance` over the metres since the last fix."""
+        drift = self._drift_variance(self._since_fix_m)
+        if drift > 0:
+            L = self.options.reference_correlation_m
+            self._announce(notes, f"reference error correlation along the road: {L:g} m "
+                                  "(TrackerOptions.reference_correlation_m)")
+        return np.eye(2) * drift
 
     def _fix_cov(self, fix: Localisation, notes: list[str]) -> np.ndarray | None:
         """What the filter fuses a fix with: the part of its covariance that is its own (the pose solver's; the

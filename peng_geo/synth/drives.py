@@ -593,8 +593,9 @@ ODOMETRY_CSV = "odometry.csv"
 def odometry_csv(drive: DrivePlan, hfov_deg: float, model: OdometryModel = ODOMETRY_MODEL) -> str:
     """The drive's readings as the odometry CSV of ``peng_geo.sequential.read_sequence`` (one row per frame:
     ``image`` (file name in the drive's folder), ``time_s``, ``distance_m``, ``yaw_change_deg``, their sigmas from
-    ``model`` (and the distance sigma's scale part, ``distance_scale_sigma``), the compass as ``heading`` / ``heading_sigma_deg``, ``fov``), so that ``drives/<id>/`` is a sequence
-    folder as a user would bring one. The first frame has no previous one: its distance and yaw change are 0."""
+    ``model`` (and the distance sigma's scale part, ``distance_scale_sigma``), the compass as ``heading`` /
+    ``heading_sigma_deg``, ``fov``), so that ``drives/<id>/`` is a sequence folder as a user would bring one. The
+    first frame has no previous one: its distance and yaw change are 0."""
     rows = ["image,time_s,distance_m,yaw_change_deg,distance_sigma_m,yaw_sigma_deg,distance_scale_sigma,heading,"
             "heading_sigma_deg,fov"]
     previous = None
